@@ -1,0 +1,7 @@
+"""Trainable modules of the world model: transition model, novelty VAE, image decoder."""
+
+from wmvae.models.decoder import ImageDecoder
+from wmvae.models.predictor import TransitionModel
+from wmvae.models.vae import NoveltyVAE
+
+__all__ = ["ImageDecoder", "NoveltyVAE", "TransitionModel"]
