@@ -1,0 +1,31 @@
+"""Repository invariants: the README's test command is what CI runs; the core imports no transport."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    return re.findall(r"```bash\n(python3 -m venv .venv.*?)\n```", text)
+
+
+def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
+    commands = _readme_commands()
+    assert len(commands) == 2, commands
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert commands[1] in ci
+
+
+def test_core_package_imports_neither_fastapi_nor_grpc():
+    code = (
+        "import sys, pkgutil, importlib, wmvae\n"
+        "for m in pkgutil.walk_packages(wmvae.__path__, 'wmvae.'):\n"
+        "    if m.name != 'wmvae.cli': importlib.import_module(m.name)\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('fastapi', 'grpc', 'uvicorn', 'starlette')]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

@@ -1,0 +1,39 @@
+"""Named world-model sizes: ``tiny`` (tests, seconds), ``cpu`` (2-core laptop, minutes) and
+``paper`` (DINO-WM's sizes, a GPU). Training schedules for each live in
+:mod:`wmvae.training.config`."""
+
+from __future__ import annotations
+
+from wmvae.config import DecoderConfig, EncoderConfig, PredictorConfig, VAEConfig, WorldModelConfig, tiny_config
+
+
+def world_model_preset(name: str, *, scene: str = "granular", encoder_weights: str = "official") -> WorldModelConfig:
+    """The world-model config of preset ``name`` for ``scene``."""
+    if name == "tiny":
+        cfg = tiny_config(scene)
+        if encoder_weights != "official":
+            cfg.encoder.weights = encoder_weights
+        return cfg
+    if name == "cpu":
+        # 112 px -> 8 x 8 = 64 patches of ViT-S: 4x fewer tokens than DINO-WM, a predictor
+        # about a fifth of its size, so that planning and training fit a 2-core CPU.
+        return WorldModelConfig(
+            scene=scene,
+            encoder=EncoderConfig(name="dinov2_vits14", weights=encoder_weights, image_size=112),
+            predictor=PredictorConfig(depth=4, heads=8, dim_head=32, mlp_dim=768),
+            vae=VAEConfig(hidden_channels=[128, 64], latent_channels=16),
+            decoder=DecoderConfig(channels=64, residual_blocks=2, residual_channels=32, upsamples=4),
+        )
+    if name == "paper":
+        # DINO-WM: ViT-S/14 on 196 px -> 14 x 14 = 196 patches, predictor depth 6, 16 heads x 64.
+        return WorldModelConfig(
+            scene=scene,
+            encoder=EncoderConfig(name="dinov2_vits14", weights=encoder_weights, image_size=196),
+            predictor=PredictorConfig(depth=6, heads=16, dim_head=64, mlp_dim=2048),
+            vae=VAEConfig(hidden_channels=[256, 128], latent_channels=32),
+            decoder=DecoderConfig(channels=128, residual_blocks=2, residual_channels=64, upsamples=4),
+        )
+    raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+
+
+PRESETS = ("tiny", "cpu", "paper")
