@@ -25,7 +25,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from wmvae.config import CONFIG_FORMAT_VERSION, WorldModelConfig
-from wmvae.world_model import WorldModel, build_encoder
+from wmvae.world_model import WorldModel, encoder_from_config
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +156,7 @@ def load_checkpoint(
     config = load_config(run_dir)
     if encoder is None:
         try:
-            encoder = build_encoder(config, "cpu", weights=encoder_weights)
+            encoder = encoder_from_config(config, "cpu", weights=encoder_weights)
         except (FileNotFoundError, ValueError) as exc:
             raise CheckpointError(f"{run_dir}: cannot load encoder {config.encoder.name!r}: {exc}") from exc
     if config.encoder_weights_sha256 and encoder.weights_sha256 != config.encoder_weights_sha256:

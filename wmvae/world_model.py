@@ -25,7 +25,7 @@ from wmvae.models.vae import NoveltyVAE
 log = logging.getLogger(__name__)
 
 
-def build_encoder(config: WorldModelConfig, device: torch.device | str | None = None, weights: str | None = None):
+def encoder_from_config(config: WorldModelConfig, device: torch.device | str | None = None, weights: str | None = None):
     """Load the frozen encoder that ``config`` names (``weights`` overrides config.encoder.weights)."""
     enc = config.encoder
     return encoders.load(enc.name, weights=weights or enc.weights, image_size=enc.image_size, seed=enc.seed, device=device)
@@ -66,7 +66,7 @@ class WorldModel(nn.Module):
     @classmethod
     def build(cls, config: WorldModelConfig, device: torch.device | str | None = None, encoder: nn.Module | None = None) -> "WorldModel":
         """A new, untrained world model on ``device`` (its encoder loaded as the config says)."""
-        encoder = encoder if encoder is not None else build_encoder(config, device)
+        encoder = encoder if encoder is not None else encoder_from_config(config, device)
         return cls(config, encoder).to(device or "cpu")
 
     # --- properties the planner and the server rely on -------------------------------------

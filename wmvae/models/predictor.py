@@ -105,6 +105,17 @@ class TransitionModel(nn.Module):
             persistent=False,
         )
 
+    def flops_per_forward(self, batch: int, frames: int = 1) -> int:
+        """Multiply-add FLOPs (2 per MAC) of one forward over (batch, frames*N) tokens.
+
+        Counts the matmuls: qkv, attention scores and values, output projection and MLP in
+        every block; layer norms, softmax and the action encoder are under 1 percent.
+        """
+        length = frames * self.num_patches
+        dim, inner, mlp = self.token_dim, self.cfg.heads * self.cfg.dim_head, self.cfg.mlp_dim
+        per_token = 2 * dim * 3 * inner + 2 * 2 * length * inner + 2 * inner * dim + 2 * 2 * dim * mlp
+        return batch * length * self.cfg.depth * per_token
+
     def _mask(self, frames: int) -> torch.Tensor | None:
         if frames == 1:
             return None
