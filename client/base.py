@@ -1,0 +1,201 @@
+"""The transport-independent planner client: its interface and the shared request logic.
+
+:class:`PlannerClient` is what the sim runner programs against; :mod:`client.http_transport`
+and :mod:`client.grpc_transport` implement it. A state (start, goal, rollout start) is given
+either as an image, uint8 ``(H, W, 3)``, which the client PNG-encodes and the server
+encodes with its frozen encoder, or as a latent, float ``(N, D)`` (or ``(H, N, D)`` with
+history), which is sent as is.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, TypeVar
+
+import numpy as np
+
+from client.codec import check_image, encode_png, latent_to_bytes
+from client.errors import ClientError, PlannerError, ServerUnavailable
+from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult
+from client.retry import RetryPolicy
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+DEFAULT_TIMEOUT_S = 300.0
+"""A CPU plan takes seconds to minutes; a dead server is caught by the connect timeout."""
+DEFAULT_CONNECT_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class EncodedState:
+    """One state as it goes on the wire: PNG bytes, or float32 bytes with a shape."""
+
+    kind: str  # "image" | "latent"
+    data: bytes
+    shape: tuple[int, ...] = ()
+
+
+def encode_state(state: np.ndarray, name: str) -> EncodedState:
+    """uint8 (H, W, 3) -> PNG; float (N, D) or (H, N, D) -> latent bytes. ValueError otherwise."""
+    arr = np.asarray(state)
+    if arr.dtype == np.uint8:
+        return EncodedState("image", encode_png(check_image(arr, name)))
+    if np.issubdtype(arr.dtype, np.floating):
+        if arr.ndim not in (2, 3):
+            raise ValueError(f"{name} as a latent must be (N, D) or (H, N, D), got shape {arr.shape}")
+        data, shape = latent_to_bytes(arr)
+        return EncodedState("latent", data, tuple(shape))
+    raise ValueError(f"{name} must be a uint8 (H, W, 3) image or a float latent (N, D), got dtype {arr.dtype}")
+
+
+def check_actions(actions: Any, name: str = "actions") -> np.ndarray:
+    """(T, 4) finite float32 actions in scene units, or ValueError."""
+    arr = np.asarray(actions, dtype=np.float32)
+    if arr.ndim == 1 and arr.size % 4 == 0 and arr.size > 0:
+        arr = arr.reshape(-1, 4)
+    if arr.ndim != 2 or arr.shape[0] < 1:
+        raise ValueError(f"{name} must be (T, A) with T >= 1, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return np.ascontiguousarray(arr)
+
+
+class PlannerClient(abc.ABC):
+    """Plan, roll out and score novelty on a WM-VAE server, over HTTP or gRPC.
+
+    Thread-safe: one client may be shared by several threads (the benchmark's episodes),
+    whose requests then share the server's batches. Use as a context manager, or call
+    :meth:`close`.
+    """
+
+    url: str
+    timeout_s: float
+    retry: RetryPolicy
+
+    def __init__(self, url: str, *, timeout_s: float = DEFAULT_TIMEOUT_S, retry: RetryPolicy | None = None) -> None:
+        self.url = url
+        self.timeout_s = float(timeout_s)
+        self.retry = retry or RetryPolicy()
+
+    # ------------------------------------------------------------------ the interface
+    @abc.abstractmethod
+    def plan(
+        self,
+        observation: np.ndarray,
+        goal: np.ndarray,
+        *,
+        model: str | None = None,
+        novelty_weight: float = 0.0,
+        horizon: int | None = None,
+        samples: int | None = None,
+        topk: int | None = None,
+        iterations: int | None = None,
+        seed: int | None = None,
+        warm_start: np.ndarray | None = None,
+        timeout_s: float | None = None,
+    ) -> PlanResult:
+        """CEM-plan from ``observation`` to ``goal`` with the eq. 4 cost (weight ``novelty_weight``).
+
+        ``warm_start`` (T', 4) scene units seeds the CEM mean (e.g. the previous plan's
+        unexecuted remainder); the server pads or truncates it to the horizon. Settings
+        left None take the server's defaults.
+        """
+
+    @abc.abstractmethod
+    def rollout(
+        self,
+        observation: np.ndarray,
+        actions: np.ndarray,
+        *,
+        model: str | None = None,
+        decode: bool = False,
+        return_latents: bool = False,
+        timeout_s: float | None = None,
+    ) -> RolloutResult:
+        """Predict the latents that ``actions`` (T, 4) lead to from ``observation``; decode to images on request."""
+
+    @abc.abstractmethod
+    def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
+        """L_r of each state: a list of images / latents, or one stacked array (B, N, D)."""
+
+    @abc.abstractmethod
+    def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
+        """The models the server has loaded."""
+
+    @abc.abstractmethod
+    def health(self, *, timeout_s: float | None = None) -> HealthStatus:
+        """Liveness and readiness; never raises for a server that answers."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release connections (idempotent)."""
+
+    # ------------------------------------------------------------------ conveniences
+    def model_for(self, scene: str) -> ModelInfo:
+        """The loaded model for ``scene``; ValueError naming what is loaded when there is none."""
+        infos = self.models()
+        for info in infos:
+            if info.name == scene:
+                return info
+        for info in infos:
+            if info.scene == scene:
+                return info
+        loaded = ", ".join(sorted(f"{i.name} ({i.scene})" for i in infos)) or "none"
+        raise ValueError(f"the server at {self.url} has no model for scene {scene!r}; loaded: {loaded}")
+
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.25) -> HealthStatus:
+        """Poll :meth:`health` until the server is ready; ServerUnavailable / TimeoutError otherwise."""
+        deadline = time.monotonic() + timeout_s
+        last: Exception | None = None
+        while True:
+            try:
+                status = self.health(timeout_s=min(5.0, max(0.1, deadline - time.monotonic())))
+                if status.ready:
+                    return status
+                last = None
+            except ServerUnavailable as exc:
+                last = exc
+            if time.monotonic() >= deadline:
+                if last is not None:
+                    raise last
+                raise TimeoutError(f"planner server at {self.url} was not ready within {timeout_s:g} s")
+            time.sleep(poll_s)
+
+    def __enter__(self) -> "PlannerClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.url!r})"
+
+    # ------------------------------------------------------------------ shared retry loop
+    def _with_retries(self, call: Callable[[], T], classify: Callable[[Exception], float | None]) -> tuple[T, float, int]:
+        """Run ``call`` until it succeeds or fails for good.
+
+        ``classify(exc)`` returns None for an error that must not be retried, else the
+        server's Retry-After in seconds (0.0 when it gave none). Returns (result, seconds
+        slept in backoff, attempts). The final error gets ``attempts`` set.
+        """
+        waited = 0.0
+        attempt = 1
+        while True:
+            try:
+                return call(), waited, attempt
+            except ClientError as exc:
+                retry_after = classify(exc)
+                if retry_after is None or attempt >= self.retry.max_attempts:
+                    if isinstance(exc, (PlannerError, ServerUnavailable)):
+                        exc.attempts = attempt
+                    raise
+                delay = self.retry.backoff(attempt, retry_after or None)
+                log.debug("%s: attempt %d failed (%s); retrying in %.3f s", self.url, attempt, exc, delay)
+                time.sleep(delay)
+                waited += delay
+                attempt += 1

@@ -1,0 +1,274 @@
+"""The gRPC transport of :class:`client.PlannerClient` (service ``wmvae.v1.Planner``).
+
+The generated message classes come from ``server/grpc_gen`` (regenerated from
+``protos/wmvae/v1/planner.proto``); they import only grpc and protobuf, never the
+server's engine or torch. Readiness uses the standard ``grpc.health.v1`` service.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import grpc
+import numpy as np
+
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, check_actions, encode_state
+from client.codec import decode_image, latent_from_bytes, latent_to_bytes
+from client.errors import PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
+from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
+from client.retry import RetryPolicy, parse_retry_after
+from client.wire import SERVER_TIMING_KEYS, model_info_from_dict
+from server.grpc_gen import planner_pb2 as pb
+from server.grpc_gen import planner_pb2_grpc as pb_grpc
+
+SERVICE_NAME = "wmvae.v1.Planner"
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+# gRPC status -> the HTTP status that means the same, so that callers handle one number.
+HTTP_STATUS: dict[grpc.StatusCode, int] = {
+    grpc.StatusCode.INVALID_ARGUMENT: 400,
+    grpc.StatusCode.FAILED_PRECONDITION: 400,
+    grpc.StatusCode.OUT_OF_RANGE: 400,
+    grpc.StatusCode.UNAUTHENTICATED: 401,
+    grpc.StatusCode.PERMISSION_DENIED: 403,
+    grpc.StatusCode.NOT_FOUND: 404,
+    grpc.StatusCode.ABORTED: 409,
+    grpc.StatusCode.ALREADY_EXISTS: 409,
+    grpc.StatusCode.RESOURCE_EXHAUSTED: 429,
+    grpc.StatusCode.CANCELLED: 499,
+    grpc.StatusCode.UNKNOWN: 500,
+    grpc.StatusCode.INTERNAL: 500,
+    grpc.StatusCode.DATA_LOSS: 500,
+    grpc.StatusCode.UNIMPLEMENTED: 501,
+    grpc.StatusCode.UNAVAILABLE: 503,
+    grpc.StatusCode.DEADLINE_EXCEEDED: 504,
+}
+RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED)
+# Details of an UNAVAILABLE that gRPC itself raised because nothing listens at the target.
+_CONNECT_FAILURE_MARKERS = ("failed to connect", "connection refused", "dns resolution failed", "connect failed", "no address")
+
+
+class _RpcFailed(Exception):
+    """Internal: one failed attempt, carrying the client error it maps to."""
+
+
+class GrpcPlannerClient(PlannerClient):
+    """:class:`PlannerClient` over gRPC on one shared, thread-safe channel.
+
+    ``url`` is ``grpc://host:port`` (or a bare ``host:port``).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+        retry: RetryPolicy | None = None,
+        options: list[tuple[str, Any]] | None = None,
+    ) -> None:
+        target = url.split("://", 1)[1] if "://" in url else url
+        super().__init__(f"grpc://{target.rstrip('/')}", timeout_s=timeout_s, retry=retry)
+        self.target = target.rstrip("/")
+        self.connect_timeout_s = float(connect_timeout_s)
+        opts = [
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            # gRPC's own retry machinery would hide attempts from our backoff and Retry-After.
+            ("grpc.enable_retries", 0),
+            *(options or []),
+        ]
+        self._channel = grpc.insecure_channel(self.target, options=opts)
+        self._stub = pb_grpc.PlannerStub(self._channel)
+
+    # ------------------------------------------------------------------ the verbs
+    def plan(
+        self,
+        observation: np.ndarray,
+        goal: np.ndarray,
+        *,
+        model: str | None = None,
+        novelty_weight: float = 0.0,
+        horizon: int | None = None,
+        samples: int | None = None,
+        topk: int | None = None,
+        iterations: int | None = None,
+        seed: int | None = None,
+        warm_start: np.ndarray | None = None,
+        timeout_s: float | None = None,
+    ) -> PlanResult:
+        req = pb.PlanRequest(model=model or "")
+        _set_state(req, "start", encode_state(observation, "observation"))
+        _set_state(req, "goal", encode_state(goal, "goal"))
+        for name, value in (("horizon", horizon), ("samples", samples), ("topk", topk), ("iterations", iterations), ("seed", seed)):
+            if value is not None:
+                setattr(req, name, int(value))
+        req.novelty_weight = float(novelty_weight)
+        if warm_start is not None:
+            req.warm_start.CopyFrom(_tensor_pb(check_actions(warm_start, "warm_start")))
+        resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
+        actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
+        return PlanResult(
+            actions=actions,
+            total_cost=float(resp.total_cost),
+            goal_cost=float(resp.goal_cost),
+            novelty=np.asarray(resp.novelty, dtype=np.float32),
+            iterations=int(resp.iterations),
+            timings=timings,
+            model=resp.model,
+            stop_reason=resp.stop_reason,
+            novelty_cost=float(resp.novelty_cost),
+            extra={"seed": int(resp.seed)},
+        )
+
+    def rollout(
+        self,
+        observation: np.ndarray,
+        actions: np.ndarray,
+        *,
+        model: str | None = None,
+        decode: bool = False,
+        return_latents: bool = False,
+        timeout_s: float | None = None,
+    ) -> RolloutResult:
+        req = pb.RolloutRequest(model=model or "", return_latents=bool(return_latents), return_frames=bool(decode))
+        _set_state(req, "start", encode_state(observation, "observation"))
+        req.actions.CopyFrom(_tensor_pb(check_actions(actions)))
+        resp, timings = self._call(self._stub.Rollout, req, timeout_s, "rollout")
+        frames = list(resp.frames)
+        return RolloutResult(
+            latents=_tensor_np(resp.latents, "rollout.latents") if resp.HasField("latents") and resp.latents.shape else None,
+            novelty=np.asarray(resp.novelty, dtype=np.float32),
+            images=np.stack([decode_image(f) for f in frames]) if frames else None,
+            timings=timings,
+            model=resp.model,
+        )
+
+    def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
+        req = pb.NoveltyRequest(model=model or "")
+        if isinstance(states, np.ndarray) and np.issubdtype(states.dtype, np.floating):
+            req.latents.CopyFrom(_tensor_pb(states))
+        else:
+            if isinstance(states, np.ndarray) and states.dtype == np.uint8 and states.ndim == 3:
+                states = [states]
+            encoded = [encode_state(s, f"states[{i}]") for i, s in enumerate(states)]
+            if not encoded:
+                raise ValueError("novelty needs at least one state")
+            if all(e.kind == "image" for e in encoded):
+                req.images.extend(e.data for e in encoded)
+            elif all(e.kind == "latent" for e in encoded):
+                req.latents.CopyFrom(_tensor_pb(np.stack([np.asarray(s, dtype=np.float32) for s in states])))
+            else:
+                raise ValueError("novelty takes all images or all latents, not a mix")
+        resp, timings = self._call(self._stub.Novelty, req, timeout_s, "novelty")
+        return NoveltyResult(scores=np.asarray(resp.scores, dtype=np.float32), timings=timings, model=resp.model)
+
+    def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
+        resp, _ = self._call(self._stub.Models, pb.ModelsRequest(), timeout_s, "models")
+        out = []
+        for m in resp.models:
+            d = {
+                "name": m.name,
+                "encoder": m.encoder,
+                "encoder_weights_source": m.encoder_weights_source,
+                "encoder_weights_sha256": m.encoder_weights_sha256,
+                "encoder_random_init": m.encoder_random_init,
+                "image_size": m.image_size,
+                "latent_shape": list(m.latent_shape),
+                "action_dim": m.action_dim,
+                "step_action_dim": m.step_action_dim,
+                "action_low": list(m.action_low),
+                "action_high": list(m.action_high),
+                "history": m.history,
+                "frameskip": m.frameskip,
+                "novelty_train_mean": m.novelty_train_mean,
+            }
+            out.append(model_info_from_dict(d))
+        return out
+
+    def health(self, *, timeout_s: float | None = None) -> HealthStatus:
+        # Imported here: only health checks need grpcio-health-checking.
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        stub = health_pb2_grpc.HealthStub(self._channel)
+        timeout = timeout_s or 5.0
+        status: dict[str, str] = {}
+        for service in ("", SERVICE_NAME):
+            try:
+                resp = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout, wait_for_ready=False)
+                status[service or "server"] = health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+            except grpc.RpcError as exc:
+                code = exc.code()
+                if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED) and not status:
+                    return HealthStatus(live=False, ready=False, detail={"error": exc.details() or code.name})
+                status[service or "server"] = code.name
+        live = bool(status)
+        ready = status.get(SERVICE_NAME) == "SERVING" or (status.get("server") == "SERVING" and status.get(SERVICE_NAME) == "NOT_FOUND")
+        return HealthStatus(live=live, ready=ready, detail=status)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    # ------------------------------------------------------------------ plumbing
+    def _call(self, method: Callable, request: Any, timeout_s: float | None, op: str) -> tuple[Any, Timings]:
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        started: list[float] = [0.0]
+
+        def once() -> Any:
+            started[0] = time.perf_counter()
+            try:
+                return method(request, timeout=timeout)
+            except grpc.RpcError as exc:
+                raise self._error(exc, timeout, op) from None
+
+        def classify(exc: Exception) -> float | None:
+            if isinstance(exc, PlannerError) and exc.retryable:
+                return exc.retry_after_s or 0.0
+            if isinstance(exc, ServerUnavailable) and self.retry.retry_connect:
+                return 0.0
+            return None
+
+        resp, waited, attempts = self._with_retries(once, classify)
+        timings = Timings(round_trip_s=time.perf_counter() - started[0], retry_wait_s=waited, attempts=attempts)
+        if "timings" in resp.DESCRIPTOR.fields_by_name and resp.HasField("timings"):
+            timings.server = {k: float(getattr(resp.timings, k)) for k in SERVER_TIMING_KEYS}
+            timings.server_total_s = timings.server["total_s"]
+        return resp, timings
+
+    def _error(self, exc: grpc.RpcError, timeout: float, op: str) -> Exception:
+        code = exc.code() if hasattr(exc, "code") else grpc.StatusCode.UNKNOWN
+        details = (exc.details() if hasattr(exc, "details") else "") or ""
+        if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+            return PlannerTimeout(self.url, timeout, op)
+        if code == grpc.StatusCode.UNAVAILABLE and any(m in details.lower() for m in _CONNECT_FAILURE_MARKERS):
+            return ServerUnavailable(self.url, details)
+        meta = {}
+        try:
+            meta = {k.lower(): v for k, v in (exc.trailing_metadata() or ())}
+        except Exception:  # noqa: BLE001 - an RpcError without metadata is still an error to report
+            pass
+        retry_after = parse_retry_after(meta.get("retry-after"))
+        field = meta.get("wmvae-field", "")
+        message = details or code.name
+        if field and field not in message:
+            message = f"{message} (field {field})"
+        return PlannerError(HTTP_STATUS.get(code, 500), message, code=code.name, url=self.url, retry_after_s=retry_after)
+
+
+def _set_state(req: Any, prefix: str, state: EncodedState) -> None:
+    if state.kind == "image":
+        setattr(req, f"{prefix}_image", state.data)
+    else:
+        getattr(req, f"{prefix}_latent").CopyFrom(pb.Tensor(shape=list(state.shape), data=state.data, dtype="float32"))
+
+
+def _tensor_pb(array: np.ndarray) -> Any:
+    data, shape = latent_to_bytes(np.asarray(array, dtype=np.float32))
+    return pb.Tensor(shape=shape, data=data, dtype="float32")
+
+
+def _tensor_np(t: Any, what: str) -> np.ndarray:
+    if t.dtype not in ("", "float32"):
+        raise ProtocolError(f"{what}: unsupported dtype {t.dtype!r} (float32 only)")
+    return latent_from_bytes(t.data, list(t.shape), what)
