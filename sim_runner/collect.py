@@ -1,0 +1,245 @@
+"""Collect a data set of random actions in a PyBullet scene (the ``collect`` subcommand).
+
+    python -m sim_runner.collect --scene granular --episodes 100 --frames 20 \\
+        --workers 2 --seed 0 --out data/granular.h5 [--image-size 224]
+
+Each episode resets the scene with its own seed, derived from ``--seed`` and the episode's
+index alone (so the data does not depend on ``--workers``), and runs the random policy of
+:mod:`sim_runner.policy` for ``frames - 1`` actions. Episodes run in ``--workers`` processes
+(spawn context); the parent writes them through :class:`wmvae.data.DatasetWriter`, so the
+file is ``OUT.partial`` until every episode is in, then renamed to ``OUT``. Re-running the
+same command after an interruption resumes: finished episodes are kept. A command that
+differs in what the data would be (scene, episodes, frames, image size, scene parameters,
+policy, seed) is refused rather than mixed in. Cloth episodes each get a fresh worker
+process, the only place a cloth replay is exact.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_runner.policy import PolicyConfig, RandomPolicy
+from sim_runner.scenes import SCENES, Scene, make_scene
+from wmvae.data import DatasetError, DatasetSpec, DatasetWriter
+
+
+@dataclass
+class CollectConfig:
+    """What to collect and where; see the module docstring."""
+
+    scene: str
+    episodes: int
+    frames: int
+    out: str
+    seed: int = 0
+    workers: int = 1
+    image_size: int = 224
+    scene_params: dict = field(default_factory=dict)  # overrides of the scene's config fields
+    random_fraction: float = PolicyConfig.random_fraction
+    compression: str = "gzip"
+
+    def __post_init__(self) -> None:
+        if self.scene not in SCENES:
+            raise ValueError(f"unknown scene {self.scene!r}; known scenes: {sorted(SCENES)}")
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.frames < 2:
+            raise ValueError(f"--frames must be >= 2 (one action needs two frames), got {self.frames}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.image_size < 8:
+            raise ValueError(f"--image-size must be >= 8, got {self.image_size}")
+
+
+@dataclass
+class Episode:
+    """One collected episode."""
+
+    index: int
+    images: np.ndarray  # uint8 (T, H, W, 3)
+    actions: np.ndarray  # float32 (T-1, 4), the executed (clipped) actions
+    particles: np.ndarray  # float32 (T, P, 3)
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The reset seed of episode ``index`` of a collection seeded with ``seed``."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def run_episode(scene: Scene, index: int, seed: int, frames: int, policy: PolicyConfig) -> Episode:
+    """Reset ``scene`` with ``seed`` and run ``frames - 1`` random actions."""
+    obs, info = scene.reset(seed)
+    rng = np.random.default_rng([seed, 1])  # the policy's stream, apart from the layout's
+    act = RandomPolicy(scene, rng, policy)
+    images = np.empty((frames, *obs.shape), dtype=np.uint8)
+    particles = np.empty((frames, *info["particles"].shape), dtype=np.float32)
+    actions = np.empty((frames - 1, 4), dtype=np.float32)
+    images[0], particles[0] = obs, info["particles"]
+    for t in range(frames - 1):
+        obs, _, _, _, info = scene.step(act())
+        images[t + 1], particles[t + 1], actions[t] = obs, info["particles"], info["action"]
+    return Episode(index, images, actions, particles)
+
+
+# ---------------------------------------------------------------- worker processes
+_scene: Scene | None = None
+_task: dict = {}
+
+
+def _init_worker(scene: str, scene_params: dict, task: dict) -> None:
+    global _scene, _task
+    _scene = make_scene(scene, **scene_params)
+    _task = task
+
+
+def _work(item: tuple[int, int]) -> Episode:
+    index, seed = item
+    assert _scene is not None
+    return run_episode(_scene, index, seed, _task["frames"], PolicyConfig(**_task["policy"]))
+
+
+# ---------------------------------------------------------------- collection
+def _spec(cfg: CollectConfig, scene: Scene, policy: PolicyConfig) -> DatasetSpec:
+    params = {"scene_config": scene.config.to_dict(), "policy": asdict(policy), "seed": cfg.seed}
+    return DatasetSpec(
+        scene=cfg.scene,
+        episodes=cfg.episodes,
+        frames=cfg.frames,
+        image_size=(cfg.image_size, cfg.image_size),
+        num_particles=scene.num_particles,
+        action_low=scene.action_low.tolist(),
+        action_high=scene.action_high.tolist(),
+        seeds=[episode_seed(cfg.seed, i) for i in range(cfg.episodes)],
+        params=json.loads(json.dumps(params)),  # tuples -> lists, as they read back
+    )
+
+
+def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = None) -> Path | None:
+    """Collect (or resume, or confirm) the data set ``cfg`` describes.
+
+    Returns the final path, or None when ``stop_after`` new episodes were written first
+    (the file then stays ``.partial``, as after an interruption).
+    """
+    from tqdm import tqdm
+
+    scene_params = {**cfg.scene_params, "image_size": cfg.image_size}
+    policy = PolicyConfig(random_fraction=cfg.random_fraction)
+    with make_scene(cfg.scene, **scene_params) as probe:
+        spec = _spec(cfg, probe, policy)
+        fresh = probe.fresh_process_per_episode
+    writer = DatasetWriter(cfg.out, spec, compression=cfg.compression)
+    if writer.discarded_partial:
+        print(f"warning: {writer.discarded_partial}", file=sys.stderr)
+    if writer.finished:
+        print(f"{cfg.out} is already complete ({cfg.episodes} episodes); nothing to do", file=sys.stderr)
+        return writer.path
+    pending = writer.pending
+    if len(pending) < cfg.episodes:
+        print(f"resuming {writer.partial}: {cfg.episodes - len(pending)} of {cfg.episodes} episodes already written", file=sys.stderr)
+    task = {"frames": cfg.frames, "policy": asdict(policy)}
+    ctx = multiprocessing.get_context("spawn")
+    items = [(i, spec.seeds[i]) for i in pending]
+    pool = ctx.Pool(
+        min(cfg.workers, len(items)) or 1,
+        initializer=_init_worker,
+        initargs=(cfg.scene, scene_params, task),
+        maxtasksperchild=1 if fresh else None,
+    )
+    written = 0
+    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
+    try:
+        for ep in pool.imap_unordered(_work, items, chunksize=1):
+            writer.write_episode(ep.index, ep.images, ep.actions, ep.particles)
+            written += 1
+            bar.update(1)
+            if stop_after is not None and written >= stop_after and writer.pending:
+                return None
+        pool.close()
+        return writer.finalize()
+    finally:
+        bar.close()
+        pool.terminate()
+        pool.join()
+        writer.close()
+
+
+# ---------------------------------------------------------------- command line
+def _param(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except ValueError:
+        return key, value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``collect``."""
+    parser.add_argument("--scene", required=True, choices=sorted(SCENES), help="which scene")
+    parser.add_argument("--episodes", type=int, required=True, help="number of episodes E")
+    parser.add_argument("--frames", type=int, required=True, help="frames per episode T (T-1 actions)")
+    parser.add_argument("--out", required=True, help="output HDF5 file (written as OUT.partial until complete)")
+    parser.add_argument("--seed", type=int, default=0, help="collection seed; episode i's seed derives from it and i")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
+    parser.add_argument("--image-size", type=int, default=224, help="observation size in pixels (square)")
+    parser.add_argument(
+        "--param",
+        type=_param,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field of the scene's config (JSON value), e.g. settle_steps=100; repeatable",
+    )
+    parser.add_argument("--random-fraction", type=float, default=PolicyConfig.random_fraction, help="share of uniformly random actions")
+    parser.add_argument("--compression", choices=["gzip", "lzf"], default="gzip", help="image chunk compression")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # Stops after N new episodes, leaving OUT.partial as an interruption would (for tests).
+    parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``collect``; returns the exit status."""
+    try:
+        cfg = CollectConfig(
+            scene=args.scene,
+            episodes=args.episodes,
+            frames=args.frames,
+            out=args.out,
+            seed=args.seed,
+            workers=args.workers,
+            image_size=args.image_size,
+            scene_params=dict(args.param),
+            random_fraction=args.random_fraction,
+            compression=args.compression,
+        )
+        path = collect(cfg, progress=not args.no_progress, stop_after=args.stop_after)
+    except (ValueError, TypeError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: re-run the same command to resume {args.out}.partial", file=sys.stderr)
+        return 130
+    if path is None:
+        print(f"stopped early; {args.out}.partial can be resumed", file=sys.stderr)
+        return 1
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_runner.collect", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

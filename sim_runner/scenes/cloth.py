@@ -1,0 +1,201 @@
+"""Cloth: a 15 x 15 mass-spring cloth, grasped at one point and placed at another.
+
+The cloth is a generated square grid mesh (.obj, written to a temporary directory owned by
+the scene) loaded as a soft body in PyBullet's deformable world. At reset it lies flat with
+a random heading and offset (from the seed). Particles are the simulation-mesh nodes,
+(225, 3) metres.
+
+An action (x_pick, y_pick, x_place, y_place) grasps the node nearest to the pick point (if
+one lies within ``grasp_radius`` in the table plane; otherwise nothing is grasped), lifts it
+by ``lift_height``, carries it over the place point, lowers it and lets go. The gripper has
+no collision shape: it holds the node through a soft-body anchor, and can therefore be
+placed onto the node directly without disturbing anything.
+
+Workspace: x, y in [-0.25, 0.25] m (the cloth is 0.3 m square).
+
+Determinism: a cloth episode replays bit-exactly only as the first episode of a fresh
+process; a second episode, or a second cloth scene, in the same process diverges (the
+deformable solver keeps process-wide state; divergences of centimetres after a few
+actions were measured). The collector therefore runs each cloth episode in its own process,
+and, since soft bodies are not covered by saveState/restoreState,
+:meth:`ClothScene.sample_goal` replays the episode in a spawned twin process.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import multiprocessing
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pybullet
+
+from sim_runner.scenes.base import CameraConfig, Goal, Scene, SceneConfig, Workspace
+
+
+@dataclass
+class ClothConfig(SceneConfig):
+    """Cloth scene parameters (metres, kilograms; spring constants as PyBullet's)."""
+
+    grid: int = 15  # nodes per side
+    size: float = 0.3  # side length
+    mass: float = 0.5
+    elastic_stiffness: float = 40.0
+    bending_stiffness: float = 0.5
+    damping_stiffness: float = 0.1
+    friction: float = 2.0
+    collision_margin: float = 0.004
+    self_collision: bool = True
+    spawn_height: float = 0.01  # the flat cloth is created this high and dropped onto the table
+    layout_shift: float = 0.03  # the cloth's centre is U(-s, s) from the origin at reset
+    layout_rotation: float = 45.0  # and its heading U(-r, r) degrees
+    grasp_radius: float = 0.03  # a pick point farther than this from every node grasps nothing
+    lift_height: float = 0.08
+    push_speed: float = 0.3  # carrying speed
+    lift_speed: float = 0.3
+    settle_steps: int = 160
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(distance=0.75, pitch=-60.0))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.grid < 2 or self.size <= 0:
+            raise ValueError("a cloth needs grid >= 2 and a positive size")
+
+
+def write_grid_obj(path: str, grid: int, size: float) -> None:
+    """Write a flat square ``grid`` x ``grid`` triangle mesh of side ``size`` centred at 0."""
+    lines = []
+    coords = np.linspace(-size / 2, size / 2, grid)
+    for j in range(grid):
+        for i in range(grid):
+            lines.append(f"v {coords[i]:.6f} {coords[j]:.6f} 0.000000")
+    for j in range(grid):
+        for i in range(grid):
+            lines.append(f"vt {i / (grid - 1):.6f} {j / (grid - 1):.6f}")
+    for j in range(grid - 1):
+        for i in range(grid - 1):
+            a = j * grid + i + 1  # .obj indices start at 1
+            b, c, d = a + 1, a + grid, a + grid + 1
+            lines.append(f"f {a}/{a} {b}/{b} {d}/{d}")
+            lines.append(f"f {a}/{a} {d}/{d} {c}/{c}")
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+class ClothScene(Scene):
+    """A soft cloth moved by pick-and-place; see the module docstring."""
+
+    name = "cloth"
+    config_cls = ClothConfig
+    workspace = Workspace(-0.25, 0.25, -0.25, 0.25)
+    fresh_process_per_episode = True
+    action_kind = "pick_and_place"
+
+    def __init__(self, config: Any = None, **overrides: Any) -> None:
+        super().__init__(config, **overrides)
+        self._tmpdir = tempfile.mkdtemp(prefix="wmvae-cloth-")
+        self._mesh = os.path.join(self._tmpdir, "cloth.obj")
+        write_grid_obj(self._mesh, self.config.grid, self.config.size)
+        self._history: list[np.ndarray] = []
+        self._cloth = -1
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        self._history = []
+        return super().reset(seed)
+
+    def close(self) -> None:
+        super().close()
+        tmp = getattr(self, "_tmpdir", None)
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+            self._tmpdir = None
+
+    def _reset_world(self, flags: int = 0) -> None:
+        super()._reset_world(pybullet.RESET_USE_DEFORMABLE_WORLD)
+
+    def _pusher_collides(self) -> bool:
+        return False  # the gripper holds the cloth through an anchor, never by contact
+
+    @property
+    def num_particles(self) -> int:
+        return self.config.grid**2
+
+    def _build(self, rng: np.random.Generator) -> None:
+        c = self.config
+        shift = rng.uniform(-c.layout_shift, c.layout_shift, size=2)
+        yaw = math.radians(rng.uniform(-c.layout_rotation, c.layout_rotation))
+        self._cloth = self._call(
+            pybullet.loadSoftBody,
+            self._mesh,
+            basePosition=[float(shift[0]), float(shift[1]), c.spawn_height],
+            baseOrientation=pybullet.getQuaternionFromEuler([0, 0, yaw]),
+            mass=c.mass,
+            useMassSpring=1,
+            useBendingSprings=1,
+            springElasticStiffness=c.elastic_stiffness,
+            springBendingStiffness=c.bending_stiffness,
+            springDampingStiffness=c.damping_stiffness,
+            frictionCoeff=c.friction,
+            useFaceContact=1,
+            collisionMargin=c.collision_margin,
+            useSelfCollision=int(c.self_collision),
+        )
+        self._call(pybullet.changeVisualShape, self._cloth, -1, rgbaColor=[0.3, 0.6, 0.35, 1], flags=0)
+
+    def _particles(self) -> np.ndarray:
+        _, nodes = self._call(pybullet.getMeshData, self._cloth, -1, flags=pybullet.MESH_DATA_SIMULATION_MESH)
+        return np.asarray(nodes, dtype=np.float64)
+
+    def _execute(self, action: np.ndarray) -> dict:
+        c = self.config
+        self._history.append(action.copy())
+        nodes = self._particles()
+        d = np.linalg.norm(nodes[:, :2] - action[:2], axis=1)
+        node = int(np.argmin(d))
+        if d[node] > c.grasp_radius:
+            return {"grasped": False}
+        grab = nodes[node]
+        self._teleport_pusher(grab)  # collision-free gripper: placing it on the node touches nothing
+        anchor = self._call(pybullet.createSoftBodyAnchor, self._cloth, node, self._pusher, -1)
+        up = grab[2] + c.lift_height
+        self._move_pusher(np.array([grab[0], grab[1], up]), c.lift_speed)
+        self._move_pusher(np.array([action[2], action[3], up]), c.push_speed)
+        self._move_pusher(np.array([action[2], action[3], grab[2]]), c.lift_speed)
+        self._call(pybullet.removeConstraint, anchor)
+        self._teleport_pusher(self._park_position())
+        return {"grasped": True}
+
+    def sample_goal(self, seed: int) -> Goal:
+        """The current cloth after one more random pick-and-place, simulated in a twin.
+
+        The twin runs in a freshly spawned process (the only place a cloth replay is exact,
+        and where it leaves no trace on this process's simulation): it rebuilds the episode
+        from its seed, replays the actions executed so far, then grasps a random node and
+        places it at a random offset. This scene is not touched. Costs a process start (about
+        a second) plus one pick-and-place per action so far, plus one.
+        """
+        self._require_reset()
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            image, particles = pool.submit(
+                _twin_goal, self.config.to_dict(), int(self._seed), [a.tolist() for a in self._history], int(seed)
+            ).result()
+        return Goal(image, particles)
+
+
+def _twin_goal(config: dict, episode_seed: int, history: list, goal_seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Replay an episode in a fresh cloth scene and add one random pick-and-place: (image, particles)."""
+    from sim_runner.policy import random_pick_and_place
+
+    rng = np.random.default_rng(goal_seed)
+    with ClothScene(config) as twin:
+        twin.reset(episode_seed)
+        for a in history:
+            twin.step(a)
+        obs, _, _, _, info = twin.step(random_pick_and_place(twin.particles, twin.workspace, rng))
+        return obs, info["particles"]

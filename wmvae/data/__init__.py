@@ -1,0 +1,21 @@
+"""The HDF5 data-set schema: :class:`DatasetWriter` for collection, :func:`open_dataset` for training."""
+
+from wmvae.data.dataset import (
+    SCHEMA_VERSION,
+    Dataset,
+    DatasetError,
+    DatasetMismatchError,
+    DatasetSpec,
+    DatasetWriter,
+    open_dataset,
+)
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "Dataset",
+    "DatasetError",
+    "DatasetMismatchError",
+    "DatasetSpec",
+    "DatasetWriter",
+    "open_dataset",
+]
