@@ -1,0 +1,111 @@
+"""``wmvae serve``: load checkpoints, warm up, serve HTTP and gRPC until SIGTERM / Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+from pathlib import Path
+
+import torch
+
+from server.settings import MiB, EngineSettings, Limits, ServerSettings
+
+log = logging.getLogger("server")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``wmvae serve``."""
+    d_engine, d_server, d_limits = EngineSettings(), ServerSettings(), Limits()
+    parser.add_argument("--checkpoint", action="append", required=True, type=Path, metavar="RUN_DIR",
+                        help="checkpoint directory to serve (repeat for several models; each is named by its scene)")
+    parser.add_argument("--host", default=d_server.host, help="interface to bind (default: loopback only)")
+    parser.add_argument("--http-port", type=int, default=d_server.http_port, help="HTTP port (0: any free port)")
+    parser.add_argument("--grpc-port", type=int, default=d_server.grpc_port, help="gRPC port (0: any free port)")
+    parser.add_argument("--token-file", type=Path, help="file holding the bearer token every call but the health checks must carry")
+    parser.add_argument("--max-batch-samples", type=int, default=d_engine.max_batch_samples,
+                        help="sample budget of one world-model batch: the samples of a model's active plans sum to at most this")
+    parser.add_argument("--max-queue", type=int, default=d_engine.max_queue,
+                        help="plans (and, separately, rollout/novelty jobs) waiting beyond which requests get 429 / RESOURCE_EXHAUSTED")
+    parser.add_argument("--no-batching", action="store_true", help="plan one request at a time (for comparisons)")
+    parser.add_argument("--max-body-mib", type=float, default=d_server.max_body_bytes / MiB,
+                        help="largest HTTP body / gRPC message in MiB (413 / RESOURCE_EXHAUSTED beyond)")
+    parser.add_argument("--max-horizon", type=int, default=d_limits.max_horizon, help="longest plan in model steps")
+    parser.add_argument("--max-iterations", type=int, default=d_limits.max_iterations, help="most CEM iterations of a plan")
+    parser.add_argument("--drain-timeout", type=float, default=d_server.drain_timeout_s,
+                        help="seconds in-flight requests may take to finish on SIGTERM / Ctrl-C")
+    parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
+    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
+    parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
+    parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
+
+
+def read_token(path: Path) -> str:
+    """The bearer token in ``path`` (surrounding whitespace stripped); refuses an empty file."""
+    try:
+        token = path.read_text().strip()
+    except OSError as exc:
+        raise ValueError(f"cannot read the token file {path}: {exc}") from None
+    if not token:
+        raise ValueError(f"the token file {path} is empty")
+    return token
+
+
+def load_models(run_dirs: list[Path], device: str, encoder_weights: str | None = None) -> dict:
+    """Load every checkpoint, named by its scene; two checkpoints of one scene are an error."""
+    from wmvae.checkpoint import load_checkpoint
+
+    models, origin = {}, {}
+    for run_dir in run_dirs:
+        model = load_checkpoint(run_dir, device=device, encoder_weights=encoder_weights)
+        name = model.config.scene
+        if name in models:
+            raise ValueError(
+                f"checkpoints {origin[name]} and {run_dir} are both for scene {name!r}: a server serves one model per scene"
+            )
+        models[name], origin[name] = model, run_dir
+        random = " (RANDOM-INIT encoder: not a pretrained DINOv2)" if "random" in model.config.encoder_weights_source else ""
+        log.info("loaded %s from %s: encoder %s%s", name, run_dir, model.config.encoder.name, random)
+    return models
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGTERM / Ctrl-C; 0 after a clean drain."""
+    from server.engine import Engine
+    from server.runtime import PlannerServer
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    limits = Limits(max_horizon=args.max_horizon, max_iterations=args.max_iterations)
+    engine_settings = EngineSettings(
+        max_batch_samples=args.max_batch_samples, max_queue=args.max_queue, batching=not args.no_batching, limits=limits
+    )
+    settings = ServerSettings(
+        host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
+        token=read_token(args.token_file) if args.token_file else None,
+        max_body_bytes=int(args.max_body_mib * MiB), drain_timeout_s=args.drain_timeout,
+    )
+    if settings.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
+        log.warning("binding %s without --token-file: anyone who can reach it can use the server", settings.host)
+    engine = Engine(load_models(args.checkpoint, args.device, args.encoder_weights), engine_settings).start()
+    if args.no_warmup:
+        engine.mark_ready()
+    else:
+        engine.warmup()
+    server = PlannerServer(engine, settings, access_log=args.access_log)
+
+    async def main() -> None:
+        await server.start()
+        log.info(
+            "ready: HTTP http://%s:%d, gRPC %s:%d, models %s, batching %s (max %d samples per batch)",
+            settings.host, server.http_port, settings.host, server.grpc_port, ", ".join(engine.models),
+            "on" if engine_settings.batching else "off", engine_settings.max_batch_samples,
+        )
+        await server.serve_signals()
+
+    try:
+        asyncio.run(main())
+    finally:
+        engine.close(drain=False, timeout_s=1.0)
+    return 0

@@ -1,0 +1,759 @@
+"""The transport-free engine: one worker thread runs every model call, with iteration-level batching.
+
+The worker loops over *turns*. One turn:
+
+1. drops requests that are finished already (the client cancelled or went away, which
+   settles the request's future) or whose deadline passed;
+2. admits queued plan requests, first come first served, while the samples of the plans
+   active on a model stay within ``max_batch_samples`` (one plan at a time with
+   ``batching=False``), encodes the start and goal images of all newly admitted plans in
+   one encoder batch per model and image size, and starts their CEM states;
+3. runs up to ``max_jobs_per_turn`` rollout / novelty jobs;
+4. runs ONE ``planner.step`` per model over every active plan of that model, i.e. one CEM
+   iteration of all of them in one batched world-model call;
+5. settles the plans that finished.
+
+New plans therefore join between two iterations of the running ones instead of waiting
+for them to finish (continuous batching), rollouts and novelty requests are served between
+iterations so that neither kind starves the other, and every model call happens on the
+worker thread, never on a transport's event loop. The CEM planner draws each plan's noise
+from the plan's own seeded generator, so a plan gets the same actions alone or batched
+(up to the last float bits of batched matmuls; see :mod:`wmvae.planning.cem`).
+
+Transports call :meth:`Engine.submit_plan` (and the rollout / novelty variants) from a
+thread of their own: it validates the request, raising :class:`InvalidArgument`, and
+returns a :class:`Ticket` whose future the transport awaits. Settling or cancelling the
+future from outside frees the request's place at once (queued) or at the next turn (active).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from server.codec import Observation, check_count, check_matrix, encode_png
+from server.errors import (
+    Cancelled,
+    DeadlineExceeded,
+    InternalError,
+    InvalidArgument,
+    QueueFull,
+    ServiceError,
+    Unavailable,
+)
+from server.metrics import Metrics
+from server.settings import EngineSettings
+from wmvae.planning import CEMPlanner, Plan, PlanProblem, PlanState
+from wmvae.world_model import WorldModel
+
+log = logging.getLogger(__name__)
+
+# Defaults of the CEM settings a request leaves out: DINO-WM's CEM, as PlanProblem's.
+DEFAULT_HORIZON = 5
+DEFAULT_SAMPLES = 300
+DEFAULT_TOPK = 30
+DEFAULT_ITERATIONS = 30
+MAX_SEED = 2**63 - 1
+# How long an idle worker sleeps before it looks at its state again (it is woken on work).
+IDLE_WAIT_S = 0.5
+
+
+# --- requests and answers (transport-free) -------------------------------------------------
+@dataclass
+class PlanInput:
+    """A plan request, decoded; None fields take the defaults."""
+
+    model: str | None
+    start: Observation
+    goal: Observation
+    horizon: int | None = None
+    samples: int | None = None
+    topk: int | None = None
+    iterations: int | None = None
+    novelty_weight: float | None = None
+    seed: int | None = None
+    warm_start: np.ndarray | None = None
+    """(T', A) initial mean in scene units."""
+    deadline_s: float | None = None
+    received_at: float = field(default_factory=time.perf_counter)
+    """perf_counter() when the request arrived (timings and deadlines count from here)."""
+
+
+@dataclass
+class RolloutInput:
+    """A rollout request, decoded."""
+
+    model: str | None
+    start: Observation
+    actions: np.ndarray
+    """(T, A) in scene units."""
+    return_latents: bool = False
+    return_frames: bool = False
+    deadline_s: float | None = None
+    received_at: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class NoveltyInput:
+    """A novelty request, decoded: latents (B, N, D) or (N, D), or a list of images."""
+
+    model: str | None
+    latents: np.ndarray | None = None
+    images: list[np.ndarray] | None = None
+    deadline_s: float | None = None
+    received_at: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class Timings:
+    """Where a request's time went, in seconds (see the ``Timings`` proto message)."""
+
+    queue_s: float = 0.0
+    encode_s: float = 0.0
+    compute_s: float = 0.0
+    total_s: float = 0.0
+
+
+@dataclass
+class PlanOutput:
+    model: str
+    plan: Plan
+    timings: Timings
+
+
+@dataclass
+class RolloutOutput:
+    model: str
+    novelty: np.ndarray
+    """(T,)"""
+    latents: np.ndarray | None
+    """(T, N, D) when asked for."""
+    frames: list[bytes] | None
+    """T PNG images when asked for."""
+    timings: Timings
+
+
+@dataclass
+class NoveltyOutput:
+    model: str
+    scores: np.ndarray
+    """(B,)"""
+    timings: Timings
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a served model is (see the ``ModelInfo`` proto message)."""
+
+    name: str
+    encoder: str
+    encoder_weights_source: str
+    encoder_weights_sha256: str
+    encoder_random_init: bool
+    image_size: int
+    latent_shape: tuple[int, int]
+    action_dim: int
+    step_action_dim: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    history: int
+    frameskip: int
+    novelty_train_mean: float
+
+
+class Ticket:
+    """A submitted request: await :attr:`future`; :meth:`cancel` gives its place up."""
+
+    def __init__(self, engine: "Engine", operation: str) -> None:
+        self.future: concurrent.futures.Future = concurrent.futures.Future()
+        self.operation = operation
+        self._engine = engine
+
+    def cancel(self, error: ServiceError | None = None) -> None:
+        """End the request now with ``error`` (default: Cancelled); the engine drops it."""
+        if _settle(self.future, error=error or Cancelled("the request was cancelled")):
+            self._engine._wake()
+
+
+def _settle(future: concurrent.futures.Future, result: Any = None, error: BaseException | None = None) -> bool:
+    """Resolve ``future`` unless it is done already (cancelled by its client); True if this call did."""
+    try:
+        if error is not None:
+            future.set_exception(error)
+        else:
+            future.set_result(result)
+        return True
+    except concurrent.futures.InvalidStateError:
+        return False
+
+
+@dataclass(eq=False)
+class _PlanJob:
+    ticket: Ticket
+    model: str
+    inp: PlanInput
+    samples: int
+    deadline: float
+    """perf_counter() after which the plan is ended with DEADLINE_EXCEEDED (inf: none)."""
+    queued_at: float
+    admitted_at: float = 0.0
+    encode_s: float = 0.0
+    state: PlanState | None = None
+
+
+@dataclass(eq=False)
+class _Job:
+    """A rollout or novelty request: ``run`` is called on the worker thread."""
+
+    ticket: Ticket
+    run: Callable[[float], Any]
+    """Called with the time the job left the queue; returns the output."""
+    deadline: float
+    queued_at: float
+
+
+# --- the engine ------------------------------------------------------------------------------
+class Engine:
+    """Serves plans, rollouts and novelty scores of several world models from one worker thread.
+
+    Args:
+        models: served world models by name (their scene).
+        settings: batch budget, queue bound, batching on or off, request limits.
+        metrics: where queue depth, batch sizes and iteration counts go (a fresh registry
+            by default).
+        planner_factory: builds the planner of each model (``CEMPlanner`` by default).
+    """
+
+    def __init__(
+        self,
+        models: Mapping[str, WorldModel],
+        settings: EngineSettings | None = None,
+        metrics: Metrics | None = None,
+        planner_factory: Callable[[WorldModel], CEMPlanner] = CEMPlanner,
+    ) -> None:
+        if not models:
+            raise ValueError("the engine needs at least one model")
+        self.settings = settings or EngineSettings()
+        self.metrics = metrics or Metrics()
+        self.models: dict[str, WorldModel] = dict(models)
+        self.planners: dict[str, CEMPlanner] = {name: planner_factory(m) for name, m in self.models.items()}
+        self._infos = {name: _model_info(name, m) for name, m in self.models.items()}
+        self._cond = threading.Condition()
+        self._queue: deque[_PlanJob] = deque()
+        self._jobs: deque[_Job] = deque()
+        self._active: dict[str, list[_PlanJob]] = {name: [] for name in self.models}
+        self._accepting = True
+        self._stop = False
+        self._ready = False
+        self._plan_seconds_ewma = 1.0
+        self._in_turn = 0  # requests taken off the queues by the running turn, not yet active or done
+        self._thread: threading.Thread | None = None
+
+    # --- life cycle ----------------------------------------------------------------------------
+    def start(self) -> "Engine":
+        """Start the worker thread (idempotent)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._worker, name="wmvae-engine", daemon=True)
+            self._thread.start()
+        return self
+
+    def warmup(self, timeout_s: float = 300.0) -> None:
+        """Run one small plan per model (first calls allocate and pick kernels), then mark ready."""
+        tickets = []
+        for name, model in self.models.items():
+            size = int(model.config.encoder.image_size)
+            blank = Observation(field="warmup", image=np.zeros((size, size, 3), np.uint8))
+            samples = min(8, self.settings.max_batch_samples)
+            inp = PlanInput(model=name, start=blank, goal=blank, horizon=2, samples=samples, topk=min(2, samples), iterations=1)
+            tickets.append(self.submit_plan(inp))
+        for ticket in tickets:
+            ticket.future.result(timeout=timeout_s)
+        self._ready = True
+        log.info("engine warmed up: %s", ", ".join(self.models))
+
+    def mark_ready(self) -> None:
+        """Declare the engine ready without a warm-up."""
+        self._ready = True
+
+    @property
+    def ready(self) -> bool:
+        """True once warmed up and until shutdown begins."""
+        return self._ready and self._accepting
+
+    def close(self, drain: bool = True, timeout_s: float = 30.0) -> bool:
+        """Stop taking requests; with ``drain``, let the queued and active ones finish first.
+
+        Returns True when everything finished in time; what is left is ended with UNAVAILABLE.
+        """
+        with self._cond:
+            self._accepting = False
+            self._cond.notify_all()
+        drained = self.wait_idle(timeout_s) if drain else False
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=max(5.0, timeout_s))
+        self._fail_everything(Unavailable("the server is shutting down"))
+        return drained
+
+    def cancel_all(self, error: ServiceError) -> None:
+        """End every queued and running request with ``error`` (thread-safe; the worker cleans up)."""
+        with self._cond:
+            pending = list(self._queue) + list(self._jobs) + [j for a in self._active.values() for j in a]
+            self._cond.notify_all()
+        for job in pending:
+            job.ticket.cancel(error)
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until no request is queued or running; False on timeout."""
+        end = time.perf_counter() + timeout_s
+        with self._cond:
+            while self.in_flight() > 0:
+                left = end - time.perf_counter()
+                if left <= 0:
+                    return False
+                self._cond.wait(timeout=min(left, IDLE_WAIT_S))
+        return True
+
+    def in_flight(self) -> int:
+        """Requests queued or running."""
+        return len(self._queue) + len(self._jobs) + self._in_turn + sum(len(a) for a in self._active.values())
+
+    # --- what is served ------------------------------------------------------------------------
+    def model_infos(self) -> list[ModelInfo]:
+        return list(self._infos.values())
+
+    def resolve_model(self, name: str | None) -> str:
+        """The served model's name: ``name``, or the only model when ``name`` is empty."""
+        if not name:
+            if len(self.models) == 1:
+                return next(iter(self.models))
+            raise InvalidArgument("model", f"is required when several models are served ({', '.join(self.models)})")
+        if name not in self.models:
+            raise InvalidArgument("model", f"unknown model {name!r}; served: {', '.join(self.models)}")
+        return name
+
+    # --- submission (any thread) -------------------------------------------------------------
+    def submit_plan(self, inp: PlanInput) -> Ticket:
+        """Validate a plan request and queue it; raises InvalidArgument, QueueFull or Unavailable."""
+        name = self.resolve_model(inp.model)
+        job = self._validate_plan(name, inp)
+        with self._cond:
+            self._check_accepting()
+            self._purge_queue_locked()
+            if len(self._queue) >= self.settings.max_queue:
+                self.metrics.rejected.labels("queue_full").inc()
+                raise QueueFull(
+                    f"the plan queue is full ({self.settings.max_queue} waiting); retry later",
+                    retry_after_s=self._retry_after_s(),
+                )
+            self._queue.append(job)
+            self._gauges_locked()
+            self._cond.notify_all()
+        return job.ticket
+
+    def submit_rollout(self, inp: RolloutInput) -> Ticket:
+        """Validate a rollout request and queue it for the worker."""
+        name = self.resolve_model(inp.model)
+        model = self.models[name]
+        start = self._check_start(model, inp.start)
+        actions = check_matrix(inp.actions, "actions", model.step_action_dim, self.settings.limits.max_rollout_steps)
+        run = lambda left_queue: self._run_rollout(name, start, actions, inp, left_queue)  # noqa: E731
+        return self._submit_job("rollout", run, inp.received_at, inp.deadline_s)
+
+    def submit_novelty(self, inp: NoveltyInput) -> Ticket:
+        """Validate a novelty request and queue it for the worker."""
+        name = self.resolve_model(inp.model)
+        model = self.models[name]
+        limit = self.settings.limits.max_novelty_items
+        if (inp.latents is None) == (not inp.images):
+            raise InvalidArgument("latents", "give exactly one of latents or images")
+        if inp.latents is not None:
+            z = inp.latents[None] if inp.latents.ndim == 2 else inp.latents
+            if z.ndim != 3 or tuple(z.shape[1:]) != model.latent_shape or not 1 <= z.shape[0] <= limit:
+                raise InvalidArgument(
+                    "latents", f"must be (B, N, D) = (B, {model.latent_shape[0]}, {model.latent_shape[1]}) with "
+                    f"1 <= B <= {limit}, or (N, D); got shape {list(inp.latents.shape)}"
+                )
+            payload: np.ndarray | list[np.ndarray] = z
+        else:
+            check_count("images", len(inp.images), limit)
+            payload = list(inp.images)
+        run = lambda left_queue: self._run_novelty(name, payload, inp, left_queue)  # noqa: E731
+        return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
+
+    def _submit_job(self, operation: str, run: Callable[[float], Any], received_at: float, deadline_s: float | None) -> Ticket:
+        ticket = Ticket(self, operation)
+        job = _Job(ticket=ticket, run=run, deadline=self._deadline(received_at, deadline_s), queued_at=time.perf_counter())
+        with self._cond:
+            self._check_accepting()
+            self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
+            if len(self._jobs) >= self.settings.max_queue:
+                self.metrics.rejected.labels("queue_full").inc()
+                raise QueueFull(
+                    f"the job queue is full ({self.settings.max_queue} waiting); retry later", retry_after_s=1.0
+                )
+            self._jobs.append(job)
+            self._gauges_locked()
+            self._cond.notify_all()
+        return ticket
+
+    def _check_accepting(self) -> None:
+        if not self._accepting:
+            raise Unavailable("the server is shutting down and takes no new requests", retry_after_s=1.0)
+
+    # --- validation ----------------------------------------------------------------------------
+    def _deadline(self, received_at: float, deadline_s: float | None) -> float:
+        if deadline_s is None:
+            return math.inf
+        limit = self.settings.limits.max_deadline_s
+        if not (math.isfinite(deadline_s) and 0 < deadline_s <= limit):
+            raise InvalidArgument("deadline_s", f"must be in (0, {limit:g}] seconds, got {deadline_s!r}")
+        return received_at + deadline_s
+
+    def _validate_plan(self, name: str, inp: PlanInput) -> _PlanJob:
+        model = self.models[name]
+        lim = self.settings.limits
+        max_samples = min(lim.max_samples, self.settings.max_batch_samples)
+        horizon = _int_in("horizon", inp.horizon, DEFAULT_HORIZON, 1, lim.max_horizon)
+        samples = _int_in("samples", inp.samples, DEFAULT_SAMPLES, 1, max_samples)
+        topk = _int_in("topk", inp.topk, min(DEFAULT_TOPK, samples), 1, samples)
+        iterations = _int_in("iterations", inp.iterations, DEFAULT_ITERATIONS, 1, lim.max_iterations)
+        seed = _int_in("seed", inp.seed, 0, 0, MAX_SEED)
+        w = 0.0 if inp.novelty_weight is None else inp.novelty_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+            raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
+        start = self._check_start(model, inp.start)
+        goal = self._check_goal(model, inp.goal)
+        warm = None
+        if inp.warm_start is not None:
+            warm = check_matrix(inp.warm_start, "warm_start", model.step_action_dim, lim.max_horizon)
+        checked = PlanInput(
+            model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
+            novelty_weight=float(w), seed=seed, warm_start=warm, deadline_s=inp.deadline_s, received_at=inp.received_at,
+        )
+        return _PlanJob(
+            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=samples,
+            deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(),
+        )
+
+    def _check_start(self, model: WorldModel, obs: Observation) -> Observation:
+        """A start observation: an image, or a latent (N, D) / (H, N, D) of this model."""
+        if obs.latent is None:
+            return _check_image_obs(obs)
+        n, d = model.latent_shape
+        h = model.history
+        shape = tuple(obs.latent.shape)
+        if shape == (n, d):
+            return obs
+        if shape != (h, n, d):
+            allowed = f"(N, D) = {[n, d]}" + (f" or (H, N, D) = {[h, n, d]}" if h > 1 else "")
+            raise InvalidArgument(f"{obs.field}.shape", f"must be {allowed} for this model, got {list(shape)}")
+        return obs
+
+    def _check_goal(self, model: WorldModel, obs: Observation) -> Observation:
+        if obs.latent is None:
+            return _check_image_obs(obs)
+        n, d = model.latent_shape
+        if tuple(obs.latent.shape) != (n, d):
+            raise InvalidArgument(f"{obs.field}.shape", f"must be (N, D) = {[n, d]} for this model, got {list(obs.latent.shape)}")
+        return obs
+
+    # --- the worker ------------------------------------------------------------------------------
+    def _wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def _worker(self) -> None:
+        torch.set_grad_enabled(False)  # thread-local: nothing the worker runs needs gradients
+        while True:
+            with self._cond:
+                while not (self._stop or self._queue or self._jobs or any(self._active.values())):
+                    self._cond.wait(timeout=IDLE_WAIT_S)
+                if self._stop:
+                    return
+                now = time.perf_counter()
+                self._drop_finished_locked(now)
+                admitted = self._admit_locked(now)
+                jobs = [self._jobs.popleft() for _ in range(min(len(self._jobs), self.settings.max_jobs_per_turn))]
+                self._in_turn = len(admitted) + len(jobs)
+                self._gauges_locked()
+            try:
+                self._turn(admitted, jobs)
+            except Exception as exc:  # a bug in a turn must not kill the worker: fail what it touched
+                log.exception("engine turn failed")
+                error = InternalError(f"the engine failed: {type(exc).__name__}: {exc}")
+                for job in admitted + [j for a in self._active.values() for j in a]:
+                    _settle(job.ticket.future, error=error)
+                for j in jobs:
+                    _settle(j.ticket.future, error=error)
+            with self._cond:
+                self._in_turn = 0
+                self._gauges_locked()
+                self._cond.notify_all()  # wakes wait_idle()
+
+    def _turn(self, admitted: list[_PlanJob], jobs: list[_Job]) -> None:
+        if admitted:
+            self._start_plans(admitted)
+        for job in jobs:
+            self._run_job(job)
+        for name, active in self._active.items():
+            if active:
+                self._step(name, active)
+
+    def _drop_finished_locked(self, now: float) -> None:
+        """Remove settled (cancelled) requests; end the ones past their deadline."""
+        expired = DeadlineExceeded("the request's deadline passed before its plan was ready")
+        for job in list(self._queue) + [j for a in self._active.values() for j in a]:
+            if not job.ticket.future.done() and now > job.deadline:
+                self.metrics.rejected.labels("deadline").inc()
+                _settle(job.ticket.future, error=expired)
+        for job in self._jobs:
+            if not job.ticket.future.done() and now > job.deadline:
+                self.metrics.rejected.labels("deadline").inc()
+                _settle(job.ticket.future, error=DeadlineExceeded("the request's deadline passed before it ran"))
+        self._purge_queue_locked()
+        self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
+        for name, active in self._active.items():
+            keep = []
+            for job in active:
+                if job.ticket.future.done():
+                    job.state.cancel()
+                else:
+                    keep.append(job)
+            self._active[name] = keep
+
+    def _purge_queue_locked(self) -> None:
+        self._queue = deque(j for j in self._queue if not j.ticket.future.done())
+
+    def _admit_locked(self, now: float) -> list[_PlanJob]:
+        """Queued plans that fit the sample budget of their model, in arrival order."""
+        budget = self.settings.max_batch_samples
+        used = {name: sum(j.samples for j in active) for name, active in self._active.items()}
+        running = sum(len(a) for a in self._active.values())
+        admitted: list[_PlanJob] = []
+        blocked: set[str] = set()
+        keep: deque[_PlanJob] = deque()
+        for job in self._queue:
+            if not self.settings.batching:
+                fits = running + len(admitted) == 0
+            else:
+                # A model whose head-of-line plan does not fit admits nothing after it, so
+                # that a large plan is not overtaken forever by small ones.
+                fits = job.model not in blocked and used[job.model] + job.samples <= budget
+            if fits:
+                used[job.model] += job.samples
+                job.admitted_at = now
+                admitted.append(job)
+            else:
+                blocked.add(job.model)
+                keep.append(job)
+        self._queue = keep
+        return admitted
+
+    def _start_plans(self, admitted: list[_PlanJob]) -> None:
+        """Encode the images of the admitted plans (one batch per model and size), start their CEM."""
+        by_model: dict[str, list[_PlanJob]] = {}
+        for job in admitted:
+            by_model.setdefault(job.model, []).append(job)
+        for name, jobs in by_model.items():
+            model = self.models[name]
+            t0 = time.perf_counter()
+            try:
+                latents = self._encode_observations(name, [o for j in jobs for o in (j.inp.start, j.inp.goal)])
+            except Exception as exc:
+                log.exception("encoding failed for model %s", name)
+                for job in jobs:
+                    _settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
+                continue
+            encode_s = time.perf_counter() - t0 if any(o.image is not None for j in jobs for o in (j.inp.start, j.inp.goal)) else 0.0
+            for i, job in enumerate(jobs):
+                z_start, z_goal = latents[2 * i], latents[2 * i + 1]
+                job.encode_s = encode_s
+                try:
+                    job.state = self.planners[name].start(self._problem(model, job.inp, z_start, z_goal))
+                except ValueError as exc:  # validated before, so a mismatch with the planner's own checks
+                    _settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
+                    continue
+                self._active[name].append(job)
+
+    def _encode_observations(self, name: str, observations: list[Observation]) -> list[torch.Tensor]:
+        """Latents of ``observations`` in order; images are encoded in one batch per image size."""
+        model = self.models[name]
+        out: list[torch.Tensor | None] = [None] * len(observations)
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, obs in enumerate(observations):
+            if obs.latent is not None:
+                out[i] = torch.from_numpy(np.ascontiguousarray(obs.latent)).to(model.device)
+            else:
+                groups.setdefault(tuple(obs.image.shape), []).append(i)
+        for indices in groups.values():
+            batch = np.stack([observations[i].image for i in indices])
+            self.metrics.encode_images.labels(name).observe(len(indices))
+            z = model.encode(batch)  # (B, N, D)
+            for i, zi in zip(indices, z):
+                out[i] = zi
+        return out  # type: ignore[return-value]
+
+    @staticmethod
+    def _history(model: WorldModel, z: torch.Tensor) -> torch.Tensor:
+        """(N, D) or (H, N, D) -> (H, N, D): one frame fills the whole history (as at a reset)."""
+        if z.ndim == 2:
+            z = z[None].expand(model.history, *z.shape).contiguous()
+        return z
+
+    def _problem(self, model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goal: torch.Tensor) -> PlanProblem:
+        warm = None
+        if inp.warm_start is not None:
+            warm = model.normalize_actions(torch.from_numpy(inp.warm_start).to(model.device))
+        return PlanProblem(
+            z_start=self._history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
+            topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
+            warm_start=warm,
+        )
+
+    def _step(self, name: str, active: list[_PlanJob]) -> None:
+        """One CEM iteration of every active plan of model ``name``, then settle the finished ones."""
+        t0 = time.perf_counter()
+        try:
+            self.planners[name].step([j.state for j in active])
+        except Exception as exc:
+            log.exception("planner step failed for model %s", name)
+            for job in active:
+                _settle(job.ticket.future, error=InternalError(f"the planner failed: {type(exc).__name__}: {exc}"))
+            self._active[name] = []
+            return
+        now = time.perf_counter()
+        self.metrics.step_seconds.labels(name).observe(now - t0)
+        self.metrics.step_samples.labels(name).observe(sum(j.samples for j in active))
+        self.metrics.step_requests.labels(name).observe(len(active))
+        keep = []
+        for job in active:
+            if not job.state.done:
+                keep.append(job)
+                continue
+            try:
+                plan = job.state.result()
+            except Exception as exc:
+                log.exception("reading a plan's result failed")
+                _settle(job.ticket.future, error=InternalError(f"reading the plan failed: {exc}"))
+                continue
+            self.metrics.plan_iterations.labels(name).observe(plan.iterations)
+            timings = Timings(
+                queue_s=job.admitted_at - job.inp.received_at, encode_s=job.encode_s,
+                compute_s=plan.wall_time_s, total_s=now - job.inp.received_at,
+            )
+            self._plan_seconds_ewma = 0.8 * self._plan_seconds_ewma + 0.2 * (now - job.admitted_at)
+            _settle(job.ticket.future, PlanOutput(model=name, plan=plan, timings=timings))
+        self._active[name] = keep
+
+    def _run_job(self, job: _Job) -> None:
+        if job.ticket.future.done():
+            return
+        try:
+            result = job.run(time.perf_counter())
+        except ServiceError as exc:
+            _settle(job.ticket.future, error=exc)
+        except Exception as exc:
+            log.exception("%s failed", job.ticket.operation)
+            _settle(job.ticket.future, error=InternalError(f"{job.ticket.operation} failed: {type(exc).__name__}: {exc}"))
+        else:
+            _settle(job.ticket.future, result)
+
+    def _run_rollout(self, name: str, start: Observation, actions: np.ndarray, inp: RolloutInput, left_queue: float) -> RolloutOutput:
+        model = self.models[name]
+        t0 = time.perf_counter()
+        z0 = self._encode_observations(name, [start])[0]
+        t1 = time.perf_counter()
+        a = model.normalize_actions(torch.from_numpy(actions).to(model.device))
+        z = model.rollout(self._history(model, z0)[None], a[None])  # (1, T, N, D)
+        novelty = model.novelty(z)[0].float().cpu().numpy()
+        frames = [encode_png(f) for f in model.decode(z[0]).cpu().numpy()] if inp.return_frames else None
+        latents = z[0].float().cpu().numpy() if inp.return_latents else None
+        done = time.perf_counter()
+        timings = Timings(
+            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if start.image is not None else 0.0,
+            compute_s=done - t1, total_s=done - inp.received_at,
+        )
+        return RolloutOutput(model=name, novelty=novelty, latents=latents, frames=frames, timings=timings)
+
+    def _run_novelty(self, name: str, payload: np.ndarray | list[np.ndarray], inp: NoveltyInput, left_queue: float) -> NoveltyOutput:
+        model = self.models[name]
+        t0 = time.perf_counter()
+        if isinstance(payload, np.ndarray):
+            z = torch.from_numpy(np.ascontiguousarray(payload)).to(model.device)
+        else:
+            z = torch.stack(self._encode_observations(name, [Observation("images", image=im) for im in payload]))
+        t1 = time.perf_counter()
+        scores = model.novelty(z).float().cpu().numpy()
+        done = time.perf_counter()
+        timings = Timings(
+            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if inp.images else 0.0,
+            compute_s=done - t1, total_s=done - inp.received_at,
+        )
+        return NoveltyOutput(model=name, scores=scores, timings=timings)
+
+    # --- bookkeeping -------------------------------------------------------------------------------
+    def _gauges_locked(self) -> None:
+        self.metrics.queue_depth.labels("plan").set(len(self._queue))
+        self.metrics.queue_depth.labels("job").set(len(self._jobs))
+        for name, active in self._active.items():
+            self.metrics.active_plans.labels(name).set(len(active))
+
+    def _retry_after_s(self) -> float:
+        """About when a queued place frees up: one plan's recent duration, at least a second."""
+        return max(1.0, math.ceil(self._plan_seconds_ewma))
+
+    def _fail_everything(self, error: ServiceError) -> None:
+        with self._cond:
+            for job in list(self._queue) + [j for a in self._active.values() for j in a]:
+                _settle(job.ticket.future, error=error)
+            for job in self._jobs:
+                _settle(job.ticket.future, error=error)
+            self._queue.clear()
+            self._jobs.clear()
+            for name in self._active:
+                self._active[name] = []
+            self._gauges_locked()
+            self._cond.notify_all()
+
+
+def _int_in(field_name: str, value: int | None, default: int, low: int, high: int) -> int:
+    """``value`` (``default`` when None) as an int in [low, high]; InvalidArgument otherwise."""
+    if value is None:
+        value = default
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidArgument(field_name, f"must be an integer, got {value!r}")
+    if not low <= value <= high:
+        raise InvalidArgument(field_name, f"must be in [{low}, {high}], got {value}")
+    return int(value)
+
+
+def _check_image_obs(obs: Observation) -> Observation:
+    if obs.image is None or obs.image.ndim != 3 or obs.image.shape[2] != 3 or obs.image.dtype != np.uint8:
+        raise InvalidArgument(obs.field, "must be an RGB image or a latent")
+    return obs
+
+
+def _model_info(name: str, model: WorldModel) -> ModelInfo:
+    cfg = model.config
+    source = cfg.encoder_weights_source or str(getattr(model.encoder, "weights_source", ""))
+    random_init = bool(getattr(model.encoder, "is_random", False)) or source.startswith("random")
+    return ModelInfo(
+        name=name, encoder=cfg.encoder.name, encoder_weights_source=source,
+        encoder_weights_sha256=cfg.encoder_weights_sha256, encoder_random_init=random_init,
+        image_size=int(cfg.encoder.image_size), latent_shape=tuple(int(v) for v in model.latent_shape),
+        action_dim=int(cfg.action_dim), step_action_dim=int(cfg.step_action_dim),
+        action_low=tuple(float(v) for v in model.action_low), action_high=tuple(float(v) for v in model.action_high),
+        history=int(cfg.history), frameskip=int(cfg.frameskip), novelty_train_mean=float(cfg.novelty_train_mean),
+    )

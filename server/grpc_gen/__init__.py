@@ -1,0 +1,1 @@
+"""Generated gRPC code of ``protos/wmvae/v1/planner.proto`` (regenerate with ``protos/generate.sh``)."""

@@ -1,0 +1,298 @@
+"""The gRPC transport: the ``wmvae.v1.Planner`` service (grpc.aio) over an :class:`~server.engine.Engine`.
+
+Next to it the server carries the standard health service (``grpc.health.v1.Health``; the
+empty service name and ``wmvae.v1.Planner`` are SERVING once the engine is ready) and
+server reflection. Handlers decode the request in a thread (image decoding is CPU work),
+submit it to the engine and await the ticket; a cancelled call or one past its gRPC deadline
+cancels the ticket. Errors abort with the status code named by the ServiceError, the same
+message as over HTTP, and trailing metadata ``wmvae-field`` (the field at fault) and, for
+overload, ``retry-after`` (seconds) and ``grpc-retry-pushback-ms`` (read by gRPC's own
+retry policies).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import math
+import time
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Any, Awaitable, Callable
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1._async import HealthServicer
+from grpc_reflection.v1alpha import reflection
+
+from server.codec import WireTensor, check_count, decode_image, decode_observation, decode_tensor, encode_tensor
+from server.engine import (
+    Engine,
+    ModelInfo,
+    NoveltyInput,
+    NoveltyOutput,
+    PlanInput,
+    PlanOutput,
+    RolloutInput,
+    RolloutOutput,
+    Timings,
+)
+from server.errors import Code, InvalidArgument, ServiceError
+from server.grpc_gen import planner_pb2 as pb
+from server.grpc_gen import planner_pb2_grpc as pb_grpc
+from server.metrics import Metrics
+from server.settings import Limits, ServerSettings, public_limits
+from server.waiting import await_ticket
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Planner"].full_name
+# Reachable without the token: probes, and the schema (as /docs over HTTP).
+OPEN_METHOD_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+
+
+# --- proto <-> engine ------------------------------------------------------------------------
+def _wire(msg: pb.Tensor) -> WireTensor:
+    return WireTensor(msg.data, list(msg.shape), msg.dtype or "float32")
+
+
+def _tensor(array: np.ndarray) -> pb.Tensor:
+    data, shape = encode_tensor(array)
+    return pb.Tensor(data=data, shape=shape, dtype="float32")
+
+
+def _observation(req: Any, prefix: str, limits: Limits) -> Any:
+    which = req.WhichOneof(prefix)
+    image = getattr(req, f"{prefix}_image") if which == f"{prefix}_image" else None
+    latent = _wire(getattr(req, f"{prefix}_latent")) if which == f"{prefix}_latent" else None
+    return decode_observation(prefix, image, latent, limits)
+
+
+def _optional(req: Any, name: str) -> Any:
+    return getattr(req, name) if req.HasField(name) else None
+
+
+def _matrix(req: Any, name: str, required: bool) -> np.ndarray | None:
+    if not req.HasField(name):
+        if required:
+            raise InvalidArgument(name, "is required: a (T, A) tensor")
+        return None
+    return decode_tensor(getattr(req, name).data, list(getattr(req, name).shape), name, getattr(req, name).dtype)
+
+
+def plan_input(req: pb.PlanRequest, limits: Limits, received_at: float) -> PlanInput:
+    return PlanInput(
+        model=req.model, start=_observation(req, "start", limits), goal=_observation(req, "goal", limits),
+        horizon=_optional(req, "horizon"), samples=_optional(req, "samples"), topk=_optional(req, "topk"),
+        iterations=_optional(req, "iterations"), novelty_weight=_optional(req, "novelty_weight"),
+        seed=_optional(req, "seed"), warm_start=_matrix(req, "warm_start", required=False),
+        deadline_s=_optional(req, "deadline_s"), received_at=received_at,
+    )
+
+
+def rollout_input(req: pb.RolloutRequest, limits: Limits, received_at: float) -> RolloutInput:
+    return RolloutInput(
+        model=req.model, start=_observation(req, "start", limits), actions=_matrix(req, "actions", required=True),
+        return_latents=req.return_latents, return_frames=req.return_frames,
+        deadline_s=_optional(req, "deadline_s"), received_at=received_at,
+    )
+
+
+def novelty_input(req: pb.NoveltyRequest, limits: Limits, received_at: float) -> NoveltyInput:
+    latents = decode_tensor(req.latents.data, list(req.latents.shape), "latents", req.latents.dtype) if req.HasField("latents") else None
+    check_count("images", len(req.images), limits.max_novelty_items)  # before the costly decoding
+    images = [decode_image(data, f"images[{i}]", limits) for i, data in enumerate(req.images)] or None
+    return NoveltyInput(model=req.model, latents=latents, images=images, deadline_s=_optional(req, "deadline_s"), received_at=received_at)
+
+
+def _timings(t: Timings, received_at: float) -> pb.Timings:
+    return pb.Timings(queue_s=t.queue_s, encode_s=t.encode_s, compute_s=t.compute_s, total_s=time.perf_counter() - received_at)
+
+
+def plan_response(out: PlanOutput, received_at: float) -> pb.PlanResponse:
+    p = out.plan
+    return pb.PlanResponse(
+        model=out.model, actions=_tensor(p.actions), total_cost=p.total_cost, goal_cost=p.goal_cost,
+        novelty_cost=p.novelty_cost, novelty=p.novelty.tolist(), iterations=p.iterations,
+        stop_reason=p.stop_reason, seed=p.seed, timings=_timings(out.timings, received_at),
+    )
+
+
+def rollout_response(out: RolloutOutput, received_at: float) -> pb.RolloutResponse:
+    msg = pb.RolloutResponse(model=out.model, novelty=out.novelty.tolist(), timings=_timings(out.timings, received_at))
+    if out.latents is not None:
+        msg.latents.CopyFrom(_tensor(out.latents))
+    if out.frames is not None:
+        msg.frames.extend(out.frames)
+    return msg
+
+
+def novelty_response(out: NoveltyOutput, received_at: float) -> pb.NoveltyResponse:
+    return pb.NoveltyResponse(model=out.model, scores=out.scores.tolist(), timings=_timings(out.timings, received_at))
+
+
+def model_info(info: ModelInfo) -> pb.ModelInfo:
+    return pb.ModelInfo(
+        name=info.name, encoder=info.encoder, encoder_weights_source=info.encoder_weights_source,
+        encoder_weights_sha256=info.encoder_weights_sha256, encoder_random_init=info.encoder_random_init,
+        image_size=info.image_size, latent_shape=list(info.latent_shape), action_dim=info.action_dim,
+        step_action_dim=info.step_action_dim, action_low=list(info.action_low), action_high=list(info.action_high),
+        history=info.history, frameskip=info.frameskip, novelty_train_mean=info.novelty_train_mean,
+    )
+
+
+# --- the service -----------------------------------------------------------------------------
+class PlannerService(pb_grpc.PlannerServicer):
+    """``wmvae.v1.Planner``: decode, call the engine, encode."""
+
+    def __init__(self, engine: Engine, settings: ServerSettings, metrics: Metrics, executor: Executor | None = None) -> None:
+        self.engine = engine
+        self.settings = settings
+        self.metrics = metrics
+        self.limits = engine.settings.limits
+        self.executor = executor
+
+    async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
+        async def work(received: float) -> pb.PlanResponse:
+            ticket = await self._offload(lambda: self.engine.submit_plan(plan_input(request, self.limits, received)))
+            out = await await_ticket(ticket, deadline_at=_deadline_at(request, received))
+            return plan_response(out, received)
+
+        return await self._handle("plan", context, work)
+
+    async def Rollout(self, request: pb.RolloutRequest, context: grpc.aio.ServicerContext) -> pb.RolloutResponse:
+        async def work(received: float) -> pb.RolloutResponse:
+            ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, self.limits, received)))
+            return rollout_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
+
+        return await self._handle("rollout", context, work)
+
+    async def Novelty(self, request: pb.NoveltyRequest, context: grpc.aio.ServicerContext) -> pb.NoveltyResponse:
+        async def work(received: float) -> pb.NoveltyResponse:
+            ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, self.limits, received)))
+            return novelty_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
+
+        return await self._handle("novelty", context, work)
+
+    async def Models(self, request: pb.ModelsRequest, context: grpc.aio.ServicerContext) -> pb.ModelsResponse:
+        async def work(received: float) -> pb.ModelsResponse:
+            limits = pb.ServerLimits(**public_limits(self.engine.settings, self.settings))
+            return pb.ModelsResponse(models=[model_info(i) for i in self.engine.model_infos()], limits=limits)
+
+        return await self._handle("models", context, work)
+
+    async def _offload(self, fn: Callable[[], Any]) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(self.executor, fn)
+
+    async def _handle(self, operation: str, context: grpc.aio.ServicerContext, work: Callable[[float], Awaitable[Any]]) -> Any:
+        """Run ``work``, turning ServiceErrors into gRPC statuses; count the call."""
+        received = time.perf_counter()
+        code = Code.OK
+        try:
+            return await work(received)
+        except ServiceError as exc:
+            code = exc.code
+            await abort(context, exc)
+        except asyncio.CancelledError:
+            code = Code.CANCELLED
+            raise
+        except Exception as exc:
+            code = Code.INTERNAL
+            log.exception("unhandled error in gRPC %s", operation)
+            await context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
+        finally:
+            self.metrics.observe_request(operation, "grpc", code.value, time.perf_counter() - received)
+
+
+def _deadline_at(request: Any, received: float) -> float | None:
+    # Only reached after the engine accepted the request, so deadline_s is valid here.
+    return received + request.deadline_s if request.HasField("deadline_s") else None
+
+
+async def abort(context: grpc.aio.ServicerContext, exc: ServiceError) -> None:
+    """End the call with the error's status code, message and trailing metadata."""
+    metadata: list[tuple[str, str]] = []
+    if exc.field:
+        metadata.append(("wmvae-field", exc.field))
+    if exc.retry_after_s is not None:
+        metadata.append(("retry-after", str(max(1, math.ceil(exc.retry_after_s)))))
+        metadata.append(("grpc-retry-pushback-ms", str(int(exc.retry_after_s * 1000))))
+    if metadata:
+        context.set_trailing_metadata(tuple(metadata))
+    await context.abort(getattr(grpc.StatusCode, exc.code.value), exc.message)
+
+
+class TokenInterceptor(grpc.aio.ServerInterceptor):
+    """Demands ``authorization: Bearer <token>`` metadata on every call but health and reflection."""
+
+    def __init__(self, token: str, metrics: Metrics) -> None:
+        self._expected = token.encode()
+        self._metrics = metrics
+
+        async def deny(request: Any, context: grpc.aio.ServicerContext) -> None:
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong bearer token (authorization: Bearer <token>)")
+
+        self._deny = grpc.unary_unary_rpc_method_handler(deny)
+
+    async def intercept_service(self, continuation: Callable, details: grpc.HandlerCallDetails) -> Any:
+        if details.method.startswith(OPEN_METHOD_PREFIXES) or self._authorized(details.invocation_metadata or ()):
+            return await continuation(details)
+        operation = details.method.rsplit("/", 1)[-1].lower()
+        self._metrics.observe_request(operation, "grpc", Code.UNAUTHENTICATED.value, 0.0)
+        return self._deny
+
+    def _authorized(self, metadata: Any) -> bool:
+        for key, value in metadata:
+            if key == "authorization" and isinstance(value, str):
+                scheme, _, given = value.partition(" ")
+                # compare_digest: the time taken does not tell how much of a guess was right.
+                return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self._expected)
+        return False
+
+
+@dataclass
+class GrpcServer:
+    """A built (not yet started) gRPC server and what the runtime needs of it."""
+
+    server: grpc.aio.Server
+    port: int
+    health: HealthServicer
+
+    async def set_serving(self, serving: bool) -> None:
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, status)
+
+
+def create_grpc_server(
+    engine: Engine, settings: ServerSettings, metrics: Metrics | None = None, executor: Executor | None = None
+) -> GrpcServer:
+    """Build the gRPC server on ``settings.host:settings.grpc_port`` (call in the loop that will run it)."""
+    metrics = metrics or engine.metrics
+    interceptors = [TokenInterceptor(settings.token, metrics)] if settings.token else []
+    server = grpc.aio.server(
+        interceptors=interceptors,
+        options=[
+            ("grpc.max_receive_message_length", settings.max_body_bytes),
+            # Off: two servers must not share a port silently (a busy port is an error).
+            ("grpc.so_reuseport", 0),
+        ],
+    )
+    pb_grpc.add_PlannerServicer_to_server(PlannerService(engine, settings, metrics, executor), server)
+    health = HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
+    reflection.enable_server_reflection((SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server)
+    address = f"{_host_for_grpc(settings.host)}:{settings.grpc_port}"
+    try:
+        port = server.add_insecure_port(address)
+    except RuntimeError as exc:
+        raise RuntimeError(f"cannot bind gRPC to {address}: {exc}") from None
+    if port == 0:
+        raise RuntimeError(f"cannot bind gRPC to {address} (in use?)")
+    return GrpcServer(server=server, port=port, health=health)
+
+
+def _host_for_grpc(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host

@@ -1,0 +1,265 @@
+"""The HTTP transport: a FastAPI app over an :class:`~server.engine.Engine`.
+
+Handlers only decode (off the event loop), call the engine, and encode. Errors of every kind
+become ``{"error": {"code", "message", "field", "retry_after_s"}}`` with the HTTP status of
+:data:`server.errors.HTTP_STATUS`. Two pure-ASGI middlewares sit in front: one bounds the
+request body (413 beyond ``max_body_bytes``, before anything is parsed), one counts
+requests and latencies per operation and status code. Pure ASGI rather than Starlette's
+BaseHTTPMiddleware, which would hide client disconnects from the handlers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import math
+import time
+from typing import Any, Awaitable, Callable
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server import schemas
+from server.engine import Engine, Ticket
+from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, Unauthenticated
+from server.metrics import CONTENT_TYPE, Metrics
+from server.settings import ServerSettings, public_limits
+from server.waiting import await_ticket
+
+log = logging.getLogger(__name__)
+
+OPERATIONS = {
+    "/v1/plan": "plan",
+    "/v1/rollout": "rollout",
+    "/v1/novelty": "novelty",
+    "/v1/models": "models",
+    "/healthz": "healthz",
+    "/readyz": "readyz",
+    "/metrics": "metrics",
+}
+RECEIVED_AT = "wmvae.received_at"
+"""ASGI scope key: perf_counter() when the request arrived."""
+
+
+def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: Metrics | None = None) -> FastAPI:
+    """The HTTP API over ``engine``; ``metrics`` defaults to the engine's (one registry per server)."""
+    settings = settings or ServerSettings()
+    metrics = metrics or engine.metrics
+    limits = engine.settings.limits
+    app = FastAPI(
+        title="WM-VAE planner",
+        version="1",
+        description="CEM planning, rollouts and novelty scores of DINO-WM world models with a VAE novelty detector. "
+        "Wire format: server/README.md.",
+        responses={422: {"model": schemas.ErrorResponse}, 429: {"model": schemas.ErrorResponse}},
+    )
+    authorized = Depends(_bearer_check(settings.token))
+
+    async def wait(ticket: Ticket, request: Request, deadline_s: float | None) -> Any:
+        received = request.scope[RECEIVED_AT]
+        deadline_at = received + deadline_s if deadline_s is not None else None
+        return await await_ticket(ticket, deadline_at=deadline_at, disconnected=request.is_disconnected, poll_s=settings.disconnect_poll_s)
+
+    @app.post("/v1/plan", response_model=schemas.PlanResponse, dependencies=[authorized])
+    async def plan(body: schemas.PlanRequest, request: Request) -> schemas.PlanResponse:
+        """Plan actions from a start to a goal observation (CEM, eq. 4)."""
+        received = request.scope[RECEIVED_AT]
+        ticket = await run_in_threadpool(lambda: engine.submit_plan(body.to_input(limits, received)))
+        return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
+
+    @app.post("/v1/rollout", response_model=schemas.RolloutResponse, dependencies=[authorized])
+    async def rollout(body: schemas.RolloutRequest, request: Request) -> schemas.RolloutResponse:
+        """Predict the latents of an action sequence; novelty per step, latents and frames on request."""
+        received = request.scope[RECEIVED_AT]
+        ticket = await run_in_threadpool(lambda: engine.submit_rollout(body.to_input(limits, received)))
+        return schemas.RolloutResponse.of(await wait(ticket, request, body.deadline_s), received)
+
+    @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, dependencies=[authorized])
+    async def novelty(body: schemas.NoveltyRequest, request: Request) -> schemas.NoveltyResponse:
+        """Novelty score of each latent or image."""
+        received = request.scope[RECEIVED_AT]
+        ticket = await run_in_threadpool(lambda: engine.submit_novelty(body.to_input(limits, received)))
+        return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
+
+    @app.get("/v1/models", response_model=schemas.ModelsResponse, dependencies=[authorized])
+    async def models() -> schemas.ModelsResponse:
+        """The served models and the limits requests are checked against."""
+        return models_response(engine, settings)
+
+    @app.get("/healthz", response_model=schemas.Status)
+    async def healthz() -> schemas.Status:
+        """Liveness: the process answers (no token needed)."""
+        return schemas.Status(status="ok")
+
+    @app.get("/readyz", response_model=schemas.Status, responses={503: {"model": schemas.Status}})
+    async def readyz() -> Response:
+        """Readiness: models loaded and warmed up, not draining (no token needed)."""
+        if engine.ready:
+            return JSONResponse({"status": "ready"})
+        return JSONResponse({"status": "not ready"}, status_code=503)
+
+    @app.get("/metrics", dependencies=[authorized], response_class=Response)
+    async def prometheus() -> Response:
+        """Prometheus text exposition (needs the token when the server has one)."""
+        return Response(metrics.render(), media_type=CONTENT_TYPE)
+
+    _install_error_handlers(app)
+    # The last one added runs first: every answer is counted, a 413 included.
+    app.add_middleware(_BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(_MetricsMiddleware, metrics=metrics)
+    return app
+
+
+def models_response(engine: Engine, settings: ServerSettings) -> schemas.ModelsResponse:
+    limits = schemas.ServerLimits(**public_limits(engine.settings, settings))
+    return schemas.ModelsResponse(models=[schemas.ModelInfo.of(i) for i in engine.model_infos()], limits=limits)
+
+
+# --- auth ----------------------------------------------------------------------------------------
+def _bearer_check(token: str | None) -> Callable[[Request], Awaitable[None]]:
+    """A dependency that demands ``Authorization: Bearer <token>`` (nothing when token is None)."""
+    expected = token.encode() if token else None
+
+    async def check(request: Request) -> None:
+        if expected is None:
+            return
+        header = request.headers.get("authorization", "")
+        scheme, _, given = header.partition(" ")
+        # compare_digest: the time taken does not tell how much of a guess was right.
+        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), expected):
+            raise Unauthenticated("missing or wrong bearer token (Authorization: Bearer <token>)")
+
+    return check
+
+
+# --- errors --------------------------------------------------------------------------------------
+def error_response(code: Code, message: str, field: str | None = None, retry_after_s: float | None = None) -> JSONResponse:
+    """The JSON error body with its HTTP status (and Retry-After / WWW-Authenticate headers)."""
+    body = schemas.ErrorResponse(error=schemas.ErrorDetail(code=code.value, message=message, field=field, retry_after_s=retry_after_s))
+    headers = {}
+    if retry_after_s is not None:
+        headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))  # delta-seconds is an integer
+    if code is Code.UNAUTHENTICATED:
+        headers["WWW-Authenticate"] = "Bearer"
+    return JSONResponse(body.model_dump(), status_code=HTTP_STATUS[code], headers=headers)
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return error_response(exc.code, exc.message, exc.field, exc.retry_after_s)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+        if first.get("type") == "json_invalid":
+            return error_response(Code.INVALID_ARGUMENT, f"body: not valid JSON ({first.get('ctx', {}).get('error', '')})", "body")
+        loc = [str(p) for p in first.get("loc", ()) if p != "body"]
+        field = ".".join(loc) or "body"
+        message = f"{field}: {first.get('msg', 'invalid')}"
+        if len(errors) > 1:
+            message += f" (and {len(errors) - 1} more problems)"
+        return error_response(Code.INVALID_ARGUMENT, message, field)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = CODE_OF_HTTP_STATUS.get(exc.status_code, Code.INTERNAL)
+        response = error_response(code, str(exc.detail))
+        response.status_code = exc.status_code
+        return response
+
+    @app.exception_handler(Exception)
+    async def unexpected(_: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error in an HTTP handler")
+        return error_response(Code.INTERNAL, f"internal error: {type(exc).__name__}")
+
+
+# --- middlewares -----------------------------------------------------------------------------------
+class _BodyLimitMiddleware:
+    """Reads the whole request body up front, refusing (413) any above ``max_bytes``.
+
+    Buffering keeps the limit exact whatever the client claims in Content-Length (or with
+    chunked encoding), and memory per request is bounded by the limit. After the body, the
+    app's ``receive`` is the server's again, so disconnects still reach the handlers.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
+            await self._too_large(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await self._too_large(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        message = f"request body larger than the server's limit of {self.max_bytes} bytes"
+        response = error_response(Code.RESOURCE_EXHAUSTED, message)
+        response.status_code = 413
+        await response(scope, receive, send)
+
+
+class _MetricsMiddleware:
+    """Counts every HTTP request by operation and status code, with its latency."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = scope[RECEIVED_AT] = time.perf_counter()
+        status = {"code": 500}
+
+        async def send_and_record(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_record)
+        except asyncio.CancelledError:
+            status["code"] = HTTP_STATUS[Code.CANCELLED]
+            raise
+        finally:
+            operation = OPERATIONS.get(scope.get("path", ""), "other")
+            code = CODE_OF_HTTP_STATUS.get(status["code"], Code.INTERNAL if status["code"] >= 500 else Code.INVALID_ARGUMENT)
+            if 200 <= status["code"] < 300:
+                code = Code.OK
+            self.metrics.observe_request(operation, "http", code.value, time.perf_counter() - start)

@@ -1,0 +1,61 @@
+"""Prometheus metrics of one server (its own registry, so that tests can build several)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+# Seconds: from a few milliseconds (models, novelty) to minutes (large plans on a CPU).
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0)
+SAMPLE_BUCKETS = (1, 8, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
+REQUEST_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
+ITERATION_BUCKETS = (1, 2, 3, 5, 10, 20, 30, 50, 100, 200)
+
+CONTENT_TYPE = CONTENT_TYPE_LATEST
+
+
+class Metrics:
+    """The server's counters, gauges and histograms, all in :attr:`registry`."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "wmvae_requests", "Requests answered, by operation, transport and status code.",
+            ["operation", "transport", "code"], registry=r,
+        )
+        self.latency = Histogram(
+            "wmvae_request_latency_seconds", "Time from arrival to answer, by operation, transport and status code.",
+            ["operation", "transport", "code"], buckets=LATENCY_BUCKETS, registry=r,
+        )
+        self.queue_depth = Gauge("wmvae_queue_depth", "Requests waiting for the engine, by kind (plan, job).", ["kind"], registry=r)
+        self.active_plans = Gauge("wmvae_active_plans", "Plans admitted and iterating, by model.", ["model"], registry=r)
+        self.step_samples = Histogram(
+            "wmvae_step_samples", "CEM samples in one world-model batch (one planner.step).",
+            ["model"], buckets=SAMPLE_BUCKETS, registry=r,
+        )
+        self.step_requests = Histogram(
+            "wmvae_step_requests", "Plans sharing one world-model batch (one planner.step).",
+            ["model"], buckets=REQUEST_BUCKETS, registry=r,
+        )
+        self.step_seconds = Histogram(
+            "wmvae_step_seconds", "Duration of one planner.step.", ["model"], buckets=LATENCY_BUCKETS, registry=r,
+        )
+        self.encode_images = Histogram(
+            "wmvae_encode_batch_images", "Images in one shared encoder batch.", ["model"], buckets=REQUEST_BUCKETS, registry=r,
+        )
+        self.plan_iterations = Histogram(
+            "wmvae_plan_iterations", "CEM iterations of each finished plan.", ["model"], buckets=ITERATION_BUCKETS, registry=r,
+        )
+        self.rejected = Counter(
+            "wmvae_engine_rejected", "Requests the engine refused or ended early, by reason.", ["reason"], registry=r,
+        )
+
+    def observe_request(self, operation: str, transport: str, code: str, seconds: float) -> None:
+        """Count one answered request and its latency."""
+        self.requests.labels(operation, transport, code).inc()
+        self.latency.labels(operation, transport, code).observe(seconds)
+
+    def render(self) -> bytes:
+        """The Prometheus text exposition of every metric."""
+        return generate_latest(self.registry)
