@@ -381,6 +381,7 @@ class Dataset:
         return self._sha256
 
     def _episode(self, episode: int) -> int:
+        """``episode`` as an index in [0, E) (negative counts from the end)."""
         if not -self.num_episodes <= episode < self.num_episodes:
             raise IndexError(f"episode {episode} outside [0, {self.num_episodes})")
         return episode % self.num_episodes
