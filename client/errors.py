@@ -16,7 +16,7 @@ class PlannerError(ClientError):
     """The server answered with an error (HTTP 4xx/5xx or a non-OK gRPC status).
 
     ``status`` is the HTTP status code (for gRPC: the HTTP code that the gRPC status maps
-    to, e.g. 400 for INVALID_ARGUMENT); ``code`` is the server's symbolic code where it
+    to, e.g. 422 for INVALID_ARGUMENT); ``code`` is the server's symbolic code where it
     gave one (gRPC status name, or the ``code`` field of the HTTP error body); ``message``
     is the server's own explanation; ``retry_after_s`` the wait it asked for, if any.
     """

@@ -27,9 +27,10 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
 # gRPC status -> the HTTP status that means the same, so that callers handle one number.
 HTTP_STATUS: dict[grpc.StatusCode, int] = {
-    grpc.StatusCode.INVALID_ARGUMENT: 400,
+    # 422 as the HTTP app answers a request that fails validation.
+    grpc.StatusCode.INVALID_ARGUMENT: 422,
     grpc.StatusCode.FAILED_PRECONDITION: 400,
-    grpc.StatusCode.OUT_OF_RANGE: 400,
+    grpc.StatusCode.OUT_OF_RANGE: 422,
     grpc.StatusCode.UNAUTHENTICATED: 401,
     grpc.StatusCode.PERMISSION_DENIED: 403,
     grpc.StatusCode.NOT_FOUND: 404,
@@ -56,7 +57,8 @@ class _RpcFailed(Exception):
 class GrpcPlannerClient(PlannerClient):
     """:class:`PlannerClient` over gRPC on one shared, thread-safe channel.
 
-    ``url`` is ``grpc://host:port`` (or a bare ``host:port``).
+    ``url`` is ``grpc://host:port`` (or a bare ``host:port``); ``token`` is sent as
+    ``authorization: Bearer TOKEN`` metadata when the server requires one.
     """
 
     def __init__(
@@ -67,6 +69,7 @@ class GrpcPlannerClient(PlannerClient):
         connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
         retry: RetryPolicy | None = None,
         options: list[tuple[str, Any]] | None = None,
+        token: str | None = None,
     ) -> None:
         target = url.split("://", 1)[1] if "://" in url else url
         super().__init__(f"grpc://{target.rstrip('/')}", timeout_s=timeout_s, retry=retry)
@@ -81,6 +84,7 @@ class GrpcPlannerClient(PlannerClient):
         ]
         self._channel = grpc.insecure_channel(self.target, options=opts)
         self._stub = pb_grpc.PlannerStub(self._channel)
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
 
     # ------------------------------------------------------------------ the verbs
     def plan(
@@ -218,7 +222,7 @@ class GrpcPlannerClient(PlannerClient):
         def once() -> Any:
             started[0] = time.perf_counter()
             try:
-                return method(request, timeout=timeout)
+                return method(request, timeout=timeout, metadata=self._metadata)
             except grpc.RpcError as exc:
                 raise self._error(exc, timeout, op) from None
 
@@ -249,6 +253,11 @@ class GrpcPlannerClient(PlannerClient):
         except Exception:  # noqa: BLE001 - an RpcError without metadata is still an error to report
             pass
         retry_after = parse_retry_after(meta.get("retry-after"))
+        try:
+            # The pushback is in milliseconds, the Retry-After rounded up to whole seconds.
+            retry_after = float(meta["grpc-retry-pushback-ms"]) / 1000.0
+        except (KeyError, ValueError):
+            pass
         field = meta.get("wmvae-field", "")
         message = details or code.name
         if field and field not in message:

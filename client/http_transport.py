@@ -26,7 +26,7 @@ class HttpPlannerClient(PlannerClient):
 
     ``transport`` is passed to httpx (e.g. ``httpx.ASGITransport`` is async-only, so tests
     use ``httpx.WSGITransport`` or a live loopback server); ``headers`` are sent with every
-    request.
+    request, ``token`` as ``authorization: Bearer TOKEN``.
     """
 
     def __init__(
@@ -39,6 +39,7 @@ class HttpPlannerClient(PlannerClient):
         max_connections: int = 32,
         transport: httpx.BaseTransport | None = None,
         headers: dict[str, str] | None = None,
+        token: str | None = None,
     ) -> None:
         super().__init__(url.rstrip("/"), timeout_s=timeout_s, retry=retry)
         self.connect_timeout_s = float(connect_timeout_s)
@@ -47,7 +48,7 @@ class HttpPlannerClient(PlannerClient):
             timeout=httpx.Timeout(self.timeout_s, connect=self.connect_timeout_s),
             limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
             transport=transport,
-            headers={"accept": "application/json", **(headers or {})},
+            headers={"accept": "application/json", **({"authorization": f"Bearer {token}"} if token else {}), **(headers or {})},
         )
 
     # ------------------------------------------------------------------ the verbs
@@ -176,6 +177,7 @@ def _reason(exc: BaseException) -> str:
 def _error_from_response(response: httpx.Response, url: str) -> PlannerError:
     """A PlannerError carrying the server's own message from any of the usual error bodies."""
     code = ""
+    retry_after = parse_retry_after(response.headers.get("retry-after"))
     message = response.reason_phrase or "error"
     try:
         body = response.json()
@@ -188,6 +190,11 @@ def _error_from_response(response: httpx.Response, url: str) -> PlannerError:
         if isinstance(err, dict):
             code = str(err.get("code", "") or "")
             detail = err.get("message", err.get("detail", message))
+            if err.get("field") and str(err["field"]) not in str(detail):
+                detail = f"{err['field']}: {detail}"
+            # The body's retry_after_s is exact; the header is rounded up to whole seconds.
+            if isinstance(err.get("retry_after_s"), (int, float)):
+                retry_after = float(err["retry_after_s"])
         else:
             detail = err
         if isinstance(detail, list):  # FastAPI validation errors: a list of {loc, msg}
@@ -195,9 +202,7 @@ def _error_from_response(response: httpx.Response, url: str) -> PlannerError:
                 f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg', d)}" if isinstance(d, dict) else str(d) for d in detail
             )
         message = str(detail)
-    return PlannerError(
-        response.status_code, message, code=code, url=url, retry_after_s=parse_retry_after(response.headers.get("retry-after"))
-    )
+    return PlannerError(response.status_code, message, code=code, url=url, retry_after_s=retry_after)
 
 
 __all__ = ["HttpPlannerClient", "ClientError"]

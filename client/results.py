@@ -123,8 +123,8 @@ class ModelInfo:
         """A short text for tables and plot titles: names a random-init encoder as such."""
         arch = self.encoder or "encoder"
         if self.random_init_encoder:
-            return f"{arch}, RANDOM-INIT encoder weights ({self.encoder_weights or 'random'})"
-        return f"{arch}, weights {self.encoder_weights or 'unknown'}"
+            return f"{arch} RANDOM-INIT ({self.encoder_weights or 'random'})"
+        return f"{arch} ({self.encoder_weights or 'weights unknown'})"
 
 
 @dataclass

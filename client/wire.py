@@ -1,9 +1,10 @@
 """The HTTP API's JSON bodies: building requests and parsing answers.
 
-Field names are the proto's (``protos/wmvae/v1/planner.proto``); ``server/README.md``
-documents the HTTP form: images as base64 PNG strings, tensors (latents, actions, warm
-start) as ``{data: base64 little-endian float32, shape}``. Kept apart from the transport so
-that the mapping lives in one place.
+Field names are the proto's (``protos/wmvae/v1/planner.proto``); the HTTP form
+(``server/schemas.py``, ``server/README.md``): images are base64 PNG strings, latents
+``{data: base64 little-endian float32, shape}``, action matrices (actions, warm start)
+nested lists ``[[...], ...]`` of shape (T, A), unbounded action bounds ``null``. Kept apart
+from the transport so that the mapping lives in one place.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ def plan_request_json(
     warm_start: np.ndarray | None,
     deadline_s: float | None = None,
 ) -> dict[str, Any]:
-    body: dict[str, Any] = {"model": model or ""}
+    body: dict[str, Any] = {}
+    _optional(body, model=model or None)
     _state_json(body, "start", encode_state(observation, "observation"))
     _state_json(body, "goal", encode_state(goal, "goal"))
     _optional(
@@ -68,23 +70,25 @@ def plan_request_json(
         deadline_s=deadline_s,
     )
     if warm_start is not None:
-        body["warm_start"] = latent_to_json(check_actions(warm_start, "warm_start"))
+        body["warm_start"] = check_actions(warm_start, "warm_start").astype(float).tolist()
     return body
 
 
 def rollout_request_json(
     observation: np.ndarray, actions: np.ndarray, *, model: str | None, decode: bool, return_latents: bool
 ) -> dict[str, Any]:
-    body: dict[str, Any] = {"model": model or ""}
+    body: dict[str, Any] = {}
+    _optional(body, model=model or None)
     _state_json(body, "start", encode_state(observation, "observation"))
-    body["actions"] = latent_to_json(actions)
+    body["actions"] = check_actions(actions).astype(float).tolist()
     body["return_latents"] = bool(return_latents)
     body["return_frames"] = bool(decode)
     return body
 
 
 def novelty_request_json(states: np.ndarray | list[np.ndarray], *, model: str | None) -> dict[str, Any]:
-    body: dict[str, Any] = {"model": model or ""}
+    body: dict[str, Any] = {}
+    _optional(body, model=model or None)
     if isinstance(states, np.ndarray) and np.issubdtype(states.dtype, np.floating):
         body["latents"] = latent_to_json(states)
         return body
@@ -190,7 +194,8 @@ def model_info_from_dict(d: dict) -> ModelInfo:
         value = d.get(key)
         if value is None or len(value) == 0:
             return None
-        return np.asarray([float(v) for v in value], dtype=np.float32)
+        # null (JSON) is an unbounded side.
+        return np.asarray([float("inf" if key == "action_high" else "-inf") if v is None else float(v) for v in value], dtype=np.float32)
 
     known = {
         "name", "scene", "encoder", "encoder_weights_source", "encoder_weights_sha256", "encoder_random_init",

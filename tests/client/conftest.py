@@ -101,7 +101,8 @@ def make_http_app(script: Script):
 
     def failure() -> JSONResponse:
         headers = {"retry-after": script.retry_after} if script.retry_after is not None else {}
-        return JSONResponse({"error": {"code": "overloaded", "message": script.message}}, status_code=script.status, headers=headers)
+        code = "RESOURCE_EXHAUSTED" if script.status == 429 else "UNAVAILABLE"
+        return JSONResponse({"error": {"code": code, "message": script.message}}, status_code=script.status, headers=headers)
 
     @app.post("/v1/plan")
     async def plan(request: Request):
@@ -110,13 +111,13 @@ def make_http_app(script: Script):
         if script.should_fail("plan"):
             return failure()
         if body.get("samples") == 0:
-            return JSONResponse({"error": {"code": "invalid_argument", "message": "samples must be in [1, 4096], got 0"}}, status_code=400)
+            return JSONResponse({"error": {"code": "INVALID_ARGUMENT", "message": "samples must be in [1, 4096], got 0", "field": "samples"}}, status_code=422)
         horizon = int(body.get("horizon", 5))
-        warm = _tensor_from_json(body["warm_start"]) if "warm_start" in body else None
+        warm = np.asarray(body["warm_start"], np.float32) if "warm_start" in body else None
         start = _image_shape(base64.b64decode(body["start_image"])) if "start_image" in body else body["start_latent"]["shape"]
         return {
             "model": body.get("model") or "granular",
-            "actions": _tensor_json(fake_plan_actions(horizon, warm)),
+            "actions": fake_plan_actions(horizon, warm).tolist(),
             "total_cost": 1.5,
             "goal_cost": 1.0,
             "novelty_cost": 0.5,
@@ -134,7 +135,7 @@ def make_http_app(script: Script):
         script.requests.append(body)
         if script.should_fail("rollout"):
             return failure()
-        t = _tensor_from_json(body["actions"]).shape[0]
+        t = len(body["actions"])
         out: dict[str, Any] = {"model": "granular", "novelty": [0.2] * t, "timings": TIMINGS}
         if body.get("return_latents"):
             out["latents"] = _tensor_json(np.full((t, N_PATCH, D_LAT), 0.5, np.float32))

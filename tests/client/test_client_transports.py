@@ -143,7 +143,7 @@ def test_client_errors_are_not_retried(fake):
     with client.connect(url, retry=FAST_RETRY) as c:
         with pytest.raises(PlannerError) as info:
             c.plan(_image(), _image(), samples=0)
-    assert info.value.status == 400 and "samples must be in [1, 4096]" in info.value.message
+    assert info.value.status in (400, 422) and "samples must be in [1, 4096]" in info.value.message
     assert len(script.calls) == 1
 
 

@@ -1,0 +1,397 @@
+"""One MPC episode against a planner server: observe, plan, execute the first k actions, repeat.
+
+    reset(seed) -> sample_goal(seed') -> loop until the action budget is spent:
+        plan = client.plan(observation, goal image, warm start = previous plan's remainder)
+        execute plan.actions[:k] in the simulator, recording the Chamfer distance to the
+        goal particles after every action
+
+Everything that decides the start and the goal derives from (bench seed, scene, episode
+index), never from w, so that every novelty weight is measured on the same start/goal
+pairs. The CEM's sampling seed of each plan is derived the same way.
+
+An episode's wall time is split into simulation (reset, goal, every step), planning (the
+server's own time, from its timings) and transport (the client's round trip minus the
+server's time: serialisation, HTTP/gRPC, PNG coding); figures are timed apart.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from client import PlannerClient
+from client.results import PlanResult
+
+log = logging.getLogger(__name__)
+
+CD_UNITS_PER_METRE = 1000.0
+"""Tables and plots report the Chamfer distance in millimetres (scenes speak metres)."""
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The CEM and MPC settings of an episode (the same for every episode of a benchmark)."""
+
+    horizon: int = 5
+    """T: model steps each plan looks ahead."""
+    samples: int = 64
+    """CEM trajectories per iteration (DINO-WM: 300; a CPU server needs fewer)."""
+    topk: int = 8
+    """Elites per iteration (DINO-WM: 30)."""
+    iterations: int = 5
+    """CEM iterations per plan (DINO-WM: 30)."""
+    actions_per_plan: int = 1
+    """k: actions of each plan executed before re-planning (DINO-WM: 5)."""
+    budget: int = 5
+    """Actions executed per episode in all."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.topk > self.samples:
+            raise ValueError(f"topk ({self.topk}) must be <= samples ({self.samples})")
+        if self.actions_per_plan > self.horizon:
+            raise ValueError(f"actions_per_plan ({self.actions_per_plan}) must be <= horizon ({self.horizon})")
+
+    @property
+    def plans_per_episode(self) -> int:
+        return -(-self.budget // self.actions_per_plan)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Which episode to run: the key of a benchmark result."""
+
+    scene: str
+    novelty_weight: float
+    episode: int
+    """Index of the start/goal pair within the benchmark."""
+    seed: int
+    """The benchmark's seed; with ``scene`` and ``episode`` it fixes start, goal and CEM seeds."""
+    settings: PlannerSettings = field(default_factory=PlannerSettings)
+    model: str = ""
+    """Server model name ('' = the scene's name)."""
+    scene_kwargs: tuple[tuple[str, Any], ...] = ()
+    """Scene config overrides (e.g. image_size), as sorted pairs so that the spec hashes."""
+
+    @property
+    def seeds(self) -> tuple[int, int, int]:
+        """(reset seed, goal seed, first CEM seed): independent of w by construction."""
+        salt = zlib.crc32(self.scene.encode())
+        state = np.random.SeedSequence([int(self.seed), int(self.episode), salt]).generate_state(3)
+        return int(state[0]), int(state[1]), int(state[2] % (2**31))
+
+    @property
+    def key(self) -> str:
+        """A stable identifier of (scene, w, episode, seed, settings, scene config, model)."""
+        payload = {
+            "scene": self.scene,
+            "w": round(float(self.novelty_weight), 9),
+            "episode": int(self.episode),
+            "seed": int(self.seed),
+            "settings": asdict(self.settings),
+            "scene_kwargs": [list(kv) for kv in self.scene_kwargs],
+            "model": self.model or self.scene,
+        }
+        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        return f"{self.scene}-w{self.novelty_weight:g}-e{self.episode}-s{self.seed}-{digest}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scene": self.scene,
+            "novelty_weight": float(self.novelty_weight),
+            "episode": int(self.episode),
+            "seed": int(self.seed),
+            "settings": asdict(self.settings),
+            "model": self.model,
+            "scene_kwargs": dict(self.scene_kwargs),
+        }
+
+
+@dataclass
+class PlanRecord:
+    """One call to ``plan`` within an episode."""
+
+    step: int
+    """Actions executed before this plan."""
+    executed: int
+    """Actions of this plan that were executed (k, or fewer at the end of the budget)."""
+    seed: int
+    total_cost: float
+    goal_cost: float
+    novelty_cost: float
+    novelty: list[float]
+    """(T,) predicted L_r of every step of the plan."""
+    iterations: int
+    round_trip_s: float
+    server_s: float
+    transport_s: float
+    retry_wait_s: float
+    attempts: int
+    server_timings: dict[str, float]
+    actions: list[list[float]]
+    """(T, 4) the whole plan, metres."""
+
+
+@dataclass
+class EpisodeTimings:
+    """Where an episode's time went, seconds. ``wall_s`` excludes figures (``figure_s``)."""
+
+    wall_s: float = 0.0
+    setup_s: float = 0.0
+    """Reset and goal sampling (simulation, before the first plan)."""
+    sim_s: float = 0.0
+    """Executing actions (simulation and rendering)."""
+    plan_round_trip_s: float = 0.0
+    planning_s: float = 0.0
+    """The server's time for the plans (its ``total_s``: queue, encode, CEM)."""
+    transport_s: float = 0.0
+    """Round trip minus server time."""
+    retry_wait_s: float = 0.0
+    other_s: float = 0.0
+    """Chamfer distances, bookkeeping."""
+    figure_s: float = 0.0
+
+    @property
+    def simulation_s(self) -> float:
+        return self.setup_s + self.sim_s
+
+
+@dataclass
+class EpisodeResult:
+    """Everything recorded about one episode; :meth:`to_dict` is its JSON record."""
+
+    key: str
+    spec: EpisodeSpec
+    reset_seed: int
+    goal_seed: int
+    initial_cd: float
+    """Chamfer distance (metres) between the start and goal particles."""
+    final_cd: float
+    """Chamfer distance (metres) after the last executed action: the metric."""
+    cd_per_step: list[float]
+    """(K,) Chamfer distance after each executed action, metres."""
+    predicted_novelty: list[float]
+    """(K,) L_r the plan predicted for each executed action's resulting state."""
+    actions: list[list[float]]
+    """(K, 4) executed actions, metres, as clipped by the scene."""
+    plans: list[PlanRecord]
+    timings: EpisodeTimings
+    model: str = ""
+    encoder: str = ""
+    """The served model's encoder label (names a random-init encoder as such)."""
+    clipped_actions: int = 0
+    files: dict[str, str] = field(default_factory=dict)
+    finished_at: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {
+            "key": self.key,
+            **self.spec.to_dict(),
+            "reset_seed": self.reset_seed,
+            "goal_seed": self.goal_seed,
+            "initial_cd": self.initial_cd,
+            "final_cd": self.final_cd,
+            "cd_per_step": self.cd_per_step,
+            "predicted_novelty": self.predicted_novelty,
+            "actions": self.actions,
+            "clipped_actions": self.clipped_actions,
+            "model": self.model,
+            "encoder": self.encoder,
+            "timings": {**asdict(self.timings), "simulation_s": self.timings.simulation_s},
+            "plans": [asdict(p) for p in self.plans],
+            "files": self.files,
+            "finished_at": self.finished_at,
+        }
+        return d
+
+
+def _plan_record(step: int, executed: int, seed: int, plan: PlanResult) -> PlanRecord:
+    t = plan.timings
+    return PlanRecord(
+        step=step,
+        executed=executed,
+        seed=seed,
+        total_cost=float(plan.total_cost),
+        goal_cost=float(plan.goal_cost),
+        novelty_cost=float(plan.novelty_cost),
+        novelty=[float(v) for v in plan.novelty],
+        iterations=int(plan.iterations),
+        round_trip_s=t.round_trip_s,
+        server_s=t.server_total_s,
+        transport_s=t.transport_s,
+        retry_wait_s=t.retry_wait_s,
+        attempts=t.attempts,
+        server_timings=dict(t.server),
+        actions=plan.actions.astype(float).tolist(),
+    )
+
+
+def make_scene(spec: EpisodeSpec):
+    """The simulator scene of ``spec`` (imported here: pybullet is only needed to simulate)."""
+    from sim_runner.scenes import make_scene as _make
+
+    return _make(spec.scene, **dict(spec.scene_kwargs))
+
+
+def run_episode(
+    planner: PlannerClient,
+    spec: EpisodeSpec,
+    *,
+    out_dir: Path | None = None,
+    figures: bool = True,
+    gif: bool = False,
+    encoder_label: str = "",
+    scene: Any = None,
+) -> EpisodeResult:
+    """Run one MPC episode of ``spec`` against ``planner``; save its record and figures in ``out_dir``.
+
+    ``scene`` may be an already built scene of ``spec.scene`` (it is reset, not closed).
+    Figures need one extra ``rollout`` call per plan (decoded predictions of the executed
+    actions from the observation that plan started from).
+    """
+    from sim_runner.metrics import chamfer_distance
+
+    s = spec.settings
+    model = spec.model or spec.scene
+    reset_seed, goal_seed, plan_seed0 = spec.seeds
+    timings = EpisodeTimings()
+    t_start = time.perf_counter()
+    own_scene = scene is None
+    scene = make_scene(spec) if own_scene else scene
+    try:
+        t0 = time.perf_counter()
+        obs, info = scene.reset(reset_seed)
+        goal = scene.sample_goal(goal_seed)
+        timings.setup_s = time.perf_counter() - t0
+        goal_particles = np.asarray(goal.particles)
+        initial_cd = chamfer_distance(info["particles"], goal_particles)
+
+        frames = [obs]  # observation before the first action, then after every action
+        plan_starts: list[tuple[int, np.ndarray]] = []  # (frame index, executed actions) per plan
+        executed: list[np.ndarray] = []
+        cds: list[float] = []
+        novelty: list[float] = []
+        plans: list[PlanRecord] = []
+        clipped = 0
+        warm: np.ndarray | None = None
+        while len(executed) < s.budget:
+            k = min(s.actions_per_plan, s.budget - len(executed))
+            plan_seed = (plan_seed0 + len(plans)) % (2**31)
+            plan = planner.plan(
+                obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=s.horizon, samples=s.samples,
+                topk=s.topk, iterations=s.iterations, seed=plan_seed, warm_start=warm,
+            )
+            timings.plan_round_trip_s += plan.timings.round_trip_s
+            timings.planning_s += plan.timings.server_total_s
+            timings.transport_s += plan.timings.transport_s
+            timings.retry_wait_s += plan.timings.retry_wait_s
+            plans.append(_plan_record(len(executed), k, plan_seed, plan))
+            plan_starts.append((len(frames) - 1, plan.actions[:k]))
+            for i, action in enumerate(plan.actions[:k]):
+                t1 = time.perf_counter()
+                obs, _, _, _, info = scene.step(action)
+                timings.sim_s += time.perf_counter() - t1
+                clipped += int(bool(info.get("clipped", False)))
+                executed.append(np.asarray(info.get("action", action), dtype=np.float32))
+                cds.append(chamfer_distance(info["particles"], goal_particles))
+                frames.append(obs)
+                novelty.append(float(plan.novelty[i]) if i < len(plan.novelty) else float("nan"))
+            # Warm start: the unexecuted remainder, shifted to the front; the server pads it
+            # with its prior mean up to the horizon.
+            warm = plan.actions[k:] if len(plan.actions) > k else None
+        timings.wall_s = time.perf_counter() - t_start
+        timings.other_s = max(0.0, timings.wall_s - timings.setup_s - timings.sim_s - timings.plan_round_trip_s - timings.retry_wait_s)
+        result = EpisodeResult(
+            key=spec.key,
+            spec=spec,
+            reset_seed=reset_seed,
+            goal_seed=goal_seed,
+            initial_cd=float(initial_cd),
+            final_cd=float(cds[-1]),
+            cd_per_step=[float(v) for v in cds],
+            predicted_novelty=novelty,
+            actions=[a.astype(float).tolist() for a in executed],
+            plans=plans,
+            timings=timings,
+            model=model,
+            encoder=encoder_label,
+            clipped_actions=clipped,
+        )
+        if out_dir is not None:
+            t2 = time.perf_counter()
+            _save(planner, result, frames, plan_starts, goal.image, Path(out_dir), figures=figures, gif=gif, model=model)
+            timings.figure_s = time.perf_counter() - t2
+        result.finished_at = time.time()
+        if out_dir is not None:
+            _write_json(Path(out_dir) / result.files["json"], result.to_dict())
+        return result
+    finally:
+        if own_scene:
+            scene.close()
+
+
+def episode_stem(spec: EpisodeSpec) -> str:
+    return f"{spec.scene}/w{spec.novelty_weight:g}/ep{spec.episode:03d}"
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def _save(
+    planner: PlannerClient,
+    result: EpisodeResult,
+    frames: list[np.ndarray],
+    plan_starts: list[tuple[int, np.ndarray]],
+    goal_image: np.ndarray,
+    out_dir: Path,
+    *,
+    figures: bool,
+    gif: bool,
+    model: str,
+) -> None:
+    # Paths in the record are relative to out_dir, so that a results folder can be moved.
+    rel = Path("episodes") / episode_stem(result.spec)
+    stem = out_dir / rel
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    result.files["json"] = str(rel.with_suffix(".json"))
+    if not figures:
+        return
+    from sim_runner.figures import episode_gif, episode_strip
+
+    # Fig. 6's bottom row: what the model predicted for the executed actions, each plan's
+    # prediction starting from the observation that plan was made from.
+    predicted: list[np.ndarray | None] = [None]
+    for frame_index, actions in plan_starts:
+        rollout = planner.rollout(frames[frame_index], actions, model=model, decode=True)
+        if rollout.images is None:
+            predicted.extend([None] * len(actions))
+        else:
+            predicted.extend(list(rollout.images))
+    spec = result.spec
+    title = (
+        f"{spec.scene} w={spec.novelty_weight:g} episode {spec.episode}: CD {result.initial_cd * CD_UNITS_PER_METRE:.1f} -> "
+        f"{result.final_cd * CD_UNITS_PER_METRE:.1f} mm"
+        + (f"   [{result.encoder}]" if result.encoder else "")
+    )
+    labels = ["start"] + [f"a{i + 1} {cd * CD_UNITS_PER_METRE:.1f}" for i, cd in enumerate(result.cd_per_step)]
+    strip = episode_strip(frames, predicted, goal_image, title=title, labels=labels)
+    png = stem.with_suffix(".png")
+    strip.save(png)
+    result.files["png"] = str(rel.with_suffix(".png"))
+    if gif:
+        episode_gif(frames, predicted, goal_image, stem.with_suffix(".gif"))
+        result.files["gif"] = str(rel.with_suffix(".gif"))
