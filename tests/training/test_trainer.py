@@ -1,0 +1,171 @@
+"""End-to-end training on tiny synthetic data: the CLI, resuming, the cache, loading, errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from wmvae import cli
+from wmvae.checkpoint import load_checkpoint
+from wmvae.config import tiny_config
+from wmvae.data import DatasetError
+from wmvae.encoders import DinoV2Encoder
+from wmvae.training import TrainConfig, train, train_preset
+from wmvae.training.trainer import decoder_loss, transition_loss
+from wmvae.training.windows import gather_windows, window_starts
+from wmvae.world_model import WorldModel
+
+pytestmark = pytest.mark.unit
+
+RUN_FILES = (
+    "config.json",
+    "transition.safetensors",
+    "vae.safetensors",
+    "decoder.safetensors",
+    "metrics.jsonl",
+    "curves.png",
+    "val_rollout.png",
+    "novelty_report.json",
+    "novelty_hist.png",
+    "train_summary.json",
+    "training/run.json",
+    "training/transition.pt",
+)
+
+
+def _records(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory, tiny_h5):
+    """One epoch of every stage through ``wmvae train`` (the CLI smoke test)."""
+    root = tmp_path_factory.mktemp("run")
+    run_dir, cache = root / "run", root / "latents"
+    argv = ["train", "--data", str(tiny_h5), "--out", str(run_dir), "--preset", "tiny", "--epochs", "1"]
+    argv += ["--cache-dir", str(cache), "--progress", "false", "--threads", "1"]
+    assert cli.main(argv) == 0
+    return run_dir, cache
+
+
+def test_cli_run_writes_a_complete_run_directory(first_run):
+    run_dir, cache = first_run
+    for name in RUN_FILES:
+        assert (run_dir / name).is_file(), name
+    assert len(list(cache.glob("*.safetensors"))) == 1
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["scene"] == "test" and len(config["data_sha256"]) == 64
+    assert len(config["action_mean"]) == 4 and config["action_low"] == [-1.0] * 4
+    assert config["novelty_train_mean"] > 0 and "random" in config["encoder_weights_source"]
+    report = json.loads((run_dir / "novelty_report.json").read_text())
+    assert set(report["groups"]) == {"validation", "predicted_id", "predicted_ood", "other_scene"}
+    assert 0.0 <= report["auroc"]["validation_vs_predicted_ood"] <= 1.0
+    assert [(r["stage"], r["epoch"]) for r in _records(run_dir)] == [("transition", 1), ("vae", 1), ("decoder", 1)]
+    transition = _records(run_dir)[0]
+    assert len(transition["val_rollout_mse"]) == 3 and transition["val_one_step_mse"] > 0
+
+
+def test_result_loads_through_the_facade(first_run):
+    run_dir, _ = first_run
+    model = load_checkpoint(run_dir)
+    n, d = model.latent_shape
+    z = torch.randn(2, 1, n, d)
+    pred = model.rollout(z, torch.zeros(2, 3, model.step_action_dim))
+    assert pred.shape == (2, 3, n, d) and model.novelty(pred).shape == (2, 3)
+    assert model.decode(pred).shape[-1] == 3
+    assert model.novelty_train_mean > 0
+
+
+def test_rerun_resumes_after_the_last_epoch_and_reuses_the_cache(first_run, tmp_path, tiny_h5, monkeypatch):
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run[0], run_dir)
+
+    def no_encoding(self, *args, **kwargs):
+        raise AssertionError("a cached data set must not be encoded again")
+
+    monkeypatch.setattr(DinoV2Encoder, "patch_tokens", no_encoding)
+    argv = ["train", "--data", str(tiny_h5), "--out", str(run_dir), "--epochs", "2"]
+    argv += ["--cache-dir", str(first_run[1]), "--progress", "false", "--threads", "1"]
+    # Without --preset the run keeps its own settings; the novelty report's synthetic
+    # other-scene images need the encoder, so that one call is let through.
+    monkeypatch.setattr(WorldModel, "encode", lambda self, images: torch.zeros(len(images), *self.latent_shape))
+    assert cli.main(argv) == 0
+    records = _records(run_dir)
+    assert [(r["stage"], r["epoch"]) for r in records] == [
+        ("transition", 1), ("vae", 1), ("decoder", 1), ("transition", 2), ("vae", 2), ("decoder", 2)
+    ]
+    assert records[:3] == _records(first_run[0])  # the first epochs were not re-run
+    summary = json.loads((run_dir / "train_summary.json").read_text())
+    assert summary["epochs_run"] == {"transition": [2], "vae": [2], "decoder": [2]}
+    assert summary["cache"]["hit"] is True
+
+
+def test_a_few_steps_lower_the_losses(tiny_h5):
+    torch.manual_seed(0)
+    model = WorldModel.build(tiny_config())
+    from wmvae.training.data import open_training_data
+
+    with open_training_data(tiny_h5) as data:
+        images = np.stack([data.images[e] for e in range(data.num_episodes)])
+        actions = torch.as_tensor(data.actions)
+    e, t = images.shape[:2]
+    latents = model.encode(images.reshape(e * t, *images.shape[2:])).reshape(e, t, *model.latent_shape)
+    idx = window_starts(np.arange(e), t, 1, 1)
+    z, a, target = gather_windows(latents, actions, idx, 1, 1)
+    targets_u8 = torch.as_tensor(images.reshape(e * t, *images.shape[2:])).permute(0, 3, 1, 2).contiguous()
+    flat = latents.reshape(e * t, *model.latent_shape)
+    model.vae.set_input_stats(flat)
+    checks = [
+        (model.transition, lambda: transition_loss(model.transition, z, a, target), 1e-3),
+        (model.vae, lambda: model.vae.loss(flat)["loss"], 1e-2),
+        (model.decoder, lambda: decoder_loss(model.decoder, flat, targets_u8), 3e-3),
+    ]
+    for module, loss_fn, lr in checks:
+        module.train()
+        opt = torch.optim.Adam(module.parameters(), lr=lr)
+        losses = []
+        for _ in range(15):
+            loss = loss_fn()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        assert losses[-1] < 0.9 * losses[0], (type(module).__name__, losses)
+
+
+def _quick(tmp_path) -> TrainConfig:
+    cfg = train_preset("tiny")
+    cfg.progress = False
+    cfg.cache_dir = str(tmp_path / "latents")
+    return cfg
+
+
+def test_missing_and_malformed_data_files_are_clear_errors(tmp_path, make_dataset):
+    missing = tmp_path / "nope.h5"
+    with pytest.raises(FileNotFoundError, match="nope.h5"):
+        train(missing, tmp_path / "run", tiny_config(), _quick(tmp_path))
+    garbage = tmp_path / "garbage.h5"
+    garbage.write_bytes(b"this is not HDF5")
+    with pytest.raises(ValueError, match="garbage.h5"):
+        train(garbage, tmp_path / "run", tiny_config(), _quick(tmp_path))
+    one = make_dataset(tmp_path / "one.h5", episodes=1)
+    with pytest.raises(ValueError, match="one.h5.*at least 2"):
+        train(one, tmp_path / "run", tiny_config(), _quick(tmp_path))
+    assert issubclass(DatasetError, ValueError)
+
+
+def test_cli_reports_a_missing_file(tmp_path, capsys):
+    rc = cli.main(["train", "--data", str(tmp_path / "absent.h5"), "--out", str(tmp_path / "run"), "--preset", "tiny"])
+    assert rc == 2 and "absent.h5" in capsys.readouterr().err
+
+
+def test_resuming_on_another_data_set_is_refused(first_run, tmp_path, other_scene_h5, make_dataset):
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run[0], run_dir)
+    with pytest.raises(ValueError, match=r"other.h5.*scene 'other'"):
+        train(other_scene_h5, run_dir, tiny_config(), _quick(tmp_path))
+    same_scene = make_dataset(tmp_path / "changed.h5", seed=5)
+    with pytest.raises(ValueError, match=r"changed.h5.*differs"):
+        train(same_scene, run_dir, tiny_config(), _quick(tmp_path))

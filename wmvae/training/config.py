@@ -1,0 +1,112 @@
+"""Training hyperparameters: :class:`TrainConfig` and the per-preset schedules.
+
+The world model's sizes are in :mod:`wmvae.presets`; how long and how fast each stage
+trains is here. Every field's ``help`` is its documentation and its ``wmvae train`` option
+(``epochs`` -> ``--epochs``). Defaults follow DINO-WM where it has one (AdamW 5e-4 for the
+predictor and action encoder, Adam 3e-4 for the decoder, batch 32, 100 epochs, 90/10 split).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from wmvae.config import doc
+
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+@dataclass
+class TrainConfig:
+    """How the three stages (transition model, novelty VAE, decoder) are trained."""
+
+    seed: int = doc("seed of the split, the initialisation, the batch order and dropout", 0)
+    epochs: int = doc("epochs of the transition model (ViT predictor + action encoder)", 100)
+    vae_epochs: int = doc("epochs of the novelty VAE (0: same as --epochs)", 0)
+    decoder_epochs: int = doc("epochs of the visualisation decoder (0: same as --epochs)", 0)
+    batch_size: int = doc("samples per optimisation step, in every stage", 32)
+    lr: float = doc("AdamW learning rate of the predictor and action encoder (DINO-WM: 5e-4)", 5e-4)
+    weight_decay: float = doc("AdamW weight decay of the predictor (PyTorch's default, as DINO-WM)", 0.01)
+    vae_lr: float = doc("Adam learning rate of the novelty VAE", 1e-3)
+    decoder_lr: float = doc("Adam learning rate of the decoder (DINO-WM: 3e-4)", 3e-4)
+    grad_clip: float = doc("clip the gradient norm of every step to this (0: no clipping, as DINO-WM)", 0.0)
+    val_fraction: float = doc("fraction of episodes held out for validation (at least one episode)", 0.1)
+    rollout_horizon: int = doc("model steps of the open-loop validation rollout (cut to what the episodes allow)", 5)
+    precision: str = doc(
+        "matmul precision of training: float32, bfloat16 (autocast; on a CPU only with AMX/avx512_bf16), "
+        "or auto (bfloat16 where the device runs it natively, else float32)",
+        "float32",
+    )
+    encode_precision: str = doc(
+        "precision of encoding the latent cache: float32, bfloat16 or auto (bfloat16 on AMX/avx512_bf16 CPUs "
+        "if a sample of latents differs from float32 by < 1e-2 relative, else float32)",
+        "auto",
+    )
+    encode_batch_size: int = doc("images per encoder call when the latent cache is built", 32)
+    device: str = doc("torch device to train on: cpu, cuda, cuda:N, or auto (cuda when available)", "auto")
+    val_rollouts: int = doc("validation windows of the open-loop rollout metric (evenly spaced)", 128)
+    cache_dir: str = doc("latent cache directory (empty: $WMVAE_CACHE, else ~/.cache/wmvae/latents)", "")
+    threads: int = doc("torch intra-op threads (0: torch's default)", 0)
+    progress: bool = doc("show tqdm progress bars", True)
+    novelty_ood_low: float = doc("smallest |normalised action| per dimension of the out-of-distribution probe", 5.0)
+    novelty_ood_high: float = doc("largest |normalised action| per dimension of the out-of-distribution probe", 10.0)
+    novelty_samples: int = doc("at most this many latents per group in the novelty report", 256)
+    novelty_other_data: str = doc(
+        "HDF5 data set of another scene for the novelty report's other-scene group (empty: synthetic "
+        "images derived from the validation frames: colour-inverted, patch-shuffled and noise)",
+        "",
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("vae_epochs", "decoder_epochs", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "vae_lr", "decoder_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ValueError("weight_decay and grad_clip must be non-negative")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("precision", "encode_precision"):
+            if getattr(self, name) not in PRECISIONS:
+                raise ValueError(f"{name} must be one of {PRECISIONS}, got {getattr(self, name)!r}")
+        if not 0 < self.novelty_ood_low <= self.novelty_ood_high:
+            raise ValueError("need 0 < novelty_ood_low <= novelty_ood_high")
+
+    @property
+    def stage_epochs(self) -> dict[str, int]:
+        """Epochs of each stage, keyed by checkpoint part."""
+        return {
+            "transition": self.epochs,
+            "vae": self.vae_epochs or self.epochs,
+            "decoder": self.decoder_epochs or self.epochs,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# Per-preset schedules: overrides of the TrainConfig defaults (which are DINO-WM's).
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    # Seconds on the tiny synthetic data of the tests.
+    "tiny": dict(epochs=2, batch_size=8, rollout_horizon=3, novelty_samples=64, encode_batch_size=16, lr=1e-3),
+    # The paper's Granular size (100 x 20) in under 20 minutes on 2 CPU cores; see
+    # benchmarks/bench_training.py for the measurement behind these numbers.
+    "cpu": dict(epochs=40, vae_epochs=40, decoder_epochs=20, batch_size=32),
+    # DINO-WM's schedule, for a GPU.
+    "paper": dict(epochs=100, batch_size=32),
+}
+
+
+def train_preset(name: str) -> TrainConfig:
+    """The training schedule of preset ``name`` (tiny, cpu or paper)."""
+    try:
+        overrides = TRAIN_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(TRAIN_PRESETS)}") from None
+    return TrainConfig(**overrides)

@@ -1,0 +1,166 @@
+"""The novelty report: does the VAE score flag what the world model was not trained on?
+
+The paper's premise is that the VAE reconstruction error L_r (eq. 3) is low on latents like
+the training data and high elsewhere, so that adding ``w * sum L_r`` to the planning cost
+(eq. 4) keeps plans in distribution. The report scores four groups of latents:
+
+    validation      encoded frames of the held-out episodes (in distribution, never trained on)
+    predicted_id    one-step predictions from validation frames under their recorded actions
+    predicted_ood   one-step predictions from the same frames under out-of-distribution actions:
+                    each normalised action dimension +-U(low, high) (default 5 to 10 training
+                    standard deviations), far outside the training action range
+    other_scene     encoded frames of another scene: a given data set, or else synthetic images
+                    made from the validation frames (a third each: colour-inverted, shuffled on
+                    the encoder's patch grid, and uniform noise)
+
+and reports AUROC(validation vs predicted_ood) and AUROC(validation vs other_scene): the
+probability that a random latent of the second group scores higher than one of the first
+(1.0 = perfectly separated, 0.5 = chance). AUROC(validation vs predicted_id) is the
+false-alarm side: near 0.5 means in-distribution predictions are not flagged.
+
+    RUN_DIR/novelty_report.json
+    RUN_DIR/novelty_hist.png
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import rankdata
+
+from wmvae.training.report import _pyplot, _savefig, finite_or_none
+
+REPORT_FILE = "novelty_report.json"
+HIST_FILE = "novelty_hist.png"
+
+GROUPS = ("validation", "predicted_id", "predicted_ood", "other_scene")
+
+
+def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
+    """Area under the ROC curve of scores where ``positives`` should be higher.
+
+    Equals the Mann-Whitney U statistic / (n_neg * n_pos): P(pos > neg) + P(pos == neg) / 2,
+    computed from mid-ranks so that ties count half.
+    """
+    neg = np.asarray(negatives, dtype=np.float64).ravel()
+    pos = np.asarray(positives, dtype=np.float64).ravel()
+    if neg.size == 0 or pos.size == 0:
+        return float("nan")
+    ranks = rankdata(np.concatenate([neg, pos]))
+    rank_sum_pos = ranks[neg.size :].sum()
+    u = rank_sum_pos - pos.size * (pos.size + 1) / 2.0
+    return float(u / (neg.size * pos.size))
+
+
+def synthetic_other_scene(images: np.ndarray, grid: int, seed: int) -> tuple[np.ndarray, list[str]]:
+    """Images unlike any training frame, made from ``images`` (B, H, W, 3) uint8.
+
+    A third each (in order): colour-inverted (255 - x: same layout, other colours), shuffled
+    on a grid x grid block grid (same colours, scrambled layout; ``grid`` is the encoder's
+    patch grid so each token sees foreign neighbours) and uniform noise. Returns the images
+    (B, H, W, 3) and one kind name per image.
+    """
+    rng = np.random.default_rng(seed)
+    b, h, w, _ = images.shape
+    out = np.empty_like(images)
+    kinds: list[str] = []
+    for i in range(b):
+        kind = ("inverted", "patch_shuffled", "noise")[i % 3]
+        if kind == "inverted":
+            out[i] = 255 - images[i]
+        elif kind == "patch_shuffled":
+            bh, bw = max(h // grid, 1), max(w // grid, 1)
+            gh, gw = h // bh, w // bw
+            crop = images[i, : gh * bh, : gw * bw]
+            blocks = crop.reshape(gh, bh, gw, bw, 3).transpose(0, 2, 1, 3, 4).reshape(gh * gw, bh, bw, 3)
+            blocks = blocks[rng.permutation(gh * gw)]
+            shuffled = blocks.reshape(gh, gw, bh, bw, 3).transpose(0, 2, 1, 3, 4).reshape(gh * bh, gw * bw, 3)
+            out[i] = images[i]
+            out[i, : gh * bh, : gw * bw] = shuffled
+        else:
+            out[i] = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+        kinds.append(kind)
+    return out, kinds
+
+
+def ood_actions(shape: tuple[int, ...], low: float, high: float, rng: np.random.Generator) -> np.ndarray:
+    """Normalised actions with every entry +-U(low, high): far outside the training range."""
+    magnitude = rng.uniform(low, high, size=shape)
+    sign = rng.choice(np.array([-1.0, 1.0]), size=shape)
+    return (magnitude * sign).astype(np.float32)
+
+
+def summarize(scores: np.ndarray) -> dict[str, Any]:
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    if s.size == 0:
+        return {"n": 0}
+    q = np.percentile(s, [5, 50, 95])
+    return {
+        "n": int(s.size),
+        "mean": finite_or_none(s.mean()),
+        "std": finite_or_none(s.std()),
+        "p05": finite_or_none(q[0]),
+        "median": finite_or_none(q[1]),
+        "p95": finite_or_none(q[2]),
+    }
+
+
+def plot_histogram(groups: dict[str, np.ndarray], path: str | Path, *, title: str = "") -> Path:
+    """Overlaid histograms of log10 novelty scores of every group."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    values = {k: np.log10(np.clip(np.asarray(v, dtype=np.float64), 1e-12, None)) for k, v in groups.items() if len(v)}
+    if values:
+        lo = min(v.min() for v in values.values())
+        hi = max(v.max() for v in values.values())
+        bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 40)
+        for name, v in values.items():
+            ax.hist(v, bins=bins, alpha=0.45, label=f"{name} (n={v.size})", density=True)
+        ax.legend(fontsize=8)
+    ax.set_xlabel("log10 VAE novelty score L_r")
+    ax.set_ylabel("density")
+    if title:
+        ax.set_title(title, fontsize=9)
+    path = Path(path)
+    _savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
+def write_report(run_dir: str | Path, groups: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, Any]:
+    """Write novelty_report.json and novelty_hist.png for score ``groups``; returns the report."""
+    run_dir = Path(run_dir)
+    info = dict(info)
+    kinds = info.pop("other_scene_kinds", None)
+    val = groups["validation"]
+    report: dict[str, Any] = {
+        "groups": {name: summarize(scores) for name, scores in groups.items()},
+        "auroc": {
+            "validation_vs_predicted_ood": finite_or_none(auroc(val, groups["predicted_ood"])),
+            "validation_vs_other_scene": finite_or_none(auroc(val, groups["other_scene"])),
+            "validation_vs_predicted_id": finite_or_none(auroc(val, groups["predicted_id"])),
+        },
+        **info,
+    }
+    if kinds is not None:
+        kinds = np.asarray(kinds)
+        other = np.asarray(groups["other_scene"])
+        report["auroc_other_scene_by_kind"] = {
+            str(k): finite_or_none(auroc(val, other[kinds == k])) for k in sorted(set(kinds.tolist()))
+        }
+    tmp = run_dir / f"{REPORT_FILE}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, run_dir / REPORT_FILE)
+    a = report["auroc"]
+    title = (
+        f"AUROC val vs OOD actions {a['validation_vs_predicted_ood'] or float('nan'):.3f}, "
+        f"val vs other scene {a['validation_vs_other_scene'] or float('nan'):.3f}"
+    )
+    if info.get("encoder_is_random"):
+        title += "\n(random-init encoder, not pretrained DINOv2)"
+    plot_histogram(groups, run_dir / HIST_FILE, title=title)
+    return report

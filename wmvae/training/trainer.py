@@ -1,0 +1,671 @@
+"""Training of the world model in three stages on one data set, resumable by epoch.
+
+1. ``transition``: the ViT predictor with its action encoder, one-step teacher forcing on
+   windows of H model steps, MSE on the visual channels against detached targets (DINO-WM),
+   AdamW.
+2. ``vae``: the novelty VAE on the training latents (reconstruction MSE + beta * KL), after
+   standardising its input with their per-channel statistics. ``novelty_train_mean`` is its
+   mean score on those latents.
+3. ``decoder``: the visualisation decoder on detached latents against the frames resized to
+   the encoder's image size and normalised (mean 0.5, std 0.5), Adam.
+
+The encoder is frozen: its latents come from :mod:`wmvae.training.cache`, computed once per
+data set and encoder. Each stage writes its checkpoint part (:func:`wmvae.checkpoint.save_part`)
+and its resumable state after every epoch, so a re-run continues from the last finished epoch
+of each stage. The run directory::
+
+    RUN_DIR/config.json, transition/vae/decoder.safetensors   the checkpoint (wmvae.checkpoint)
+    RUN_DIR/metrics.jsonl, curves.png, val_rollout.png         see wmvae.training.report
+    RUN_DIR/novelty_report.json, novelty_hist.png              see wmvae.training.novelty
+    RUN_DIR/train_summary.json                                 wall times, cache, final metrics
+    RUN_DIR/training/run.json, <stage>.pt                      see wmvae.training.state
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from wmvae.checkpoint import CONFIG_FILE, save_config, save_part
+from wmvae.config import WorldModelConfig
+from wmvae.training import novelty as novelty_mod
+from wmvae.training.cache import CacheInfo, autocast_context, cached_latents, cpu_has_bf16
+from wmvae.training.config import TrainConfig
+from wmvae.training.data import TrainingData, open_training_data
+from wmvae.training.report import STRIP_FILE, MetricsLog, finite_or_none, plot_curves, save_strip, CURVES_FILE
+from wmvae.training.state import StageState, load_stage, read_run_info, save_stage, write_run_info
+from wmvae.training.windows import (
+    EpisodeSplit,
+    action_stats,
+    gather_rollouts,
+    gather_windows,
+    max_rollout_steps,
+    split_episodes,
+    step_actions,
+    window_starts,
+)
+from wmvae.world_model import WorldModel
+
+log = logging.getLogger(__name__)
+
+STAGES = ("transition", "vae", "decoder")
+SUMMARY_FILE = "train_summary.json"
+# Config fields the trainer fills in from the data and the encoder; the rest is the architecture.
+DERIVED_FIELDS = (
+    "scene",
+    "action_dim",
+    "latent_shape",
+    "encoder_weights_source",
+    "encoder_weights_sha256",
+    "action_mean",
+    "action_std",
+    "action_low",
+    "action_high",
+    "novelty_train_mean",
+    "data_sha256",
+)
+# Changing these on resume would change the split, and with it the action statistics.
+RESUME_FIXED_TRAIN_FIELDS = ("seed", "val_fraction")
+EVAL_CHUNK = 64
+PLOT_EVERY_SECONDS = 60.0
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` did."""
+
+    run_dir: Path
+    config: WorldModelConfig
+    epochs_run: dict[str, list[int]]
+    stage_seconds: dict[str, float]
+    cache: CacheInfo
+    novelty: dict[str, Any]
+    final_metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def architecture(config: WorldModelConfig) -> dict[str, Any]:
+    """The parts of ``config`` that fix the trained modules' shapes and meaning.
+
+    The encoder's ``weights`` string is left out: its identity is compared by sha256 instead,
+    so a moved weights file still resumes.
+    """
+    data = config.to_dict()
+    for name in DERIVED_FIELDS + ("format_version",):
+        data.pop(name, None)
+    data["encoder"] = {k: v for k, v in data["encoder"].items() if k != "weights"}
+    return data
+
+
+def _diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}: {va!r} -> {vb!r}")
+    return out
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """'float32' or 'bfloat16' for ``precision`` on ``device`` (auto: bf16 where native)."""
+    native = cpu_has_bf16() if device.type == "cpu" else (device.type == "cuda" and torch.cuda.is_bf16_supported())
+    if precision == "auto":
+        return "bfloat16" if native else "float32"
+    if precision == "bfloat16" and not native:
+        raise ValueError(f"precision=bfloat16 needs native bf16 on {device} (AMX / avx512_bf16 on a CPU); use float32")
+    return precision
+
+
+def _stage_seed(seed: int, stage: str) -> int:
+    # Each stage starts from its own seed, so a stage's result does not depend on how many
+    # random numbers an earlier stage (or an earlier, interrupted run) drew.
+    return (int(seed) * 1_000_003 + 7919 * (STAGES.index(stage) + 1)) % (2**63 - 1)
+
+
+def _batched(fn: Callable[[slice], torch.Tensor], n: int, chunk: int = EVAL_CHUNK) -> torch.Tensor:
+    return torch.cat([fn(slice(i, min(i + chunk, n))) for i in range(0, n, chunk)])
+
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    """``min(n, k)`` evenly spaced indices of ``range(n)``: deterministic, spread over episodes."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
+
+class _Run:
+    """One invocation of :func:`train`: the data, the model and the shared bookkeeping."""
+
+    def __init__(self, data: TrainingData, run_dir: Path, model: WorldModel, tc: TrainConfig, device: torch.device, precision: str):
+        self.data = data
+        self.run_dir = run_dir
+        self.model = model
+        self.tc = tc
+        self.device = device
+        self.precision = precision
+        self.metrics = MetricsLog(run_dir)
+        self.epochs_run: dict[str, list[int]] = {s: [] for s in STAGES}
+        self.stage_seconds: dict[str, float] = {}
+
+    def fit(
+        self,
+        stage: str,
+        module: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        epochs: int,
+        num_items: int,
+        step: Callable[[torch.Tensor], dict[str, torch.Tensor]],
+        validate: Callable[[], dict[str, Any]],
+        on_start: Callable[[], None] | None = None,
+    ) -> None:
+        """Train ``module`` for epochs ``(done, epochs]`` on ``num_items`` shuffled items.
+
+        ``step(indices)`` returns a dict of losses with ``"loss"`` to minimise; ``validate()``
+        returns the epoch's validation metrics (run in eval mode, without gradients).
+        ``on_start`` runs once when the stage starts from scratch (not on resume).
+        """
+        tc = self.tc
+        shuffle = torch.Generator().manual_seed(_stage_seed(tc.seed, stage))
+        state = load_stage(self.run_dir, stage)
+        done = 0
+        if state is not None:
+            module.load_state_dict(state.module)
+            optimizer.load_state_dict(state.optimizer)
+            torch.set_rng_state(state.torch_rng)
+            shuffle.set_state(state.shuffle_rng)
+            done = state.epoch
+        else:
+            torch.manual_seed(_stage_seed(tc.seed, stage))
+            if on_start is not None:
+                on_start()
+        if done >= epochs:
+            log.info("%s: %d epochs already trained (asked for %d); nothing to do", stage, done, epochs)
+            module.eval()
+            return
+        if done:
+            log.info("%s: resuming after epoch %d of %d", stage, done, epochs)
+        steps_per_epoch = math.ceil(num_items / tc.batch_size)
+        bar = tqdm(
+            total=(epochs - done) * steps_per_epoch,
+            desc=f"{stage} epoch {done + 1}/{epochs}",
+            unit="step",
+            disable=not tc.progress,
+            dynamic_ncols=True,
+        )
+        t_stage = last_plot = time.perf_counter()
+        for epoch in range(done + 1, epochs + 1):
+            bar.set_description(f"{stage} epoch {epoch}/{epochs}")
+            module.train()
+            t0 = time.perf_counter()
+            sums: dict[str, float] = defaultdict(float)
+            order = torch.randperm(num_items, generator=shuffle)
+            for idx in order.split(tc.batch_size):
+                with autocast_context(self.precision, self.device):
+                    losses = step(idx)
+                optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                if tc.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(module.parameters(), tc.grad_clip)
+                optimizer.step()
+                for key, value in losses.items():
+                    sums[key] += float(value.detach()) * len(idx)
+                bar.set_postfix(loss=f"{float(losses['loss'].detach()):.4g}")
+                bar.update(1)
+            train_seconds = time.perf_counter() - t0
+            module.eval()
+            with torch.no_grad(), autocast_context(self.precision, self.device):
+                val = validate()
+            record = {
+                "stage": stage,
+                "epoch": epoch,
+                **{f"train_{k}" if k != "loss" else "train_loss": v / num_items for k, v in sums.items()},
+                **val,
+                "train_seconds": round(train_seconds, 3),
+                "epoch_seconds": round(time.perf_counter() - t0, 3),
+                "samples_per_second": round(num_items / max(train_seconds, 1e-9), 2),
+                "precision": self.precision,
+            }
+            self.metrics.append(record)
+            save_part(self.model, self.run_dir, stage)
+            save_stage(
+                self.run_dir,
+                stage,
+                StageState(epoch, module.state_dict(), optimizer.state_dict(), torch.get_rng_state(), shuffle.get_state()),
+            )
+            self.epochs_run[stage].append(epoch)
+            if time.perf_counter() - last_plot > PLOT_EVERY_SECONDS:
+                # Drawing costs about a second: refresh the curves now and then, and at the end.
+                plot_curves(self.metrics.records(), self.run_dir / CURVES_FILE)
+                last_plot = time.perf_counter()
+            bar.set_postfix(loss=f"{record['train_loss']:.4g}", val=_short(val))
+        bar.close()
+        plot_curves(self.metrics.records(), self.run_dir / CURVES_FILE)
+        self.stage_seconds[stage] = round(time.perf_counter() - t_stage, 2)
+        module.eval()
+
+
+def _short(val: dict[str, Any]) -> str:
+    for key, value in val.items():
+        if isinstance(value, float):
+            return f"{key}={value:.4g}"
+    return ""
+
+
+def _check_resume(run_dir: Path, data: TrainingData, config: WorldModelConfig, tc: TrainConfig) -> dict[str, Any] | None:
+    """Refuse to continue a run on another data set, architecture or split."""
+    info = read_run_info(run_dir)
+    if info is None:
+        if (run_dir / CONFIG_FILE).is_file():
+            raise ValueError(
+                f"{run_dir} holds a checkpoint that was not written by 'wmvae train' (no training/run.json); "
+                "choose another --out"
+            )
+        return None
+    started = f"run {run_dir} was started on {info.get('data_path')!r}"
+    if info.get("scene") != data.scene:
+        raise ValueError(
+            f"data set {data.path} is from scene {data.scene!r}, but {started} (scene {info.get('scene')!r}); "
+            "use the original data set or a new --out"
+        )
+    if info.get("data_sha256") != data.sha256:
+        raise ValueError(
+            f"data set {data.path} (content sha256 {data.sha256[:12]}) differs from the one {started} "
+            f"(sha256 {str(info.get('data_sha256'))[:12]}); use the original data set or a new --out"
+        )
+    changed = _diff(info.get("architecture", {}), architecture(config))
+    if changed:
+        raise ValueError(f"{run_dir}: the world-model config differs from the run's ({'; '.join(changed)}); use a new --out")
+    old_train = info.get("train", {})
+    for name in RESUME_FIXED_TRAIN_FIELDS:
+        if name in old_train and old_train[name] != getattr(tc, name):
+            raise ValueError(f"{run_dir}: {name} was {old_train[name]!r} when the run started, now {getattr(tc, name)!r}; use a new --out")
+    others = [d for d in _diff(old_train, tc.to_dict()) if not d.split(":")[0].endswith("epochs")]
+    if others:
+        log.warning("resuming %s with changed training settings: %s", run_dir, "; ".join(others))
+    return info
+
+
+def train(
+    data_path: str | Path,
+    run_dir: str | Path,
+    config: WorldModelConfig,
+    train_config: TrainConfig,
+    *,
+    preset: str = "",
+    encoder: torch.nn.Module | None = None,
+) -> TrainResult:
+    """Train (or resume) a world model on ``data_path`` into ``run_dir``; see the module docstring.
+
+    ``config`` gives the architecture (its scene, action_dim, action statistics and data hash
+    are filled in from the data); ``encoder`` replaces the one the config names (tests).
+    Raises FileNotFoundError / ValueError, naming the file, for a missing or malformed data
+    set and for a data set other than the one the run was started on.
+    """
+    t_start = time.perf_counter()
+    tc = train_config
+    run_dir = Path(run_dir)
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    device = resolve_device(tc.device)
+    precision = resolve_precision(tc.precision, device)
+    config = dataclasses.replace(config)
+    with open_training_data(data_path) as data:
+        config.scene = data.scene
+        config.action_dim = int(data.actions.shape[-1])
+        config = WorldModelConfig.from_dict(config.to_dict())  # re-validate, deep copy
+        previous = _check_resume(run_dir, data, config, tc)
+
+        torch.manual_seed(tc.seed)
+        model = WorldModel.build(config, device=device, encoder=encoder)
+        config = model.config
+        if previous is not None and previous.get("encoder_weights_sha256") not in (None, config.encoder_weights_sha256):
+            raise ValueError(
+                f"{run_dir}: the encoder weights ({config.encoder_weights_source}) differ from the ones the run "
+                f"was started with ({previous.get('encoder_weights_source')}); use a new --out"
+            )
+        if getattr(model.encoder, "is_random", False):
+            log.warning("training on a RANDOM-INIT encoder (%s): not pretrained DINOv2; recorded in the checkpoint", config.encoder_weights_source)
+
+        frames = data.num_frames
+        split = split_episodes(data.num_episodes, tc.val_fraction, tc.seed)
+        mean, std = action_stats(data.actions, split.train, config.frameskip)
+        model.set_action_stats(mean.to(device), std.to(device))
+        if data.action_low is not None and data.action_high is not None:
+            model.set_action_bounds(list(data.action_low), list(data.action_high))
+        config.data_sha256 = data.sha256
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        info = {
+            "data_path": str(data.path),
+            "data_sha256": data.sha256,
+            "scene": data.scene,
+            "preset": preset or (previous or {}).get("preset", ""),
+            "architecture": architecture(config),
+            "world_model": config.to_dict(),
+            "train": tc.to_dict(),
+            "encoder_weights_sha256": config.encoder_weights_sha256,
+            "encoder_weights_source": config.encoder_weights_source,
+            "split": {"train": split.train.tolist(), "val": split.val.tolist()},
+            "novelty_train_mean": config.novelty_train_mean,
+        }
+        write_run_info(run_dir, info)
+
+        latents, cache_info = cached_latents(
+            model.encoder,
+            data.images,
+            data_sha256=data.sha256,
+            cache_dir=tc.cache_dir or None,
+            precision=tc.encode_precision,
+            batch_size=tc.encode_batch_size,
+            progress=tc.progress,
+        )
+        if tuple(latents.shape[2:]) != model.latent_shape or latents.shape[:2] != (data.num_episodes, frames):
+            raise ValueError(f"cached latents {cache_info.path} have shape {tuple(latents.shape)}, not this data set's")
+        latents = latents.to(device)
+        acts = torch.as_tensor(step_actions(data.actions, config.frameskip), dtype=torch.float32, device=device)
+        acts = model.normalize_actions(acts)  # (E, T-F, A)
+        save_config(config, run_dir)
+
+        run = _Run(data, run_dir, model, tc, device, precision)
+        epochs = tc.stage_epochs
+        _train_transition(run, latents, acts, split, epochs["transition"])
+        _train_vae(run, latents, split, epochs["vae"], info)
+        images = _Targets(data, model)
+        _train_decoder(run, latents, images, split, epochs["decoder"])
+        save_config(config, run_dir)
+
+        horizon = min(tc.rollout_horizon, max_rollout_steps(frames, config.history, config.frameskip))
+        _write_strip(run, latents, acts, images, split, horizon)
+        novelty = _novelty_report(run, latents, acts, images, split)
+        if not (run_dir / CURVES_FILE).is_file():
+            plot_curves(run.metrics.records(), run_dir / CURVES_FILE)
+
+    final = {}
+    for record in run.metrics.records():
+        final[record["stage"]] = record
+    result = TrainResult(
+        run_dir=run_dir,
+        config=config,
+        epochs_run=run.epochs_run,
+        stage_seconds=run.stage_seconds,
+        cache=cache_info,
+        novelty=novelty,
+        final_metrics=final,
+        seconds=round(time.perf_counter() - t_start, 2),
+    )
+    _write_summary(result, tc, precision, device)
+    return result
+
+
+def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit, epochs: int) -> None:
+    model, tc, cfg = run.model, run.tc, run.model.config
+    h, f = cfg.history, cfg.frameskip
+    frames = latents.shape[1]
+    train_idx = window_starts(split.train, frames, h, f)
+    val_idx = window_starts(split.val, frames, h, f)
+    horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
+    roll_idx = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
+    roll_idx = roll_idx[_subsample(len(roll_idx), tc.val_rollouts)]
+    transition = model.transition
+
+    def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        z, a, target = gather_windows(latents, acts, train_idx[idx.numpy()], h, f)
+        return {"loss": transition_loss(transition, z, a, target)}
+
+    def validate() -> dict[str, Any]:
+        def one_step(s: slice) -> torch.Tensor:
+            z, a, target = gather_windows(latents, acts, val_idx[s], h, f)
+            return (transition(z, a).float() - target).pow(2).mean(dim=(1, 2, 3))
+
+        def rollout(s: slice) -> torch.Tensor:
+            zh, past, a, target = gather_rollouts(latents, acts, roll_idx[s], h, f, horizon)
+            return (model.rollout(zh, a, past).float() - target).pow(2).mean(dim=(2, 3))  # (B, K)
+
+        one = _batched(one_step, len(val_idx)).mean()
+        roll = _batched(rollout, len(roll_idx)).mean(0)
+        return {
+            "val_one_step_mse": float(one),
+            "val_rollout_mse": [round(float(v), 6) for v in roll],
+            "val_rollout_mse_last": float(roll[-1]),
+        }
+
+    optimizer = torch.optim.AdamW(transition.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate)
+
+
+def _train_vae(run: _Run, latents: torch.Tensor, split: EpisodeSplit, epochs: int, info: dict[str, Any]) -> None:
+    model, tc = run.model, run.tc
+    n, d = model.latent_shape
+    train_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
+    val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)
+    vae = model.vae
+
+    def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return vae.loss(train_z[idx.to(train_z.device)])
+
+    def validate() -> dict[str, Any]:
+        recon = _batched(lambda s: vae.loss(val_z[s])["recon"].reshape(1).float(), len(val_z)).mean()
+        score = _batched(lambda s: vae.score(val_z[s]).float(), len(val_z)).mean()
+        return {"val_recon": float(recon), "val_score": float(score)}
+
+    optimizer = torch.optim.Adam(vae.parameters(), lr=tc.vae_lr)
+    run.fit("vae", vae, optimizer, epochs, len(train_z), step, validate, on_start=lambda: vae.set_input_stats(train_z))
+    with torch.no_grad():
+        train_score = _batched(lambda s: vae.score(train_z[s]).float(), len(train_z)).mean()
+    model.config.novelty_train_mean = float(train_score)
+    info["novelty_train_mean"] = model.config.novelty_train_mean
+    write_run_info(run.run_dir, info)
+    save_config(model.config, run.run_dir)
+
+
+class _Targets:
+    """Frames resized to the encoder's image size, uint8 (E, T, 3, S, S), loaded per episode on demand.
+
+    They are the decoder's targets; they use the encoder's own resize (centre crop, antialiased
+    bilinear) so the decoder learns to draw exactly what the encoder saw.
+    """
+
+    def __init__(self, data: TrainingData, model: WorldModel) -> None:
+        self.data = data
+        self.encoder = model.encoder
+        self._episodes: dict[int, torch.Tensor] = {}
+
+    def episode(self, e: int) -> torch.Tensor:
+        if e not in self._episodes:
+            frames = np.asarray(self.data.images[e])
+            with torch.no_grad():
+                x = self.encoder.preprocess(frames).float()  # (T, 3, S, S) normalised
+            self._episodes[e] = ((x * 0.5 + 0.5) * 255.0).round().clamp(0, 255).to(torch.uint8).cpu()
+        return self._episodes[e]
+
+    def stack(self, episodes: np.ndarray) -> torch.Tensor:
+        """uint8 (len(episodes) * T, 3, S, S)."""
+        return torch.cat([self.episode(int(e)) for e in episodes])
+
+
+def _normalise(images_u8: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """uint8 (B, 3, S, S) -> float (B, 3, S, S) with mean 0.5 and std 0.5 (DINO-WM's normalisation)."""
+    return (images_u8.to(device, torch.float32) / 255.0 - 0.5) / 0.5
+
+
+def transition_loss(transition: torch.nn.Module, z: torch.Tensor, actions: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """One-step teacher forcing: z (B, H, N, D), normalised actions (B, H, A), targets (B, H, N, D).
+
+    The predictor's output is already cut to the D visual channels (the action channels are
+    not predicted); the target is detached, as the encoder is frozen.
+    """
+    return F.mse_loss(transition(z, actions).float(), target.detach().float())
+
+
+def decoder_loss(decoder: torch.nn.Module, z: torch.Tensor, images_u8: torch.Tensor) -> torch.Tensor:
+    """Pixel MSE of decoding detached latents (B, N, D) against uint8 frames (B, 3, S, S)."""
+    target = _normalise(images_u8, z.device)
+    return F.mse_loss(decoder(z.detach()).float(), target)
+
+
+def _train_decoder(run: _Run, latents: torch.Tensor, targets: _Targets, split: EpisodeSplit, epochs: int) -> None:
+    model, tc, device = run.model, run.tc, run.device
+    n, d = model.latent_shape
+    state = load_stage(run.run_dir, "decoder")
+    if state is not None and state.epoch >= epochs:
+        # Done already: skip reading and resizing the images.
+        model.decoder.load_state_dict(state.module)
+        model.decoder.eval()
+        return
+    train_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
+    val_sel = _subsample(len(split.val) * latents.shape[1], 256)
+    val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)[torch.as_tensor(val_sel, device=latents.device)]
+    train_x = targets.stack(split.train)
+    val_x = targets.stack(split.val)[torch.as_tensor(val_sel)]
+    decoder = model.decoder
+
+    def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"loss": decoder_loss(decoder, train_z[idx.to(train_z.device)], train_x[idx])}
+
+    def validate() -> dict[str, Any]:
+        mse = _batched(lambda s: (decoder(val_z[s]).float() - _normalise(val_x[s], device)).pow(2).mean(dim=(1, 2, 3)), len(val_z))
+        return {"val_pixel_mse": float(mse.mean())}
+
+    optimizer = torch.optim.Adam(decoder.parameters(), lr=tc.decoder_lr)
+    run.fit("decoder", decoder, optimizer, epochs, len(train_z), step, validate)
+
+
+@torch.no_grad()
+def _write_strip(run: _Run, latents: torch.Tensor, acts: torch.Tensor, targets: _Targets, split: EpisodeSplit, horizon: int) -> None:
+    """Decoded true latents and, under them, the decoded open-loop rollout of the first validation episode."""
+    model, cfg = run.model, run.model.config
+    h, f = cfg.history, cfg.frameskip
+    e = int(split.val[0])
+    index = np.array([[e, 0]])
+    zh, past, a, _ = gather_rollouts(latents, acts, index, h, f, horizon)
+    pred = model.rollout(zh, a, past)[0]  # (K, N, D)
+    t = np.arange(h + horizon) * f
+    true_z = latents[e, torch.as_tensor(t, device=latents.device)]
+    decoded_true = model.decode(true_z).cpu().numpy()
+    decoded_pred = model.decode(pred).cpu().numpy()
+    frames = targets.episode(e)[torch.as_tensor(t)].permute(0, 2, 3, 1).numpy()
+    save_strip(
+        frames,
+        decoded_true,
+        decoded_pred,
+        run.run_dir / STRIP_FILE,
+        history=h,
+        title=f"validation episode {e}: open-loop rollout of {horizon} model steps (frameskip {f})",
+    )
+
+
+@torch.no_grad()
+def _novelty_report(
+    run: _Run, latents: torch.Tensor, acts: torch.Tensor, targets: _Targets, split: EpisodeSplit
+) -> dict[str, Any]:
+    model, tc, cfg = run.model, run.tc, run.model.config
+    h, f = cfg.history, cfg.frameskip
+    n, d = model.latent_shape
+    k = tc.novelty_samples
+    rng = np.random.default_rng(tc.seed + 17)
+    frames = latents.shape[1]
+
+    def score(z: torch.Tensor) -> np.ndarray:
+        return _batched(lambda s: model.novelty(z[s]).float(), len(z)).cpu().numpy()
+
+    val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)
+    val_sel = _subsample(len(val_z), k)
+    windows = window_starts(split.val, frames, h, f)
+    windows = windows[_subsample(len(windows), k)]
+    zh, past, a, _ = gather_rollouts(latents, acts, windows, h, f, 1)
+    pred_id = _batched(lambda s: model.rollout(zh[s], a[s], past[s])[:, 0], len(windows))
+    ood = torch.as_tensor(novelty_mod.ood_actions(tuple(a.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a.device)
+    pred_ood = _batched(lambda s: model.rollout(zh[s], ood[s], past[s])[:, 0], len(windows))
+
+    other_info: dict[str, Any]
+    if tc.novelty_other_data:
+        with open_training_data(tc.novelty_other_data) as other:
+            per_episode = max(1, math.ceil(k / other.num_episodes))
+            imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
+            other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
+        other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
+        kinds = None
+    else:
+        # No second scene given: images no training frame looks like, made from validation frames.
+        e_of = split.val[val_sel // frames]
+        t_of = val_sel % frames
+        raw = np.stack([np.asarray(run.data.images[int(e)])[int(t)] for e, t in zip(e_of, t_of)])
+        imgs, kinds = novelty_mod.synthetic_other_scene(raw, model.encoder.grid, tc.seed)
+        other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
+        other_info = {
+            "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
+            "other_scene_name": "synthetic",
+        }
+    groups = {
+        "validation": score(val_z[torch.as_tensor(val_sel, device=val_z.device)]),
+        "predicted_id": score(pred_id),
+        "predicted_ood": score(pred_ood),
+        "other_scene": score(other_z.to(latents.device)),
+    }
+    ood_scene = model.denormalize_actions(ood).reshape(-1, cfg.frameskip, cfg.action_dim)
+    info: dict[str, Any] = {
+        "scene": cfg.scene,
+        "novelty_train_mean": cfg.novelty_train_mean,
+        "encoder": cfg.encoder.name,
+        "encoder_weights_source": cfg.encoder_weights_source,
+        "encoder_is_random": bool(getattr(model.encoder, "is_random", False)),
+        "ood_normalised_magnitude": [tc.novelty_ood_low, tc.novelty_ood_high],
+        "ood_actions_scene_units": {
+            "min": [round(float(v), 4) for v in ood_scene.amin(dim=(0, 1))],
+            "max": [round(float(v), 4) for v in ood_scene.amax(dim=(0, 1))],
+        },
+        "action_low": cfg.action_low,
+        "action_high": cfg.action_high,
+        "groups_described": {
+            "validation": "encoded frames of the validation episodes",
+            "predicted_id": "one-step predictions from validation frames under their recorded actions",
+            "predicted_ood": "one-step predictions from the same frames under actions of normalised magnitude "
+            f"{tc.novelty_ood_low:g} to {tc.novelty_ood_high:g} per dimension",
+            "other_scene": other_info["other_scene_source"],
+        },
+        **other_info,
+    }
+    if kinds is not None:
+        info["other_scene_kinds"] = kinds
+    return novelty_mod.write_report(run.run_dir, groups, info)
+
+
+def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device: torch.device) -> None:
+    summary = {
+        "seconds": result.seconds,
+        "stage_seconds": result.stage_seconds,
+        "epochs_run": result.epochs_run,
+        "device": str(device),
+        "precision": precision,
+        "threads": torch.get_num_threads(),
+        "cache": dataclasses.asdict(result.cache),
+        "auroc": result.novelty.get("auroc", {}),
+        "novelty_train_mean": result.config.novelty_train_mean,
+        "final_metrics": result.final_metrics,
+        "train_config": tc.to_dict(),
+    }
+    path = result.run_dir / SUMMARY_FILE
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(summary, indent=2, default=finite_or_none))
+    os.replace(tmp, path)
