@@ -9,7 +9,8 @@ An action (x_pick, y_pick, x_place, y_place) grasps the node nearest to the pick
 one lies within ``grasp_radius`` in the table plane; otherwise nothing is grasped), lifts it
 by ``lift_height``, carries it over the place point, lowers it and lets go. The gripper has
 no collision shape: it holds the node through a soft-body anchor, and can therefore be
-placed onto the node directly without disturbing anything.
+placed onto the node directly without disturbing anything. ``step``'s info adds
+``grasped`` (bool).
 
 Workspace: x, y in [-0.25, 0.25] m (the cloth is 0.3 m square).
 

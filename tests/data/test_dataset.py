@@ -238,3 +238,18 @@ def test_data_info_cli(tmp_path, capsys):
     _rewrite(path, lambda f: f["actions"].__setitem__((0, 0, 0), 5.0))
     assert data_main(["info", str(path)]) == 1
     assert "outside" in capsys.readouterr().out
+
+
+def test_partial_held_by_another_writer_is_not_touched(tmp_path):
+    path = tmp_path / "d.h5"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", KILL_SCRIPT, str(path), os.path.dirname(__file__)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "wrote 0"
+        with pytest.raises(DatasetError, match="another process"):
+            DatasetWriter(path, spec())
+        assert (tmp_path / "d.h5.partial").exists()
+    finally:
+        holder.kill()
+        holder.wait()

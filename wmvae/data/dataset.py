@@ -161,6 +161,8 @@ class DatasetWriter:
     def _reopen(self, want: dict) -> None:
         try:
             f = h5py.File(self.partial, "r+")
+        except BlockingIOError:  # HDF5's file lock: another writer holds it
+            raise DatasetError(f"{self.partial} is being written by another process") from None
         except OSError as exc:
             # Killed in the middle of a write: HDF5 files are not crash-safe. Start over.
             self.discarded_partial = f"{self.partial} was unreadable ({exc}); starting over"
