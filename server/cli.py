@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 from pathlib import Path
 
 import torch
@@ -18,11 +19,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``wmvae serve``."""
     d_engine, d_server, d_limits = EngineSettings(), ServerSettings(), Limits()
     parser.add_argument("--checkpoint", action="append", required=True, type=Path, metavar="RUN_DIR",
-                        help="checkpoint directory to serve (repeat for several models; each is named by its scene)")
+                        help="checkpoint directory to serve, or a folder of them (repeat for several; each model is named by its scene)")
     parser.add_argument("--host", default=d_server.host, help="interface to bind (default: loopback only)")
     parser.add_argument("--http-port", type=int, default=d_server.http_port, help="HTTP port (0: any free port)")
     parser.add_argument("--grpc-port", type=int, default=d_server.grpc_port, help="gRPC port (0: any free port)")
-    parser.add_argument("--token-file", type=Path, help="file holding the bearer token every call but the health checks must carry")
+    parser.add_argument("--token-file", type=Path, default=os.environ.get("WMVAE_TOKEN_FILE") or None,
+                        help="file holding the bearer token every call but the health checks must carry "
+                        "(default: $WMVAE_TOKEN_FILE, else no auth)")
     parser.add_argument("--max-batch-samples", type=int, default=d_engine.max_batch_samples,
                         help="sample budget of one world-model batch: the samples of a model's active plans sum to at most this")
     parser.add_argument("--max-queue", type=int, default=d_engine.max_queue,
@@ -52,12 +55,28 @@ def read_token(path: Path) -> str:
     return token
 
 
+def checkpoint_dirs(paths: list[Path]) -> list[Path]:
+    """Each path itself when it is a checkpoint (has config.json), else its checkpoint subfolders."""
+    from wmvae.checkpoint import CONFIG_FILE
+
+    found: list[Path] = []
+    for path in paths:
+        if (path / CONFIG_FILE).is_file() or not path.is_dir():
+            found.append(path)  # a missing one fails in load_checkpoint with a clear message
+            continue
+        runs = sorted(p for p in path.iterdir() if (p / CONFIG_FILE).is_file())
+        if not runs:
+            raise ValueError(f"{path} is neither a checkpoint directory nor a folder of them (no {CONFIG_FILE})")
+        found.extend(runs)
+    return found
+
+
 def load_models(run_dirs: list[Path], device: str, encoder_weights: str | None = None) -> dict:
     """Load every checkpoint, named by its scene; two checkpoints of one scene are an error."""
     from wmvae.checkpoint import load_checkpoint
 
     models, origin = {}, {}
-    for run_dir in run_dirs:
+    for run_dir in checkpoint_dirs(run_dirs):
         model = load_checkpoint(run_dir, device=device, encoder_weights=encoder_weights)
         name = model.config.scene
         if name in models:
@@ -83,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     )
     settings = ServerSettings(
         host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
-        token=read_token(args.token_file) if args.token_file else None,
+        token=read_token(Path(args.token_file)) if args.token_file else None,
         max_body_bytes=int(args.max_body_mib * MiB), drain_timeout_s=args.drain_timeout,
     )
     if settings.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:

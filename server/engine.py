@@ -325,6 +325,11 @@ class Engine:
                 self._cond.wait(timeout=min(left, IDLE_WAIT_S))
         return True
 
+    def queued(self) -> int:
+        """Plans waiting for admission (not counting those already cancelled)."""
+        with self._cond:
+            return sum(1 for j in self._queue if not j.ticket.future.done())
+
     def in_flight(self) -> int:
         """Requests queued or running."""
         return len(self._queue) + len(self._jobs) + self._in_turn + sum(len(a) for a in self._active.values())

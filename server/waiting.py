@@ -26,6 +26,9 @@ async def await_ticket(
     checks deadlines too, but only between two CEM iterations; this wait is exact.
     """
     future = asyncio.wrap_future(ticket.future)
+    # When this wait gives up, nobody reads the future's outcome; reading it here keeps
+    # asyncio from logging "exception was never retrieved".
+    future.add_done_callback(lambda f: f.cancelled() or f.exception())
     try:
         while True:
             timeout = poll_s if disconnected is not None else None

@@ -1,0 +1,206 @@
+"""The engine without a transport: batching, determinism, admission, queue, deadlines, cancellation, drain."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from server.codec import Observation
+from server.engine import NoveltyInput, PlanInput, RolloutInput
+from server.errors import Cancelled, DeadlineExceeded, InvalidArgument, QueueFull, Unavailable
+from server_helpers import SMALL_PLAN, histogram, make_engine, wait_until
+
+pytestmark = pytest.mark.unit
+
+
+def _images(seed: int) -> tuple[Observation, Observation]:
+    rng = np.random.default_rng(seed)
+    start = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    goal = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    return Observation("start_image", image=start), Observation("goal_image", image=goal)
+
+
+def _plan(index: int, **overrides) -> PlanInput:
+    """Plan request ``index`` (seed ``index``, one of three image pairs); ``overrides`` win."""
+    start, goal = _images(index % 3)
+    fields = {"model": "test", "seed": index, **SMALL_PLAN, **overrides}
+    return PlanInput(start=start, goal=goal, **fields)
+
+
+def _histogram(engine, name: str) -> dict[str, float]:
+    return histogram(engine.metrics.render().decode(), name)
+
+
+def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
+    engine = make_engine(world_model, gate=gate)
+    try:
+        solo = [engine.submit_plan(_plan(seed)).future.result(30).plan for seed in range(5)]
+        # Hold the worker inside the first plan's first iteration so that the others queue up
+        # and are admitted together at the next turn.
+        gate.clear()
+        tickets = [engine.submit_plan(_plan(0))]
+        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        tickets += [engine.submit_plan(_plan(seed)) for seed in range(1, 5)]
+        gate.set()
+        batched = [t.future.result(30).plan for t in tickets]
+    finally:
+        engine.close(drain=False)
+    for a, b in zip(solo, batched):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.total_cost == b.total_cost
+    requests = _histogram(engine, "wmvae_step_requests")
+    assert requests["1.0"] < requests["_count"], "no world-model batch held more than one plan"
+    assert requests["4.0"] < requests["_count"] or requests["6.0"] > requests["4.0"]
+
+
+def test_sample_budget_bounds_each_batch(world_model, gate):
+    engine = make_engine(world_model, gate=gate, max_batch_samples=32)  # two plans of 16 samples
+    try:
+        gate.clear()
+        tickets = [engine.submit_plan(_plan(seed)) for seed in range(5)]
+        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        gate.set()
+        for t in tickets:
+            t.future.result(30)
+    finally:
+        engine.close(drain=False)
+    samples = _histogram(engine, "wmvae_step_samples")
+    assert samples["32.0"] == samples["_count"], "a batch held more than 32 samples"
+    assert samples["8.0"] < samples["_count"]
+    with pytest.raises(InvalidArgument, match=r"samples: must be in \[1, 32\]"):
+        engine.submit_plan(_plan(0, samples=33))
+
+
+def test_no_batching_plans_one_request_at_a_time(world_model):
+    engine = make_engine(world_model, batching=False)
+    try:
+        tickets = [engine.submit_plan(_plan(seed)) for seed in range(4)]
+        for t in tickets:
+            t.future.result(30)
+    finally:
+        engine.close(drain=False)
+    requests = _histogram(engine, "wmvae_step_requests")
+    assert requests["1.0"] == requests["_count"] > 0
+
+
+def test_queue_full_then_cancel_frees_the_place(world_model, gate):
+    engine = make_engine(world_model, gate=gate, max_queue=2)
+    try:
+        gate.clear()
+        running = engine.submit_plan(_plan(0))
+        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        queued = [engine.submit_plan(_plan(1)), engine.submit_plan(_plan(2))]
+        with pytest.raises(QueueFull) as info:
+            engine.submit_plan(_plan(3))
+        assert info.value.retry_after_s >= 1
+        queued[0].cancel()
+        with pytest.raises(Cancelled):
+            queued[0].future.result(1)
+        late = engine.submit_plan(_plan(3))  # the cancelled request's place is free at once
+        gate.set()
+        for t in (running, queued[1], late):
+            assert t.future.result(30).plan.iterations == SMALL_PLAN["iterations"]
+    finally:
+        engine.close(drain=False)
+
+
+def test_deadline_ends_a_running_plan_and_frees_its_place(world_model):
+    engine = make_engine(world_model, step_delay_s=0.02)
+    try:
+        slow = engine.submit_plan(_plan(0, iterations=200, deadline_s=0.2))
+        start = time.perf_counter()
+        with pytest.raises(DeadlineExceeded):
+            slow.future.result(30)
+        assert time.perf_counter() - start < 5
+        assert wait_until(lambda: engine.in_flight() == 0)
+        assert engine.submit_plan(_plan(1)).future.result(30).plan.iterations == SMALL_PLAN["iterations"]
+    finally:
+        engine.close(drain=False)
+
+
+def test_rollouts_are_served_while_a_long_plan_runs(world_model):
+    engine = make_engine(world_model, step_delay_s=0.01)
+    try:
+        long_plan = engine.submit_plan(_plan(0, iterations=150))
+        start, _ = _images(0)
+        for _ in range(3):
+            out = engine.submit_rollout(RolloutInput("test", start, np.zeros((4, 4), np.float32))).future.result(30)
+            assert out.novelty.shape == (4,)
+        assert not long_plan.future.done(), "the rollouts waited for the plan"
+        long_plan.cancel()
+    finally:
+        engine.close(drain=False)
+
+
+def test_rollout_and_novelty_outputs(world_model, engine):
+    start, _ = _images(0)
+    out = engine.submit_rollout(
+        RolloutInput("test", start, np.full((3, 4), 0.5, np.float32), return_latents=True, return_frames=True)
+    ).future.result(30)
+    assert out.latents.shape == (3, 16, 32) and len(out.frames) == 3 and out.frames[0][:4] == b"\x89PNG"
+    scores = engine.submit_novelty(NoveltyInput("test", latents=out.latents)).future.result(30).scores
+    np.testing.assert_allclose(scores, out.novelty, rtol=1e-5)
+    by_image = engine.submit_novelty(NoveltyInput("test", images=[start.image] * 2)).future.result(30).scores
+    assert by_image.shape == (2,) and np.isfinite(by_image).all()
+
+
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        ({"horizon": 0}, "horizon"),
+        ({"horizon": 10_000}, "horizon"),
+        ({"samples": 0}, "samples"),
+        ({"topk": 17}, "topk"),  # > samples = 16
+        ({"iterations": -1}, "iterations"),
+        ({"novelty_weight": float("nan")}, "novelty_weight"),
+        ({"novelty_weight": -1.0}, "novelty_weight"),
+        ({"novelty_weight": float("inf")}, "novelty_weight"),
+        ({"seed": -1}, "seed"),
+        ({"deadline_s": 0.0}, "deadline_s"),
+        ({"warm_start": np.zeros((2, 3), np.float32)}, "warm_start"),
+        ({"warm_start": np.full((2, 4), np.nan, np.float32)}, "warm_start"),
+        ({"model": "rope"}, "model"),
+    ],
+)
+def test_invalid_plans_name_the_field(engine, overrides, field):
+    with pytest.raises(InvalidArgument) as info:
+        engine.submit_plan(_plan(0, **overrides))
+    assert info.value.field == field and field in info.value.message
+
+
+def test_wrong_latent_shapes_are_refused(engine):
+    start, goal = _images(0)
+    wrong = Observation("start_latent", latent=np.zeros((16, 31), np.float32))
+    with pytest.raises(InvalidArgument, match=r"start_latent.shape: must be \(N, D\) = \[16, 32\]"):
+        engine.submit_plan(PlanInput("test", start=wrong, goal=goal))
+    with pytest.raises(InvalidArgument, match="latents"):
+        engine.submit_novelty(NoveltyInput("test", latents=np.zeros((2, 16, 3), np.float32)))
+    with pytest.raises(InvalidArgument, match="actions"):
+        engine.submit_rollout(RolloutInput("test", start, np.zeros((3, 5), np.float32)))
+
+
+def test_latent_inputs_plan_like_their_images(engine, world_model):
+    start, goal = _images(1)
+    z = world_model.encode(np.stack([start.image, goal.image])).numpy()
+    by_image = engine.submit_plan(_plan(1, seed=7, model=None)).future.result(30).plan  # no model: the only one
+    by_latent = engine.submit_plan(
+        PlanInput("test", Observation("start_latent", latent=z[0]), Observation("goal_latent", latent=z[1]), seed=7, **SMALL_PLAN)
+    ).future.result(30).plan
+    np.testing.assert_array_equal(by_image.actions, by_latent.actions)
+    assert np.all(np.abs(by_image.actions) <= 1.0)  # within the model's action bounds
+
+
+def test_close_drains_running_plans_then_refuses(world_model):
+    engine = make_engine(world_model, step_delay_s=0.01)
+    tickets = [engine.submit_plan(_plan(seed, iterations=10)) for seed in range(3)]
+    closer = threading.Thread(target=engine.close, kwargs={"drain": True, "timeout_s": 30})
+    closer.start()
+    for t in tickets:
+        assert t.future.result(30).plan.iterations == 10
+    closer.join(30)
+    with pytest.raises(Unavailable):
+        engine.submit_plan(_plan(0))
+    assert not engine.ready

@@ -1,0 +1,44 @@
+"""The committed gRPC code in server/grpc_gen is what protos/generate.py makes of the proto today."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+GENERATED = ("planner_pb2.py", "planner_pb2.pyi", "planner_pb2_grpc.py")
+# Lines that only record which grpcio-tools / protobuf version generated the code.
+VERSION_LINES = re.compile(
+    r"^(# Protobuf Python Version: .*|GRPC_GENERATED_VERSION = .*|_runtime_version\.ValidateProtobufRuntimeVersion\([^)]*\))$",
+    re.MULTILINE,
+)
+RUNTIME_CHECK = re.compile(r"_runtime_version\.ValidateProtobufRuntimeVersion\(\s*[^)]*\)", re.DOTALL)
+
+
+def _normalised(text: str) -> str:
+    return VERSION_LINES.sub("<version>", RUNTIME_CHECK.sub("<version>", text))
+
+
+@pytest.mark.unit
+def test_committed_grpc_code_matches_the_proto(tmp_path):
+    pytest.importorskip("grpc_tools", reason="grpcio-tools (the test extra) regenerates the stubs")
+    subprocess.run([sys.executable, str(ROOT / "protos" / "generate.py"), "--out", str(tmp_path)], check=True, cwd=ROOT)
+    for name in GENERATED:
+        fresh = _normalised((tmp_path / name).read_text())
+        committed = _normalised((ROOT / "server" / "grpc_gen" / name).read_text())
+        assert fresh == committed, f"server/grpc_gen/{name} is stale: run protos/generate.sh and commit the result"
+
+
+@pytest.mark.unit
+def test_generated_stub_imports_inside_the_package():
+    from server.grpc_gen import planner_pb2, planner_pb2_grpc
+
+    assert planner_pb2.DESCRIPTOR.name == "wmvae/v1/planner.proto"
+    assert planner_pb2.DESCRIPTOR.package == "wmvae.v1"
+    assert set(planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name) == {"Plan", "Rollout", "Novelty", "Models"}
+    assert "import planner_pb2" not in (ROOT / "server" / "grpc_gen" / "planner_pb2_grpc.py").read_text().replace("from . import planner_pb2", "")
+    assert planner_pb2_grpc.PlannerStub
