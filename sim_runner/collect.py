@@ -231,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
     if path is None:
         print(f"stopped early; {args.out}.partial can be resumed", file=sys.stderr)
         return 1
-    print(f"wrote {path}")
+    print(f"{path}: complete")
     return 0
 
 

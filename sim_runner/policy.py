@@ -65,7 +65,7 @@ def random_push(
         if back <= max_approach:
             break
     else:  # every draw was deep inside: walk the last one all the way out
-        back = _walk_back(xy, target, u, contact_radius, limit=1.0)
+        back = min(_walk_back(xy, target, u, contact_radius, limit=1.0), 1.0)
     start = target - back * u
     end = target + rng.uniform(*push_length) * u
     return _clip(np.concatenate([start, end]), workspace)

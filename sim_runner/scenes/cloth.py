@@ -19,16 +19,17 @@ process; a second episode, or a second cloth scene, in the same process diverges
 deformable solver keeps process-wide state; divergences of centimetres after a few
 actions were measured). The collector therefore runs each cloth episode in its own process,
 and, since soft bodies are not covered by saveState/restoreState,
-:meth:`ClothScene.sample_goal` replays the episode in a spawned twin process.
+:meth:`ClothScene.sample_goal` replays the episode in a twin process.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
+import json
 import math
-import multiprocessing
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from typing import Any
@@ -55,6 +56,7 @@ class ClothConfig(SceneConfig):
     spawn_height: float = 0.01  # the flat cloth is created this high and dropped onto the table
     layout_shift: float = 0.03  # the cloth's centre is U(-s, s) from the origin at reset
     layout_rotation: float = 45.0  # and its heading U(-r, r) degrees
+    checker: int = 6  # squares per side of the cloth's checker texture
     grasp_radius: float = 0.03  # a pick point farther than this from every node grasps nothing
     lift_height: float = 0.08
     push_speed: float = 0.3  # carrying speed
@@ -88,6 +90,15 @@ def write_grid_obj(path: str, grid: int, size: float) -> None:
         fh.write("\n".join(lines) + "\n")
 
 
+def write_checker_png(path: str, squares: int, pixels: int = 16) -> None:
+    """Write a ``squares`` x ``squares`` two-tone green checkerboard texture."""
+    from PIL import Image
+
+    ij = np.add.outer(np.arange(squares * pixels) // pixels, np.arange(squares * pixels) // pixels) % 2
+    light, dark = np.array([120, 190, 120], np.uint8), np.array([40, 110, 60], np.uint8)
+    Image.fromarray(np.where(ij[..., None] == 0, light, dark)).save(path)
+
+
 class ClothScene(Scene):
     """A soft cloth moved by pick-and-place; see the module docstring."""
 
@@ -102,6 +113,8 @@ class ClothScene(Scene):
         self._tmpdir = tempfile.mkdtemp(prefix="wmvae-cloth-")
         self._mesh = os.path.join(self._tmpdir, "cloth.obj")
         write_grid_obj(self._mesh, self.config.grid, self.config.size)
+        self._texture = os.path.join(self._tmpdir, "checker.png")
+        write_checker_png(self._texture, self.config.checker)
         self._history: list[np.ndarray] = []
         self._cloth = -1
 
@@ -146,7 +159,9 @@ class ClothScene(Scene):
             collisionMargin=c.collision_margin,
             useSelfCollision=int(c.self_collision),
         )
-        self._call(pybullet.changeVisualShape, self._cloth, -1, rgbaColor=[0.3, 0.6, 0.35, 1], flags=0)
+        # A checker texture makes folds and the cloth's orientation visible in the image.
+        texture = self._call(pybullet.loadTexture, self._texture)
+        self._call(pybullet.changeVisualShape, self._cloth, -1, rgbaColor=[1, 1, 1, 1], textureUniqueId=texture, flags=0)
 
     def _particles(self) -> np.ndarray:
         _, nodes = self._call(pybullet.getMeshData, self._cloth, -1, flags=pybullet.MESH_DATA_SIMULATION_MESH)
@@ -174,29 +189,40 @@ class ClothScene(Scene):
     def sample_goal(self, seed: int) -> Goal:
         """The current cloth after one more random pick-and-place, simulated in a twin.
 
-        The twin runs in a freshly spawned process (the only place a cloth replay is exact,
-        and where it leaves no trace on this process's simulation): it rebuilds the episode
-        from its seed, replays the actions executed so far, then grasps a random node and
-        places it at a random offset. This scene is not touched. Costs a process start (about
-        a second) plus one pick-and-place per action so far, plus one.
+        The twin runs in a fresh Python process (the only place a cloth replay is exact, and
+        where it leaves no trace on this process's simulation): it rebuilds the episode from
+        its seed, replays the actions executed so far, then grasps a random node and places it
+        at a random offset. This scene is not touched. Costs a process start (about a second)
+        plus one pick-and-place per action so far, plus one.
         """
         self._require_reset()
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-            image, particles = pool.submit(
-                _twin_goal, self.config.to_dict(), int(self._seed), [a.tolist() for a in self._history], int(seed)
-            ).result()
-        return Goal(image, particles)
+        request = os.path.join(self._tmpdir, "twin.json")
+        result = os.path.join(self._tmpdir, "twin.npz")
+        with open(request, "w") as fh:
+            json.dump(
+                {"config": self.config.to_dict(), "seed": self._seed, "history": [a.tolist() for a in self._history], "goal_seed": int(seed)},
+                fh,
+            )
+        package_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in [package_root, os.environ.get("PYTHONPATH", "")] if p)}
+        code = "import sys; from sim_runner.scenes.cloth import twin_goal_main; twin_goal_main(sys.argv[1], sys.argv[2])"
+        proc = subprocess.run([sys.executable, "-c", code, request, result], env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"cloth goal twin failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+        with np.load(result) as data:
+            return Goal(data["image"], data["particles"])
 
 
-def _twin_goal(config: dict, episode_seed: int, history: list, goal_seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Replay an episode in a fresh cloth scene and add one random pick-and-place: (image, particles)."""
+def twin_goal_main(request: str, result: str) -> None:
+    """Entry point of the twin process: replay the request's episode plus one random pick-and-place."""
     from sim_runner.policy import random_pick_and_place
 
-    rng = np.random.default_rng(goal_seed)
-    with ClothScene(config) as twin:
-        twin.reset(episode_seed)
-        for a in history:
+    with open(request) as fh:
+        req = json.load(fh)
+    rng = np.random.default_rng(req["goal_seed"])
+    with ClothScene(req["config"]) as twin:
+        twin.reset(req["seed"])
+        for a in req["history"]:
             twin.step(a)
         obs, _, _, _, info = twin.step(random_pick_and_place(twin.particles, twin.workspace, rng))
-        return obs, info["particles"]
+    np.savez(result, image=obs, particles=info["particles"])
