@@ -6,7 +6,8 @@
 Measures, with each scene's default config:
 
 - seconds per ``step`` (one action executed and settled, plus the frame's render), median
-  over ``--steps`` random-policy actions after a reset;
+  over ``--steps`` random-policy actions after a reset, in wall time and in CPU time (the
+  latter is less inflated when other processes share the cores; the load average is shown);
 - seconds per ``render`` alone (ER_TINY_RENDERER), median over ``--renders`` calls;
 - collection throughput of Granular with 1 and with 2 worker processes
   (``--collect-episodes`` x ``--collect-frames``, wall time including process start-up).
@@ -34,12 +35,13 @@ def bench_scene(name: str, steps: int, renders: int, image_size: int, seed: int 
     with make_scene(name, image_size=image_size) as scene:
         scene.reset(seed)
         policy = RandomPolicy(scene, np.random.default_rng(seed))
-        step_s = []
+        step_s, step_cpu = [], []
         for _ in range(steps):
             action = policy()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             scene.step(action)
             step_s.append(time.perf_counter() - t0)
+            step_cpu.append(time.process_time() - c0)
         render_s = []
         for _ in range(renders):
             t0 = time.perf_counter()
@@ -50,6 +52,7 @@ def bench_scene(name: str, steps: int, renders: int, image_size: int, seed: int 
         "step_s_median": statistics.median(step_s),
         "step_s_min": min(step_s),
         "step_s_max": max(step_s),
+        "step_cpu_s_median": statistics.median(step_cpu),  # CPU time: less sensitive to a busy machine
         "render_s_median": statistics.median(render_s),
         "steps": steps,
     }
@@ -89,13 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown scenes {unknown}; known: {sorted(SCENES)}")
 
-    results: dict = {"image_size": args.image_size, "cpu_count": os.cpu_count(), "scenes": [], "collect": []}
-    print(f"{'scene':<10} {'step s (median)':>16} {'min':>7} {'max':>7} {'render ms':>10}")
+    results: dict = {"image_size": args.image_size, "cpu_count": os.cpu_count(), "load_before": os.getloadavg()[0]}
+    results.update(scenes=[], collect=[])
+    print(f"cpus {os.cpu_count()}, load average {results['load_before']:.1f}")
+    print(f"{'scene':<10} {'step s (median)':>16} {'min':>7} {'max':>7} {'cpu s':>7} {'render ms':>10}")
     for name in names:
         r = bench_scene(name, args.steps, args.renders, args.image_size)
         results["scenes"].append(r)
         print(
-            f"{name:<10} {r['step_s_median']:>16.3f} {r['step_s_min']:>7.3f} {r['step_s_max']:>7.3f} {1e3 * r['render_s_median']:>10.1f}",
+            f"{name:<10} {r['step_s_median']:>16.3f} {r['step_s_min']:>7.3f} {r['step_s_max']:>7.3f} "
+            f"{r['step_cpu_s_median']:>7.3f} {1e3 * r['render_s_median']:>10.1f}",
             flush=True,
         )
     if args.collect_episodes > 0:
@@ -105,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
             r = bench_collect(workers, args.collect_episodes, args.collect_frames, args.image_size)
             results["collect"].append(r)
             print(f"{workers:>7} {r['wall_s']:>8.1f} {r['episodes_per_s']:>11.3f} {r['actions_per_s']:>10.2f}", flush=True)
+    results["load_after"] = os.getloadavg()[0]
+    print(f"load average after: {results['load_after']:.1f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)
