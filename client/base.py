@@ -149,21 +149,16 @@ class PlannerClient(abc.ABC):
         raise ValueError(f"the server at {self.url} has no model for scene {scene!r}; loaded: {loaded}")
 
     def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.25) -> HealthStatus:
-        """Poll :meth:`health` until the server is ready; ServerUnavailable / TimeoutError otherwise."""
+        """Poll :meth:`health` until the server is ready; ServerUnavailable after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        last: Exception | None = None
+        status = HealthStatus(live=False, ready=False)
         while True:
-            try:
-                status = self.health(timeout_s=min(5.0, max(0.1, deadline - time.monotonic())))
-                if status.ready:
-                    return status
-                last = None
-            except ServerUnavailable as exc:
-                last = exc
+            status = self.health(timeout_s=min(5.0, max(0.1, deadline - time.monotonic())))
+            if status.ready:
+                return status
             if time.monotonic() >= deadline:
-                if last is not None:
-                    raise last
-                raise TimeoutError(f"planner server at {self.url} was not ready within {timeout_s:g} s")
+                what = "answers but was not ready" if status.live else "did not answer"
+                raise ServerUnavailable(self.url, f"{what} within {timeout_s:g} s")
             time.sleep(poll_s)
 
     def __enter__(self) -> "PlannerClient":

@@ -61,6 +61,8 @@ class BenchConfig:
     gif: bool = False
     timeout_s: float = 600.0
     retries: int = 5
+    wait_s: float = 0.0
+    """Wait this long for a starting server to become ready (0: it must answer now)."""
 
     def specs(self) -> list[EpisodeSpec]:
         """Every episode, ordered episode-major so that a partial run covers every cell."""
@@ -280,11 +282,15 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
     own = planner is None
     planner = planner or client.connect(cfg.server, **client_kwargs)
     try:
-        health = planner.health(timeout_s=10)
-        if not health.live:
-            raise client.ServerUnavailable(planner.url, "no answer to the health check")
-        if not health.ready:
-            planner.wait_ready(timeout_s=60)
+        if cfg.wait_s > 0:
+            planner.wait_ready(timeout_s=cfg.wait_s)
+        else:
+            health = planner.health(timeout_s=10)
+            if not health.live:
+                raise client.ServerUnavailable(planner.url, "no answer to the health check (start it first, or pass --wait SECONDS)")
+            if not health.ready:
+                # Alive but loading or warming up its models: that is worth waiting for.
+                planner.wait_ready(timeout_s=300)
         models = check_models(planner, cfg.scenes)
         encoders = {scene: info.encoder_label for scene, info in models.items()}
         for scene, info in models.items():
@@ -528,6 +534,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF per episode")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds one request may take (default 600)")
     parser.add_argument("--retries", type=int, default=5, help="attempts per request on 429 / 503 / connection failures (default 5)")
+    parser.add_argument("--wait", type=float, default=0.0, help="seconds to wait for a starting server to become ready (default 0: fail at once)")
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
@@ -546,7 +553,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig(
         server=args.server, out=args.out, scenes=tuple(args.scenes), weights=tuple(args.weights), episodes=args.episodes,
         seed=args.seed, clients=args.clients, settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
-        gif=args.gif, timeout_s=args.timeout, retries=args.retries,
+        gif=args.gif, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
     )
 
 

@@ -126,7 +126,7 @@ def collect_data(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
     path.parent.mkdir(parents=True, exist_ok=True)
     cmd = _cli(
         "collect", "--scene", scene, "--episodes", str(cfg.episodes), "--frames", str(cfg.frames), "--out", str(path),
-        "--seed", str(cfg.seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size), "--no-progress",
+        "--seed", str(cfg.seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
     )
     return path, _run_stage(f"collect {scene}", cmd)
 

@@ -311,9 +311,3 @@ def fake(request, script: Script) -> Iterator[tuple[str, Script]]:
     url, holder = request.getfixturevalue(f"_{request.param}_server")
     holder["script"] = script
     yield url, script
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

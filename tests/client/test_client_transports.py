@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import sys
 import time
@@ -159,9 +160,10 @@ def test_bad_inputs_fail_before_sending(fake):
 
 @pytest.mark.parametrize("scheme", ["http", "grpc"])
 def test_connection_refused_is_server_unavailable_with_the_url(scheme):
-    from conftest import free_port
-
-    url = f"{scheme}://127.0.0.1:{free_port()}"
+    with socket.socket() as sock:  # a port that nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    url = f"{scheme}://127.0.0.1:{port}"
     with client.connect(url, retry=RetryPolicy(max_attempts=2, base_delay_s=0.01), timeout_s=5) as c:
         t0 = time.monotonic()
         with pytest.raises(ServerUnavailable) as info:

@@ -9,8 +9,9 @@ from typing import Iterator
 
 import pytest
 
-# The scene's physics is not under test: a shorter settling keeps an episode to seconds.
-FAST_SCENE = (("image_size", 56), ("settle_steps", 40))
+# The scene's physics is not under test: faster pushes and a shorter settling keep an
+# episode to seconds.
+FAST_SCENE = (("image_size", 56), ("lift_speed", 1.0), ("push_speed", 1.0), ("settle_steps", 40))
 
 
 def make_tiny_checkpoint(run_dir: Path, scene: str = "granular") -> Path:
@@ -29,6 +30,12 @@ def make_tiny_checkpoint(run_dir: Path, scene: str = "granular") -> Path:
     # Random pushes span the workspace: z-scoring with its half-width keeps CEM's N(0, 1) inside.
     model.set_action_stats(torch.zeros(4), torch.as_tensor((ws.high - ws.low) / 4.0))
     return save_checkpoint(model, run_dir)
+
+
+@pytest.fixture(scope="session")
+def fast_scene() -> tuple[tuple[str, object], ...]:
+    """Scene config overrides of the end-to-end tests (small images, short settling)."""
+    return FAST_SCENE
 
 
 @pytest.fixture(scope="session")

@@ -8,46 +8,45 @@ from pathlib import Path
 
 import pytest
 
-from conftest import FAST_SCENE
 from wmvae.cli import main
 
 pytestmark = pytest.mark.e2e
 
 TINY = ["--horizon", "2", "--samples", "8", "--topk", "2", "--iterations", "1", "--actions-per-plan", "1", "--budget", "1"]
-SCENE = [a for k, v in FAST_SCENE if k != "image_size" for a in ("--scene-param", f"{k}={v}")] + ["--image-size", "56"]
+# As the e2e conftest's FAST_SCENE: small images, short settling.
+SCENE = ["--image-size", "56"] + [a for kv in ("lift_speed=1.0", "push_speed=1.0", "settle_steps=40") for a in ("--scene-param", kv)]
 
 
 def test_bench_writes_table_jsonl_and_plot_and_resumes(live_server, tmp_path: Path, capsys):
     out = tmp_path / "bench"
-    args = ["bench", "--server", live_server["grpc"], "--scenes", "granular", "--weights", "0,0.25", "--episodes", "2",
+    args = ["bench", "--server", live_server["grpc"], "--scenes", "granular", "--weights", "0,0.25", "--episodes", "1",
             "--seed", "1", "--out", str(out), "--clients", "2", "--no-figures", *TINY, *SCENE]
     assert main(args) == 0
-    lines = (out / "results.jsonl").read_text().splitlines()
-    assert len(lines) == 4
-    records = [json.loads(line) for line in lines]
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2
+    table = (out / "table.md").read_text()
+    assert "RANDOM-INIT" in table and "Table III" in table and "Table I" in table
+    assert (out / "cd_vs_w.png").stat().st_size > 5000
+    assert "2 episodes run, 0 reused" in capsys.readouterr().out
+
+    # A rerun finds every episode in results.jsonl; a second episode runs only the new ones.
+    assert main(args) == 0
+    assert "0 episodes run, 2 reused" in capsys.readouterr().out
+    more = [a if a != "1" or args[i - 1] != "--episodes" else "2" for i, a in enumerate(args)]
+    assert main(more) == 0
+    assert "2 episodes run, 2 reused" in capsys.readouterr().out
+    records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(records) == 4
     # Every weight saw the same start/goal pairs.
     by_episode: dict[int, set] = {}
     for r in records:
         by_episode.setdefault(r["episode"], set()).add((r["reset_seed"], r["goal_seed"], round(r["initial_cd"], 9)))
-    assert all(len(v) == 1 for v in by_episode.values())
+    assert sorted(by_episode) == [0, 1] and all(len(v) == 1 for v in by_episode.values())
     table = (out / "table.md").read_text()
-    assert "RANDOM-INIT" in table and "Table III" in table and "Table I" in table
     assert table.count("**") >= 4  # a bold best per table
-    assert (out / "cd_vs_w.png").stat().st_size > 5000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["models"]["granular"]["random_init_encoder"] is True
     cell = summary["cells"][0]
     assert cell["n"] == 2 and math.isfinite(cell["ci_low"]) and cell["ci_low"] <= cell["mean"] <= cell["ci_high"]
-    printed = capsys.readouterr().out
-    assert "4 episodes run, 0 reused" in printed
-
-    # A rerun finds every episode in results.jsonl; one more episode runs only the new ones.
-    assert main(args) == 0
-    assert "0 episodes run, 4 reused" in capsys.readouterr().out
-    more = [a if a != "2" or args[i - 1] != "--episodes" else "3" for i, a in enumerate(args)]
-    assert main(more) == 0
-    assert "2 episodes run, 4 reused" in capsys.readouterr().out
-    assert len((out / "results.jsonl").read_text().splitlines()) == 6
 
 
 def test_unreachable_server_is_a_clear_error(tmp_path: Path, capsys):

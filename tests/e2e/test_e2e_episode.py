@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import client
-from conftest import FAST_SCENE
+from client import PlannerClient, PlanResult, Timings
 from sim_runner.episode import EpisodeSpec, PlannerSettings, run_episode
 
 pytestmark = pytest.mark.e2e
@@ -18,17 +18,19 @@ SETTINGS = PlannerSettings(horizon=3, samples=8, topk=2, iterations=1, actions_p
 
 
 @pytest.mark.parametrize("transport", ["http", "grpc"])
-def test_mpc_episode_against_a_live_server(live_server, tmp_path: Path, transport: str):
-    spec = EpisodeSpec("granular", 0.25, 0, seed=3, settings=SETTINGS, scene_kwargs=FAST_SCENE)
+def test_mpc_episode_against_a_live_server(live_server, fast_scene, tmp_path: Path, transport: str):
+    # HTTP: two plans (the second warm-started); gRPC: one.
+    settings = SETTINGS if transport == "http" else PlannerSettings(horizon=3, samples=8, topk=2, iterations=1, budget=1)
+    spec = EpisodeSpec("granular", 0.25, 0, seed=3, settings=settings, scene_kwargs=fast_scene)
     with client.connect(live_server[transport]) as planner:
         label = planner.model_for("granular").encoder_label
         result = run_episode(planner, spec, out_dir=tmp_path, figures=True, gif=transport == "http", encoder_label=label)
 
-    assert len(result.plans) == 2 and len(result.cd_per_step) == 2 and len(result.actions) == 2
+    k = settings.budget
+    assert len(result.plans) == k and len(result.cd_per_step) == k and len(result.actions) == k
     assert result.final_cd == result.cd_per_step[-1] > 0 and result.initial_cd > 0
-    assert len(result.predicted_novelty) == 2 and all(np.isfinite(result.predicted_novelty))
-    # The second plan was warm-started from the first plan's remainder.
-    assert result.plans[1].step == 1 and len(result.plans[0].actions) == 3
+    assert len(result.predicted_novelty) == k and all(np.isfinite(result.predicted_novelty))
+    assert result.plans[-1].step == k - 1 and len(result.plans[0].actions) == 3
     t = result.timings
     assert t.planning_s > 0 and t.simulation_s > 0 and t.transport_s >= 0
     assert t.plan_round_trip_s == pytest.approx(t.planning_s + t.transport_s, rel=1e-6, abs=1e-6)
@@ -47,3 +49,43 @@ def test_same_spec_same_start_and_goal_for_every_weight():
     assert a.seeds == b.seeds and a.key != b.key
     assert EpisodeSpec("granular", 0.0, 5, seed=1).seeds != a.seeds
     assert EpisodeSpec("rope", 0.0, 4, seed=1).seeds != a.seeds
+
+
+class RecordingPlanner(PlannerClient):
+    """Answers plan() with a fixed trajectory and records what it was asked (no server)."""
+
+    def __init__(self) -> None:
+        super().__init__("fake://recording")
+        self.calls: list[dict] = []
+
+    def plan(self, observation, goal, **kw):
+        self.calls.append(kw)
+        horizon = kw["horizon"]
+        actions = np.linspace(-0.1, 0.1, horizon * 4, dtype=np.float32).reshape(horizon, 4) + 0.01 * len(self.calls)
+        return PlanResult(actions, 1.0, 0.5, np.full(horizon, 0.2, np.float32), 1, Timings(round_trip_s=0.02, server_total_s=0.015))
+
+    def rollout(self, observation, actions, **kw):
+        raise AssertionError("figures are off")
+
+    def novelty(self, states, **kw):
+        raise NotImplementedError
+
+    def models(self, **kw):
+        return []
+
+    def health(self, **kw):
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+def test_each_plan_is_warm_started_from_the_previous_plans_remainder(fast_scene):
+    planner = RecordingPlanner()
+    settings = PlannerSettings(horizon=4, samples=8, topk=2, iterations=1, actions_per_plan=2, budget=3)
+    result = run_episode(planner, EpisodeSpec("granular", 0.5, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
+    assert [c["warm_start"] is None for c in planner.calls] == [True, False]
+    np.testing.assert_allclose(planner.calls[1]["warm_start"], np.asarray(result.plans[0].actions, np.float32)[2:])
+    assert [p.executed for p in result.plans] == [2, 1] and len(result.actions) == 3
+    assert all(c["novelty_weight"] == 0.5 and c["horizon"] == 4 for c in planner.calls)
+    assert result.timings.transport_s == pytest.approx(2 * 0.005)
