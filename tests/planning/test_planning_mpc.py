@@ -1,0 +1,75 @@
+"""MPC helper: split a plan into actions to execute and the next warm start; a closed loop on a toy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wmvae.planning import CEMPlanner, MPCController, Plan, PlanProblem, split_plan
+
+from planning_toys import LinearToyModel
+
+
+def _plan(actions_normalized: np.ndarray) -> Plan:
+    t, a = actions_normalized.shape
+    return Plan(
+        actions=actions_normalized * 2.0,
+        actions_normalized=actions_normalized,
+        total_cost=0.0, goal_cost=0.0, novelty_cost=0.0, novelty=np.zeros(t, np.float32),
+        iterations=1, stop_reason="iterations", wall_time_s=0.0, seed=0,
+        final_mean=actions_normalized, final_std=np.ones((t, a), np.float32),
+        elite_indices=np.zeros(1, np.int64), elite_costs=np.zeros(1),
+    )
+
+
+def test_split_plan_executes_the_head_and_shifts_the_rest_into_a_padded_warm_start():
+    normalized = np.arange(10, dtype=np.float32).reshape(5, 2)
+    step = split_plan(_plan(normalized), execute=2)
+    np.testing.assert_array_equal(step.actions, normalized[:2] * 2.0)
+    np.testing.assert_array_equal(step.actions_normalized, normalized[:2])
+    np.testing.assert_array_equal(step.warm_start, np.concatenate([normalized[2:], np.zeros((2, 2), np.float32)]))
+    assert split_plan(_plan(normalized), execute=5).warm_start.shape == (5, 2)
+    assert not split_plan(_plan(normalized), execute=5).warm_start.any()
+    np.testing.assert_array_equal(split_plan(_plan(normalized), execute=1, horizon=2).warm_start, normalized[1:3])
+
+
+@pytest.mark.parametrize("execute", [0, 6])
+def test_split_plan_rejects_an_impossible_execute_count(execute):
+    with pytest.raises(ValueError, match="execute"):
+        split_plan(_plan(np.zeros((5, 2), np.float32)), execute=execute)
+
+
+def test_mpc_closed_loop_reaches_the_goal_and_warm_starts_each_replan():
+    model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-0.5, action_high=0.5)
+    goal = torch.tensor([[1.5, -1.0]])
+    planner = CEMPlanner(model)
+    seen_warm_starts = []
+
+    def plan_fn(problem: PlanProblem) -> Plan:
+        seen_warm_starts.append(problem.warm_start)
+        return planner.plan([problem])[0]
+
+    controller = MPCController(plan_fn, execute=2)
+    z = torch.zeros(1, 2)
+    for step in range(4):
+        problem = PlanProblem(z, goal, horizon=4, samples=48, topk=6, iterations=8, seed=step)
+        out = controller.act(problem)
+        assert out.actions.shape == (2, 2) and np.all(np.abs(out.actions) <= np.float32(0.5))
+        # The "environment" is the toy's own dynamics: execute the actions, observe.
+        z = model.rollout(z[None], torch.as_tensor(out.actions_normalized)[None])[0, -1]
+    assert float((z - goal).square().mean()) < 1e-2
+    assert seen_warm_starts[0] is None
+    assert all(w is not None and w.shape == (4, 2) for w in seen_warm_starts[1:])
+    controller.reset()
+    assert controller.warm_start is None
+
+
+def test_mpc_controller_accepts_a_planner_directly():
+    model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-1.0, action_high=1.0)
+    controller = MPCController(CEMPlanner(model), execute=3)
+    out = controller.act(PlanProblem(torch.zeros(1, 2), torch.ones(1, 2), horizon=2, samples=16, topk=4, iterations=3))
+    assert out.actions.shape == (2, 2)  # execute is capped at the horizon
+    assert controller.warm_start.shape == (2, 2) and not controller.warm_start.any()
+    with pytest.raises(ValueError, match="execute"):
+        MPCController(CEMPlanner(model), execute=0)

@@ -1,0 +1,28 @@
+"""CEM planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
+problems, and a model-predictive-control helper.
+
+The planner talks to the world model only through :class:`PlanningModel`; it knows nothing
+of HTTP or gRPC. The server's engine drives it one iteration at a time with
+:meth:`CEMPlanner.start` / :meth:`CEMPlanner.step`.
+"""
+
+from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
+from wmvae.planning.mpc import MPCController, MPCStep, split_plan
+from wmvae.planning.problem import Plan, PlanProblem
+from wmvae.planning.protocol import PlanningModel
+
+PLANNERS = {"cem": CEMPlanner}
+"""Planners by name."""
+
+__all__ = [
+    "CEMPlanner",
+    "MPCController",
+    "MPCStep",
+    "PLANNERS",
+    "Plan",
+    "PlanProblem",
+    "PlanState",
+    "PlannerStats",
+    "PlanningModel",
+    "split_plan",
+]

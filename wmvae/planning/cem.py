@@ -1,0 +1,490 @@
+"""CEM planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over problems.
+
+One CEM iteration of a problem (Algorithm 1, after DINO-WM):
+
+1. draw ``samples`` trajectories (T, A) from the diagonal Gaussian N(mean, std^2) in
+   normalised action space (start: N(0, 1), or the warm start as mean); sample 0 is the
+   current mean; samples are clamped to the action bounds (``PlanProblem.clip_samples``);
+2. roll every sample out through the world model and score each predicted latent with the
+   novelty detector;
+3. cost (eq. 4): ``L = MSE(z_T, z_goal) + w * sum_{t=1..T} L_r(z_t)``;
+4. the ``topk`` lowest-cost samples (elites) refit the mean and the element-wise std.
+
+Batching. :meth:`CEMPlanner.step` advances any number of :class:`PlanState` objects by one
+iteration with ONE batched ``rollout`` and ONE batched ``novelty`` call over the samples of
+all of them. Problems may differ in horizon, samples and top-k: they are stacked padded to
+the largest of each (shorter trajectories are padded with the prior mean 0 after their
+horizon; the world model is causal, so padding after step T never changes z_1..z_T; the
+padded steps are masked out of the novelty sum and each problem's goal cost is read at its
+own step T). Only real samples are rolled out. ``group_by_horizon=True`` instead makes one
+call per distinct horizon, which wastes no compute on padded steps. Sampling noise is drawn
+per problem from its own CPU ``torch.Generator`` (the only per-problem Python work besides
+cheap bookkeeping); costs, elite selection and the refit are vectorised over the stack.
+
+Determinism. A problem planned alone or in any batch draws the same noise. Its costs are
+bitwise the same whenever the world model computes each sample's rows independently of the
+other rows in the batch (true for the element-wise toy models of the tests; dense-matmul
+kernels may change the last float32 bits with the batch size). Downstream, the planner is
+built not to amplify such differences: costs accumulate in float64, ranking is a stable
+sort (ties broken by sample index), and the refit sums over the elite *set* in sample-index
+order in float64 before rounding to float32, so the actions can only change if a last-bit
+difference reorders two samples across the elite boundary.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wmvae.planning.problem import (
+    STOP_CANCELLED,
+    STOP_ITERATIONS,
+    STOP_PATIENCE,
+    STOP_STD,
+    Plan,
+    PlanProblem,
+)
+from wmvae.planning.protocol import PlanningModel
+
+
+def _cost_dtype(device: torch.device) -> torch.dtype:
+    # float64 makes the accumulated costs and the refit insensitive to summation order;
+    # Apple's MPS has no float64.
+    return torch.float32 if device.type == "mps" else torch.float64
+
+
+@dataclass
+class PlannerStats:
+    """Where :meth:`CEMPlanner.step` spent its time (cumulative until :meth:`reset`).
+
+    On CUDA the split is only exact with ``CEMPlanner(profile=True)``, which synchronises
+    around the world-model calls.
+    """
+
+    steps: int = 0
+    """World-model batches run (one per step, or one per horizon group)."""
+    state_iterations: int = 0
+    """CEM iterations advanced, summed over problems."""
+    rows: int = 0
+    """Trajectories rolled out."""
+    model_time_s: float = 0.0
+    """Seconds inside rollout + novelty."""
+    step_time_s: float = 0.0
+    """Seconds inside step() in total (sampling, model, costs, refit, bookkeeping)."""
+
+    @property
+    def other_time_s(self) -> float:
+        return self.step_time_s - self.model_time_s
+
+    @property
+    def model_share(self) -> float:
+        """Fraction of step time spent in the world model."""
+        return self.model_time_s / self.step_time_s if self.step_time_s > 0 else float("nan")
+
+    def reset(self) -> None:
+        self.steps = self.state_iterations = self.rows = 0
+        self.model_time_s = self.step_time_s = 0.0
+
+
+@dataclass(eq=False)
+class PlanState:
+    """The CEM state of one problem between iterations (create with :meth:`CEMPlanner.start`).
+
+    Tensors live on the planner's device; actions are normalised.
+    """
+
+    problem: PlanProblem
+    mean: Tensor
+    """(T, A) mean of the sampling distribution."""
+    std: Tensor
+    """(T, A) element-wise std of the sampling distribution."""
+    iteration: int = 0
+    """CEM iterations run so far."""
+    done: bool = False
+    stop_reason: str = ""
+    best_cost: float = math.inf
+    """Lowest eq. 4 cost evaluated so far (float64)."""
+    best_goal_cost: float = math.inf
+    best_novelty_cost: float = 0.0
+    best_actions: Tensor | None = None
+    """(T, A) the lowest-cost trajectory evaluated so far."""
+    best_latents: Tensor | None = field(default=None, repr=False)
+    """(T, N, D) its predicted latents."""
+    best_novelty: Tensor | None = None
+    """(T,) its raw per-step L_r (filled at result time when w = 0)."""
+    stale: int = 0
+    """Iterations in a row without an improvement above ``min_improvement``."""
+    cost_history: list[float] = field(default_factory=list)
+    elite_indices: Tensor | None = None
+    """(K,) sample indices of the last iteration's elites, lowest cost first."""
+    elite_costs: Tensor | None = None
+    # Fixed at start: device copies of the problem and its bounds.
+    _planner: "CEMPlanner | None" = field(default=None, repr=False)
+    _z_start: Tensor | None = field(default=None, repr=False)  # (H, N, D)
+    _z_goal: Tensor | None = field(default=None, repr=False)  # (N, D)
+    _sample_low: Tensor | None = field(default=None, repr=False)  # (A,) normalised; -inf/inf without clip_samples
+    _sample_high: Tensor | None = field(default=None, repr=False)
+    _low: Tensor | None = field(default=None, repr=False)  # (A,) scene units, for the returned actions
+    _high: Tensor | None = field(default=None, repr=False)
+    _novelty_scale: float = field(default=1.0, repr=False)
+    _generator: torch.Generator | None = field(default=None, repr=False)
+    _t_start: float = field(default=0.0, repr=False)
+    _t_end: float | None = field(default=None, repr=False)
+
+    @property
+    def horizon(self) -> int:
+        return self.problem.horizon
+
+    def cancel(self) -> None:
+        """Stop planning this problem; :meth:`result` then returns the best trajectory so far."""
+        if not self.done:
+            self._finish(STOP_CANCELLED)
+
+    def _finish(self, reason: str) -> None:
+        self.done = True
+        self.stop_reason = reason
+        self._t_end = time.perf_counter()
+
+    def result(self) -> Plan:
+        """The plan so far: the lowest-cost trajectory evaluated, in scene units and normalised."""
+        if self.iteration == 0 or self.best_actions is None:
+            raise RuntimeError("no CEM iteration has run for this problem yet: call CEMPlanner.step first")
+        planner = self._planner
+        assert planner is not None
+        with torch.no_grad():
+            if self.best_novelty is None:
+                # w = 0: the cost never needed the novelty, so it is computed once here for the
+                # returned trajectory alone (the same whatever was batched alongside).
+                self.best_novelty = planner.model.novelty(self.best_latents[None])[0]
+            actions = planner.model.denormalize_actions(self.best_actions)
+            # The scene's bounds, in scene units, after denormalising.
+            actions = torch.minimum(torch.maximum(actions, self._low), self._high)
+        end = self._t_end if self._t_end is not None else time.perf_counter()
+        return Plan(
+            actions=actions.detach().float().cpu().numpy(),
+            actions_normalized=self.best_actions.detach().float().cpu().numpy(),
+            total_cost=float(self.best_cost),
+            goal_cost=float(self.best_goal_cost),
+            novelty_cost=float(self.best_novelty_cost),
+            novelty=self.best_novelty.detach().float().cpu().numpy(),
+            iterations=self.iteration,
+            stop_reason=self.stop_reason or "running",
+            wall_time_s=end - self._t_start,
+            seed=self.problem.seed,
+            final_mean=self.mean.detach().float().cpu().numpy(),
+            final_std=self.std.detach().float().cpu().numpy(),
+            elite_indices=self.elite_indices.cpu().numpy().astype(np.int64),
+            elite_costs=self.elite_costs.cpu().numpy().astype(np.float64),
+            cost_history=list(self.cost_history),
+            predicted_latents=self.best_latents,
+        )
+
+
+def _pad_stack(tensors: Sequence[Tensor], length: int) -> Tensor:
+    """Stack (T_p, ...) tensors into (P, length, ...), zero-padded after each T_p."""
+    if all(t.shape[0] == length for t in tensors):
+        return torch.stack(list(tensors))
+    out = tensors[0].new_zeros((len(tensors), length, *tensors[0].shape[1:]))
+    for p, t in enumerate(tensors):
+        out[p, : t.shape[0]] = t
+    return out
+
+
+class CEMPlanner:
+    """Cross-entropy-method planner over a :class:`PlanningModel` (eq. 4, Algorithm 1).
+
+    Args:
+        model: the world model (rollout, novelty, action normalisation, bounds).
+        device: where the planner's tensors live; the model's device by default. The model
+            must accept inputs there.
+        group_by_horizon: run one world-model call per distinct horizon in a step instead
+            of one call padded to the longest horizon.
+        profile: synchronise CUDA around the world-model calls so that :attr:`stats` splits
+            time exactly (costs a little throughput).
+    """
+
+    def __init__(
+        self,
+        model: PlanningModel,
+        *,
+        device: torch.device | str | None = None,
+        group_by_horizon: bool = False,
+        profile: bool = False,
+    ) -> None:
+        self.model = model
+        self.device = torch.device(device) if device is not None else torch.device(model.device)
+        self.group_by_horizon = group_by_horizon
+        self.profile = profile
+        self.stats = PlannerStats()
+        self._fused = callable(getattr(model, "rollout_with_novelty", None))
+        self._cost_dtype = _cost_dtype(self.device)
+
+    # --- public API --------------------------------------------------------------------------
+    def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
+        """Plan every problem to completion, all of them batched in each iteration."""
+        states = []
+        for i, problem in enumerate(problems):
+            try:
+                states.append(self.start(problem))
+            except ValueError as exc:
+                raise ValueError(f"problems[{i}]: {exc}") from None
+        while True:
+            active = [s for s in states if not s.done]
+            if not active:
+                break
+            self.step(active)
+        return [s.result() for s in states]
+
+    def start(self, problem: PlanProblem) -> PlanState:
+        """Validate ``problem`` against the model and set up its CEM state (no model call)."""
+        if not isinstance(problem, PlanProblem):
+            raise TypeError(f"expected a PlanProblem, got {type(problem).__name__}")
+        problem.validate(self.model)
+        dev = self.device
+        a = int(self.model.step_action_dim)
+        t = problem.horizon
+        low, high = self._bounds(problem)
+        with torch.no_grad():
+            # Per-dimension monotone normalisation (the facade z-scores): bounds map to bounds.
+            nl = self.model.normalize_actions(low).to(dev, torch.float32)
+            nh = self.model.normalize_actions(high).to(dev, torch.float32)
+        norm_low, norm_high = torch.minimum(nl, nh), torch.maximum(nl, nh)
+        if problem.clip_samples:
+            sample_low, sample_high = norm_low, norm_high
+        else:
+            sample_low = torch.full((a,), -math.inf, device=dev)
+            sample_high = torch.full((a,), math.inf, device=dev)
+        mean = torch.zeros(t, a, device=dev)
+        if problem.warm_start is not None:
+            warm = problem.warm_start[:t].to(dev)
+            mean[: warm.shape[0]] = warm  # shorter warm starts: the rest stays at the prior mean 0
+        mean = torch.minimum(torch.maximum(mean, sample_low), sample_high)
+        std = torch.full((t, a), problem.init_std, device=dev)
+        scale = float(self.model.novelty_train_mean) if problem.normalize_novelty else 1.0
+        generator = torch.Generator(device="cpu")
+        generator.manual_seed(problem.seed)
+        return PlanState(
+            problem=problem,
+            mean=mean,
+            std=std,
+            _planner=self,
+            _z_start=problem.z_start.to(dev),
+            _z_goal=problem.z_goal.to(dev),
+            _sample_low=sample_low,
+            _sample_high=sample_high,
+            _low=low,
+            _high=high,
+            _novelty_scale=scale,
+            _generator=generator,
+            _t_start=time.perf_counter(),
+        )
+
+    def step(self, states: Sequence[PlanState]) -> None:
+        """Run ONE CEM iteration of every unfinished state in ``states`` (finished ones are skipped).
+
+        All their samples go through the world model in one batched rollout and one batched
+        novelty call (one per horizon with ``group_by_horizon``). A state's result does not
+        depend on which other states share the step (see the module docstring for the
+        floating-point fine print).
+        """
+        seen: set[int] = set()
+        active: list[PlanState] = []
+        for s in states:
+            if s._planner is not self:
+                raise ValueError("step() got a PlanState that this planner did not start")
+            if id(s) in seen:
+                raise ValueError("step() got the same PlanState twice")
+            seen.add(id(s))
+            if not s.done:
+                active.append(s)
+        if not active:
+            return
+        if self.group_by_horizon:
+            groups: dict[int, list[PlanState]] = {}
+            for s in active:
+                groups.setdefault(s.horizon, []).append(s)
+            batches = list(groups.values())
+        else:
+            batches = [active]
+        with torch.no_grad():
+            for batch in batches:
+                t0 = time.perf_counter()
+                self._iterate(batch)
+                self.stats.step_time_s += time.perf_counter() - t0
+
+    # --- internals ---------------------------------------------------------------------------
+    def _bounds(self, problem: PlanProblem) -> tuple[Tensor, Tensor]:
+        """Scene-unit bounds (A,) of one model-step action: the problem's override or the model's."""
+        a = int(self.model.step_action_dim)
+        low = problem.action_low if problem.action_low is not None else getattr(self.model, "action_low", None)
+        high = problem.action_high if problem.action_high is not None else getattr(self.model, "action_high", None)
+        if low is None or high is None:
+            low, high = torch.full((a,), -math.inf), torch.full((a,), math.inf)
+        out = []
+        for name, b in (("action_low", low), ("action_high", high)):
+            b = torch.as_tensor(b, dtype=torch.float32).reshape(-1).to(self.device)
+            if b.numel() == 0 or a % b.numel() != 0:
+                raise ValueError(f"{name} must have A = {a} entries or a divisor of A, got {b.numel()}")
+            # Per environment action (action_dim,): one model step is frameskip of them.
+            out.append(b.repeat(a // b.numel()))
+        if bool(torch.isnan(out[0]).any() | torch.isnan(out[1]).any()) or bool((out[0] > out[1]).any()):
+            raise ValueError("action bounds must be ordered (low <= high) and not NaN")
+        return out[0], out[1]
+
+    def _sync(self) -> None:
+        if self.profile and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def _evaluate(self, z_history: Tensor, actions: Tensor, need_novelty: bool) -> tuple[Tensor, Tensor | None]:
+        """The world-model calls of one iteration: (B, H, N, D), (B, T, A) -> z (B, T, N, D), L_r (B, T) | None."""
+        self._sync()
+        t0 = time.perf_counter()
+        if need_novelty and self._fused:
+            z_pred, novelty = self.model.rollout_with_novelty(z_history, actions)
+        else:
+            z_pred = self.model.rollout(z_history, actions)
+            novelty = self.model.novelty(z_pred) if need_novelty else None
+        self._sync()
+        self.stats.model_time_s += time.perf_counter() - t0
+        b, t = actions.shape[:2]
+        if tuple(z_pred.shape) != (b, t, *z_history.shape[2:]):
+            raise RuntimeError(f"model.rollout returned {tuple(z_pred.shape)}, expected {(b, t, *z_history.shape[2:])}")
+        if novelty is not None and tuple(novelty.shape) != (b, t):
+            raise RuntimeError(f"model.novelty returned {tuple(novelty.shape)}, expected {(b, t)}")
+        return z_pred, novelty
+
+    def _iterate(self, states: list[PlanState]) -> None:
+        """One CEM iteration (Algorithm 1) of ``states``, stacked: P problems, S_max x T_max samples."""
+        dev, cd = self.device, self._cost_dtype
+        a = int(self.model.step_action_dim)
+        p_count = len(states)
+        s_list = [s.problem.samples for s in states]
+        t_list = [s.problem.horizon for s in states]
+        k_list = [s.problem.topk for s in states]
+        s_max, t_max, k_max = max(s_list), max(t_list), max(k_list)
+        same_s, same_t = len(set(s_list)) == 1, len(set(t_list)) == 1
+        s_t = torch.tensor(s_list, device=dev)
+        t_t = torch.tensor(t_list, device=dev)
+        k_t = torch.tensor(k_list, device=dev)
+
+        # 1. Sample. Each problem's noise comes from its own generator, on the CPU so that a
+        # seed gives the same samples on every device and in every batch.
+        noise = torch.zeros(p_count, s_max, t_max, a)
+        for p, s in enumerate(states):
+            noise[p, : s_list[p], : t_list[p]] = torch.randn(
+                s_list[p], t_list[p], a, generator=s._generator
+            )
+        noise = noise.to(dev)
+        mean = _pad_stack([s.mean for s in states], t_max)  # (P, T_max, A), 0 after each horizon
+        std = _pad_stack([s.std for s in states], t_max)
+        low = torch.stack([s._sample_low for s in states])[:, None, None, :]  # (P, 1, 1, A)
+        high = torch.stack([s._sample_high for s in states])[:, None, None, :]
+        cand = mean[:, None] + std[:, None] * noise  # (P, S_max, T_max, A)
+        cand[:, 0] = mean  # sample 0 is the current mean (DINO-WM)
+        cand = torch.minimum(torch.maximum(cand, low), high)
+        if not same_t:
+            step_valid = torch.arange(t_max, device=dev)[None, :] < t_t[:, None]  # (P, T_max)
+            cand = cand * step_valid[:, None, :, None]  # padded steps: the prior mean 0
+
+        # 2. One batched rollout and one batched novelty call over all real samples.
+        if same_s:
+            flat = cand.reshape(p_count * s_max, t_max, a)
+        else:
+            sample_valid = torch.arange(s_max, device=dev)[None, :] < s_t[:, None]  # (P, S_max)
+            flat = cand[sample_valid]  # (B, T_max, A), problem-major
+        row_problem = torch.repeat_interleave(torch.arange(p_count, device=dev), s_t)  # (B,)
+        z_start = torch.stack([s._z_start for s in states])  # (P, H, N, D)
+        if same_s:  # (B, H, N, D): each problem's history repeated for its samples
+            z_hist = z_start[:, None].expand(-1, s_max, *z_start.shape[1:]).reshape(-1, *z_start.shape[1:])
+        else:
+            z_hist = z_start[row_problem]
+        weights = [s.problem.novelty_weight for s in states]
+        need_novelty = any(w > 0 for w in weights)
+        z_pred, novelty = self._evaluate(z_hist, flat, need_novelty)
+        rows = z_pred.shape[0]
+
+        # 3. Cost (eq. 4): L_g = MSE(z_T, z_goal) at each problem's own last step ...
+        row_t = t_t[row_problem]
+        z_last = z_pred[:, -1] if same_t else z_pred[torch.arange(rows, device=dev), row_t - 1]  # (B, N, D)
+        z_goal = torch.stack([s._z_goal for s in states])  # (P, N, D)
+        if same_s:  # broadcast each goal over its samples rather than copying it B times
+            diff = z_last.view(p_count, s_max, *z_last.shape[1:]) - z_goal[:, None]
+        else:
+            diff = z_last - z_goal[row_problem]
+        goal_cost = diff.square().mean(dim=(-2, -1), dtype=cd).reshape(rows)  # (B,)
+        # ... + w * sum_t L_r(z_t) over every predicted latent z_1..z_T.
+        if novelty is not None:
+            nov = novelty.to(cd)
+            if not same_t:
+                nov = torch.where(torch.arange(t_max, device=dev)[None, :] < row_t[:, None], nov, 0.0)
+            w_row = torch.tensor([w / s._novelty_scale for w, s in zip(weights, states)], dtype=cd, device=dev)[row_problem]
+            # where(): a problem with w = 0 ignores the novelty even if it is inf or NaN.
+            novelty_cost = torch.where(w_row > 0, w_row * nov.sum(dim=1), 0.0)
+        else:
+            novelty_cost = torch.zeros_like(goal_cost)
+        total = goal_cost + novelty_cost
+        # A diverged rollout (NaN) must never become an elite.
+        total = torch.nan_to_num(total, nan=math.inf)
+
+        # 4. Elites: stable sort (ties by sample index), per problem, padded samples at +inf.
+        if same_s:
+            costs = total.view(p_count, s_max)
+        else:
+            costs = torch.full((p_count, s_max), math.inf, dtype=cd, device=dev)
+            costs[sample_valid] = total
+        order = torch.sort(costs, dim=1, stable=True).indices  # (P, S_max)
+        elite = order[:, :k_max]  # (P, K_max), lowest cost first
+        elite_valid = torch.arange(k_max, device=dev)[None, :] < k_t[:, None]
+        elite_costs = costs.gather(1, elite)
+        # Refit on the elite SET in sample-index order: the sums then do not depend on how
+        # near-equal costs were ordered.
+        by_index = torch.where(elite_valid, elite, s_max).sort(dim=1).values.clamp_max(s_max - 1)
+        x = cand.gather(1, by_index[:, :, None, None].expand(-1, -1, t_max, a)).to(cd)  # (P, K_max, T_max, A)
+        wk = elite_valid[:, :, None, None].to(cd)
+        k_f = k_t.to(cd)[:, None, None]
+        new_mean = (x * wk).sum(dim=1) / k_f  # (P, T_max, A)
+        # Unbiased element-wise variance as DINO-WM (torch.std); a single elite gives std 0.
+        new_var = ((x - new_mean[:, None]).square() * wk).sum(dim=1) / (k_f - 1).clamp_min(1)
+        new_mean, new_std = new_mean.to(torch.float32), new_var.sqrt().to(torch.float32)
+        max_std = new_std.flatten(1).amax(dim=1)  # padded steps hold std 0
+
+        # 5. Per-problem bookkeeping (cheap): best so far, stopping.
+        best = order[:, 0]  # (P,)
+        offsets = torch.cumsum(s_t, 0) - s_t
+        best_rows = offsets + best
+        best_actions = cand[torch.arange(p_count, device=dev), best]  # (P, T_max, A)
+        best_latents = z_pred[best_rows]  # (P, T_max, N, D)
+        best_novelty = novelty[best_rows] if novelty is not None else None  # (P, T_max)
+        best_cost_l = costs.gather(1, best[:, None])[:, 0].tolist()
+        best_goal_l = goal_cost[best_rows].tolist()
+        best_nov_l = novelty_cost[best_rows].tolist()
+        max_std_l = max_std.tolist()
+        for p, s in enumerate(states):
+            t, k = t_list[p], k_list[p]
+            s.mean, s.std = new_mean[p, :t], new_std[p, :t]
+            s.elite_indices, s.elite_costs = elite[p, :k], elite_costs[p, :k]
+            s.iteration += 1
+            cost = best_cost_l[p]
+            s.cost_history.append(cost)
+            s.stale = 0 if cost < s.best_cost - s.problem.min_improvement else s.stale + 1
+            if cost < s.best_cost or s.best_actions is None:
+                s.best_cost, s.best_goal_cost, s.best_novelty_cost = cost, best_goal_l[p], best_nov_l[p]
+                s.best_actions = best_actions[p, :t].clone()
+                s.best_latents = best_latents[p, :t].clone()
+                s.best_novelty = best_novelty[p, :t].clone() if s.problem.novelty_weight > 0 else None
+            prob = s.problem
+            if s.iteration >= prob.iterations:
+                s._finish(STOP_ITERATIONS)
+            elif prob.std_tol > 0 and max_std_l[p] < prob.std_tol:
+                s._finish(STOP_STD)
+            elif prob.patience is not None and s.stale >= prob.patience:
+                s._finish(STOP_PATIENCE)
+        self.stats.steps += 1
+        self.stats.state_iterations += p_count
+        self.stats.rows += rows

@@ -1,0 +1,240 @@
+"""A planning problem (one start, one goal, the CEM settings) and a plan (the answer).
+
+Shapes: ``H`` history frames, ``N`` patches, ``D`` latent channels, ``T`` the horizon
+(model steps), ``A`` numbers in one model-step action (``frameskip * action_dim``).
+Actions inside a problem (the warm start) are **normalised**; a :class:`Plan` gives its
+actions in **scene units** and, for warm-starting the next plan, normalised.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from wmvae.planning.protocol import PlanningModel
+
+STOP_ITERATIONS = "iterations"
+"""Stop reason: the iteration limit was reached (the default, as in DINO-WM)."""
+STOP_STD = "std_tol"
+"""Stop reason: every element of the sampling std fell below ``std_tol``."""
+STOP_PATIENCE = "patience"
+"""Stop reason: ``patience`` iterations in a row without a cost improvement."""
+STOP_CANCELLED = "cancelled"
+"""Stop reason: :meth:`wmvae.planning.PlanState.cancel` was called."""
+
+
+def _as_float_tensor(value: object, name: str) -> Tensor:
+    try:
+        tensor = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"PlanProblem.{name} must be an array of numbers: {exc}") from None
+    if tensor.dtype == torch.bool or tensor.is_complex():
+        raise ValueError(f"PlanProblem.{name} must hold real numbers, got dtype {tensor.dtype}")
+    return tensor.to(torch.float32)
+
+
+def _check_finite(tensor: Tensor, name: str, *, allow_inf: bool = False) -> None:
+    bad = torch.isnan(tensor) if allow_inf else ~torch.isfinite(tensor)
+    if bool(bad.any()):
+        what = "NaN" if allow_inf else "NaN or infinite values"
+        raise ValueError(f"PlanProblem.{name} contains {what}")
+
+
+@dataclass
+class PlanProblem:
+    """One CEM planning problem (Algorithm 1 with the eq. 4 cost).
+
+    The defaults are DINO-WM's CEM (horizon 5, 300 samples, top-k 30, 30 iterations, sigma
+    init 1) with the novelty term off (``novelty_weight=0``) and no early stopping.
+    Tensors may be given as torch tensors or numpy arrays; they are stored as float32.
+    Model-independent checks run on construction, shape checks against a model in
+    :meth:`validate`; both raise ``ValueError`` naming the field.
+    """
+
+    z_start: Tensor
+    """(H, N, D) latent history, oldest first; (N, D) is accepted for H = 1."""
+    z_goal: Tensor
+    """(N, D) goal latent."""
+    horizon: int = 5
+    """T: model steps planned."""
+    samples: int = 300
+    """Trajectories drawn per CEM iteration (sample 0 is the current mean)."""
+    topk: int = 30
+    """Elites (lowest eq. 4 cost) that refit the mean and std."""
+    iterations: int = 30
+    """Upper limit on CEM iterations."""
+    novelty_weight: float = 0.0
+    """w in eq. 4: weight of the summed per-step novelty. 0 is DINO-WM."""
+    seed: int = 0
+    """Seed of this problem's own generator: same seed, same samples, whatever else is planned alongside."""
+    warm_start: Tensor | None = None
+    """(T', A) normalised initial mean; T' < horizon is padded with the prior mean 0, T' > horizon truncated."""
+    action_low: Tensor | None = None
+    """Override of the model's lower action bound in scene units, (A,) or (action_dim,)."""
+    action_high: Tensor | None = None
+    """Override of the model's upper action bound in scene units, (A,) or (action_dim,)."""
+    normalize_novelty: bool = False
+    """Divide L_r by the model's ``novelty_train_mean`` (the paper does not)."""
+    init_std: float = 1.0
+    """Initial std of the sampling distribution in normalised units (Algorithm 1: N(0, 1))."""
+    clip_samples: bool = True
+    """Clamp every sample to the action bounds before it is rolled out, so that the cost
+    ranks the actions that can actually be executed (DINO-WM does not clamp)."""
+    std_tol: float = 0.0
+    """Stop once every element of the std is below this (0: off)."""
+    patience: int | None = None
+    """Stop after this many iterations in a row whose best cost did not improve the best so
+    far by more than ``min_improvement`` (None: off)."""
+    min_improvement: float = 0.0
+    """Absolute cost decrease that counts as an improvement for ``patience``."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "samples", "topk", "iterations", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"PlanProblem.{name} must be an integer, got {value!r}")
+            setattr(self, name, int(value))
+        if self.horizon < 1:
+            raise ValueError(f"PlanProblem.horizon must be >= 1, got {self.horizon}")
+        if self.samples < 1:
+            raise ValueError(f"PlanProblem.samples must be >= 1, got {self.samples}")
+        if not 1 <= self.topk <= self.samples:
+            raise ValueError(f"PlanProblem.topk must be in [1, samples={self.samples}], got {self.topk}")
+        if self.iterations < 1:
+            raise ValueError(f"PlanProblem.iterations must be >= 1, got {self.iterations}")
+        for name in ("novelty_weight", "init_std", "std_tol", "min_improvement"):
+            try:
+                value = float(getattr(self, name))
+            except (TypeError, ValueError):
+                value = math.nan
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"PlanProblem.{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+            setattr(self, name, value)
+        if self.init_std == 0:
+            raise ValueError("PlanProblem.init_std must be > 0")
+        if self.patience is not None:
+            if isinstance(self.patience, bool) or not isinstance(self.patience, (int, np.integer)) or self.patience < 1:
+                raise ValueError(f"PlanProblem.patience must be None or an integer >= 1, got {self.patience!r}")
+            self.patience = int(self.patience)
+
+        self.z_start = _as_float_tensor(self.z_start, "z_start")
+        if self.z_start.ndim == 2:
+            self.z_start = self.z_start[None]
+        if self.z_start.ndim != 3:
+            raise ValueError(f"PlanProblem.z_start must be (H, N, D), got shape {tuple(self.z_start.shape)}")
+        _check_finite(self.z_start, "z_start")
+        self.z_goal = _as_float_tensor(self.z_goal, "z_goal")
+        if self.z_goal.ndim != 2:
+            raise ValueError(f"PlanProblem.z_goal must be (N, D), got shape {tuple(self.z_goal.shape)}")
+        _check_finite(self.z_goal, "z_goal")
+        if tuple(self.z_goal.shape) != tuple(self.z_start.shape[1:]):
+            raise ValueError(
+                f"PlanProblem.z_goal shape {tuple(self.z_goal.shape)} does not match z_start's latent shape "
+                f"{tuple(self.z_start.shape[1:])}"
+            )
+        if self.warm_start is not None:
+            self.warm_start = _as_float_tensor(self.warm_start, "warm_start")
+            if self.warm_start.ndim != 2:
+                raise ValueError(f"PlanProblem.warm_start must be (T', A), got shape {tuple(self.warm_start.shape)}")
+            _check_finite(self.warm_start, "warm_start")
+        for name in ("action_low", "action_high"):
+            value = getattr(self, name)
+            if value is not None:
+                tensor = _as_float_tensor(value, name).reshape(-1)
+                if tensor.numel() == 0:
+                    raise ValueError(f"PlanProblem.{name} must not be empty")
+                _check_finite(tensor, name, allow_inf=True)
+                setattr(self, name, tensor)
+        if (self.action_low is None) != (self.action_high is None):
+            raise ValueError("PlanProblem.action_low and action_high must be given together")
+        if self.action_low is not None:
+            if self.action_low.shape != self.action_high.shape:
+                raise ValueError(
+                    f"PlanProblem.action_low {tuple(self.action_low.shape)} and action_high "
+                    f"{tuple(self.action_high.shape)} must have the same length"
+                )
+            if bool((self.action_low > self.action_high).any()):
+                raise ValueError("PlanProblem.action_low must be <= action_high element-wise")
+
+    def validate(self, model: "PlanningModel") -> None:
+        """Check the problem against ``model``: latent shapes, history, action width, novelty scale."""
+        n, d = (int(v) for v in model.latent_shape)
+        h = int(model.history)
+        a = int(model.step_action_dim)
+        if tuple(self.z_start.shape) != (h, n, d):
+            raise ValueError(
+                f"PlanProblem.z_start must be (H, N, D) = {(h, n, d)} for this model, got {tuple(self.z_start.shape)}"
+            )
+        if tuple(self.z_goal.shape) != (n, d):
+            raise ValueError(f"PlanProblem.z_goal must be (N, D) = {(n, d)} for this model, got {tuple(self.z_goal.shape)}")
+        if self.warm_start is not None and self.warm_start.shape[1] != a:
+            raise ValueError(
+                f"PlanProblem.warm_start must have A = {a} columns (normalised model-step actions), "
+                f"got {self.warm_start.shape[1]}"
+            )
+        if self.action_low is not None and a % self.action_low.numel() != 0:
+            raise ValueError(
+                f"PlanProblem.action_low/action_high must have A = {a} entries or a divisor of A "
+                f"(one environment action, tiled frameskip times), got {self.action_low.numel()}"
+            )
+        if self.normalize_novelty:
+            scale = float(getattr(model, "novelty_train_mean", 0.0) or 0.0)
+            if not math.isfinite(scale) or scale <= 0:
+                raise ValueError(
+                    "PlanProblem.normalize_novelty needs the model's novelty_train_mean > 0, "
+                    f"got {getattr(model, 'novelty_train_mean', None)!r}"
+                )
+
+
+@dataclass
+class Plan:
+    """The answer to one :class:`PlanProblem`.
+
+    The returned trajectory is the lowest-cost sample the CEM evaluated in any iteration.
+    Sample 0 of every iteration is the current mean, so it is never worse (under the model)
+    than any mean the CEM has evaluated; the final refitted mean is given too
+    (``final_mean``, DINO-WM's output).
+    """
+
+    actions: np.ndarray
+    """(T, A) float32 in scene units, clipped to the action bounds."""
+    actions_normalized: np.ndarray
+    """(T, A) float32 normalised: the trajectory that was rolled out (warm start for MPC)."""
+    total_cost: float
+    """eq. 4: goal_cost + novelty_cost of the returned trajectory."""
+    goal_cost: float
+    """L_g = MSE(z_T, z_goal) of the returned trajectory."""
+    novelty_cost: float
+    """w * sum_t L_r(z_t) (divided by novelty_train_mean when normalised); 0 when w = 0."""
+    novelty: np.ndarray
+    """(T,) raw L_r of each predicted latent z_1..z_T of the returned trajectory."""
+    iterations: int
+    """CEM iterations run."""
+    stop_reason: str
+    """'iterations', 'std_tol', 'patience' or 'cancelled'."""
+    wall_time_s: float
+    """Seconds from :meth:`CEMPlanner.start` to the last iteration (shared with batch partners)."""
+    seed: int
+    final_mean: np.ndarray
+    """(T, A) normalised mean of the sampling distribution after the last refit."""
+    final_std: np.ndarray
+    """(T, A) normalised element-wise std after the last refit."""
+    elite_indices: np.ndarray
+    """(K,) int64 sample indices of the last iteration's elites, lowest cost first."""
+    elite_costs: np.ndarray
+    """(K,) float64 eq. 4 costs of those elites."""
+    cost_history: list[float] = field(default_factory=list)
+    """Best cost of each iteration."""
+    predicted_latents: Tensor | None = None
+    """(T, N, D) latents the model predicted for the returned trajectory (for decoding)."""
+
+    @property
+    def converged(self) -> bool:
+        """True when a convergence criterion, not the iteration limit, stopped the CEM."""
+        return self.stop_reason in (STOP_STD, STOP_PATIENCE)
