@@ -112,7 +112,7 @@ def summarize(scores: np.ndarray) -> dict[str, Any]:
 def plot_histogram(groups: dict[str, np.ndarray], path: str | Path, *, title: str = "") -> Path:
     """Overlaid histograms of log10 novelty scores of every group."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
     values = {k: np.log10(np.clip(np.asarray(v, dtype=np.float64), 1e-12, None)) for k, v in groups.items() if len(v)}
     if values:
         lo = min(v.min() for v in values.values())

@@ -33,7 +33,7 @@ def _pyplot():
 def _savefig(fig: Any, path: Path) -> None:
     # Rename into place so a viewer never opens a half-written PNG.
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    fig.savefig(tmp, dpi=110)
     os.replace(tmp, path)
 
 
@@ -72,7 +72,7 @@ def plot_curves(records: list[dict[str, Any]], path: str | Path) -> Path:
         ("vae", "novelty VAE", ["train_loss", "train_recon", "val_recon"]),
         ("decoder", "decoder (pixel MSE)", ["train_loss", "val_pixel_mse"]),
     ]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8), layout="constrained")
     for ax, (stage, title, keys) in zip(axes, panels):
         rows = sorted((r for r in records if r.get("stage") == stage), key=lambda r: r["epoch"])
         for key in keys:
@@ -109,7 +109,7 @@ def save_strip(
     """
     plt = _pyplot()
     t = images.shape[0]
-    fig, axes = plt.subplots(3, t, figsize=(1.6 * t, 5.2), squeeze=False)
+    fig, axes = plt.subplots(3, t, figsize=(1.6 * t, 5.2), squeeze=False, layout="constrained")
     rows = [
         ("frames", list(images)),
         ("decoded true z", list(decoded_true)),

@@ -255,12 +255,12 @@ class _Run:
             )
             self.epochs_run[stage].append(epoch)
             if time.perf_counter() - last_plot > PLOT_EVERY_SECONDS:
-                # Drawing costs about a second: refresh the curves now and then, and at the end.
+                # Drawing costs about a second: refresh the curves now and then during a long
+                # stage; train() draws the final ones.
                 plot_curves(self.metrics.records(), self.run_dir / CURVES_FILE)
                 last_plot = time.perf_counter()
             bar.set_postfix(loss=f"{record['train_loss']:.4g}", val=_short(val))
         bar.close()
-        plot_curves(self.metrics.records(), self.run_dir / CURVES_FILE)
         self.stage_seconds[stage] = round(time.perf_counter() - t_stage, 2)
         module.eval()
 
@@ -398,8 +398,7 @@ def train(
         horizon = min(tc.rollout_horizon, max_rollout_steps(frames, config.history, config.frameskip))
         _write_strip(run, latents, acts, images, split, horizon)
         novelty = _novelty_report(run, latents, acts, images, split)
-        if not (run_dir / CURVES_FILE).is_file():
-            plot_curves(run.metrics.records(), run_dir / CURVES_FILE)
+        plot_curves(run.metrics.records(), run_dir / CURVES_FILE)
 
     final = {}
     for record in run.metrics.records():
