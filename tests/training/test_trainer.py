@@ -169,3 +169,16 @@ def test_resuming_on_another_data_set_is_refused(first_run, tmp_path, other_scen
     same_scene = make_dataset(tmp_path / "changed.h5", seed=5)
     with pytest.raises(ValueError, match=r"changed.h5.*differs"):
         train(same_scene, run_dir, tiny_config(), _quick(tmp_path))
+
+
+def test_finished_run_only_rewrites_reports_with_another_other_scene(first_run, tmp_path, tiny_h5, other_scene_h5):
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run[0], run_dir)
+    cfg = _quick(tmp_path)
+    cfg.cache_dir = str(first_run[1])
+    cfg.epochs = 1
+    cfg.novelty_other_data = str(other_scene_h5)
+    result = train(tiny_h5, run_dir, tiny_config(), cfg)
+    assert result.epochs_run == {"transition": [], "vae": [], "decoder": []}
+    report = json.loads((run_dir / "novelty_report.json").read_text())
+    assert report["other_scene_name"] == "other" and "other.h5" in report["other_scene_source"]

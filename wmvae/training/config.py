@@ -53,13 +53,20 @@ class TrainConfig:
     novelty_ood_high: float = doc("largest |normalised action| per dimension of the out-of-distribution probe", 10.0)
     novelty_samples: int = doc("at most this many latents per group in the novelty report", 256)
     novelty_other_data: str = doc(
-        "HDF5 data set of another scene for the novelty report's other-scene group (empty: synthetic "
-        "images derived from the validation frames: colour-inverted, patch-shuffled and noise)",
+        "HDF5 data set of another scene for the novelty report's other-scene group (empty: see "
+        "novelty_other_scene)",
         "",
     )
+    novelty_other_scene: str = doc(
+        "sim_runner scene (e.g. rope) whose reset frames form the other-scene group when no "
+        "novelty_other_data is given (needs pybullet; empty: synthetic images derived from the "
+        "validation frames: colour-inverted, patch-shuffled and noise)",
+        "",
+    )
+    novelty_scene_frames: int = doc("frames rendered (one reset each) for novelty_other_scene", 32)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts"):
+        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts", "novelty_scene_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("vae_epochs", "decoder_epochs", "threads"):

@@ -58,6 +58,10 @@ class TrainingData:
             self._sha256 = self.dataset.content_sha256()
         return self._sha256
 
+    def frame(self, episode: int, t: int) -> np.ndarray:
+        """uint8 (H, W, 3): one frame, read alone."""
+        return self.dataset.frame(int(episode), int(t))
+
     def close(self) -> None:
         self.dataset.close()
 

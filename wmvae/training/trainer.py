@@ -603,19 +603,25 @@ def _novelty_report(
             per_episode = max(1, math.ceil(k / other.num_episodes))
             imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
             other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
-        other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
+        kinds = None
+    elif tc.novelty_other_scene:
+        imgs = _render_scene(tc.novelty_other_scene, min(k, tc.novelty_scene_frames), tc.seed)
+        other_info = {
+            "other_scene_source": f"sim_runner scene {tc.novelty_other_scene!r}: {len(imgs)} frames after reset",
+            "other_scene_name": tc.novelty_other_scene,
+        }
         kinds = None
     else:
         # No second scene given: images no training frame looks like, made from validation frames.
         e_of = split.val[val_sel // frames]
         t_of = val_sel % frames
-        raw = np.stack([np.asarray(run.data.images[int(e)])[int(t)] for e, t in zip(e_of, t_of)])
+        raw = np.stack([run.data.frame(int(e), int(t)) for e, t in zip(e_of, t_of)])
         imgs, kinds = novelty_mod.synthetic_other_scene(raw, model.encoder.grid, tc.seed)
-        other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
         other_info = {
             "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
             "other_scene_name": "synthetic",
         }
+    other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
     groups = {
         "validation": score(val_z[torch.as_tensor(val_sel, device=val_z.device)]),
         "predicted_id": score(pred_id),
@@ -648,6 +654,16 @@ def _novelty_report(
     if kinds is not None:
         info["other_scene_kinds"] = kinds
     return novelty_mod.write_report(run.run_dir, groups, info)
+
+
+def _render_scene(name: str, frames: int, seed: int) -> np.ndarray:
+    """uint8 (frames, H, W, 3): the first observation of ``frames`` resets of sim_runner scene ``name``."""
+    try:
+        from sim_runner.scenes import make_scene
+    except ImportError as exc:
+        raise ValueError(f"novelty_other_scene={name!r} needs sim_runner and pybullet: {exc}") from exc
+    with make_scene(name) as scene:
+        return np.stack([scene.reset(seed=seed * 1000 + i)[0] for i in range(frames)])
 
 
 def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device: torch.device) -> None:
