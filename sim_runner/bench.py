@@ -232,7 +232,7 @@ class ResultsWriter:
     def append(self, record: dict) -> None:
         import os
 
-        line = json.dumps(record, separators=(",", ":")) + "\n"
+        line = json.dumps(strict_json(record), separators=(",", ":"), allow_nan=False) + "\n"
         with self._lock, self.path.open("a") as f:
             f.write(line)
             f.flush()
@@ -406,7 +406,7 @@ def write_report(
         "failed": failed,
         "skipped": skipped,
     }
-    (cfg.out / SUMMARY_FILE).write_text(json.dumps(summary, indent=1, default=_json_default))
+    (cfg.out / SUMMARY_FILE).write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
     files = {"results": str(cfg.out / RESULTS_FILE), "table": str(cfg.out / TABLE_FILE), "summary": str(cfg.out / SUMMARY_FILE)}
     if plot.exists():
         files["plot"] = str(plot)
@@ -421,14 +421,22 @@ def _model_dict(info: ModelInfo) -> dict:
     return d
 
 
-def _json_default(value: Any) -> Any:
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+def strict_json(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays as plain lists and numbers, and NaN / inf as
+    null: the files stay valid JSON for any reader, not only Python's."""
+    if isinstance(value, dict):
+        return {str(k): strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        return strict_json(value.tolist())
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
-    return str(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
 
 
 def timing_summary(records: list[dict], *, run_wall_s: float, clients: int, ran: int) -> dict[str, Any]:
@@ -563,6 +571,9 @@ def print_report(report: BenchReport, stream: Any = None) -> None:
     print(f"{report.ran} episodes run, {report.skipped} reused, {report.failed} failed.", file=stream)
     for name, path in report.files.items():
         print(f"  {name:<8} {path}", file=stream)
+    strips = report.out / "episodes"
+    if strips.is_dir():
+        print(f"  {'strips':<8} {strips}/SCENE/wW/epNNN.png (true vs decoded predicted frames, goal last)", file=stream)
 
 
 def quiet_http_logs() -> None:

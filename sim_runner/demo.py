@@ -52,8 +52,9 @@ class DemoConfig:
     image_size: int = 224
     """Rendered size of the data and of the benchmark's observations (the encoder resizes to its own)."""
     preset: str = "cpu"
-    epochs: int | None = None
-    """Override of the preset's epochs (every stage)."""
+    epochs: int | None = 20
+    """Epochs of every training stage, overriding the preset's (cpu: 40 / 40 / 20), so that
+    training fits the demo's budget; None keeps the preset's."""
     encoder_weights: str = "auto"
     """'auto': official weights if found on this machine, else 'random'; or 'random', or a path."""
     bench_episodes: int = 3
@@ -134,8 +135,8 @@ def collect_data(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
 def train_model(cfg: DemoConfig, scene: str, data: Path, weights: str) -> tuple[Path, float]:
     """The scene's checkpoint, trained unless a finished run of the same request is there."""
     tag = "official" if weights == "official" else ("random" if weights == "random" else "file")
-    epochs = f"-ep{cfg.epochs}" if cfg.epochs else ""
-    run_dir = cfg.out / "runs" / f"{scene}-{cfg.preset}-{tag}{epochs}-{data.stem}"
+    # No epochs in the name: asking for more epochs resumes and extends the same run.
+    run_dir = cfg.out / "runs" / f"{scene}-{cfg.preset}-{tag}-{data.stem}"
     args = ["train", "--data", str(data), "--out", str(run_dir), "--preset", cfg.preset, "--encoder.weights", weights]
     if cfg.epochs:
         args += ["--epochs", str(cfg.epochs), "--vae-epochs", str(cfg.epochs), "--decoder-epochs", str(cfg.epochs)]
@@ -259,7 +260,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=d.frames, help=f"frames per collected episode (default {d.frames})")
     parser.add_argument("--image-size", type=int, default=d.image_size, help=f"rendered image size of data and benchmark (default {d.image_size})")
     parser.add_argument("--preset", default=d.preset, choices=("tiny", "cpu", "paper"), help=f"model preset (default {d.preset})")
-    parser.add_argument("--epochs", type=int, default=None, help="override the preset's epochs of every training stage")
+    parser.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs of every training stage (default {d.epochs}; 0: the preset's)")
     parser.add_argument("--encoder-weights", default=d.encoder_weights, help="auto (official if on this machine, else random), official, random, or a file")
     parser.add_argument("--bench-episodes", type=int, default=d.bench_episodes, help=f"start/goal pairs per (scene, w) (default {d.bench_episodes})")
     parser.add_argument("--weights", default=",".join(f"{w:g}" for w in d.weights), help="comma-separated novelty weights (default 0,0.25)")
@@ -290,14 +291,14 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
     )
     cfg = DemoConfig(
         out=args.out, scenes=scenes, episodes=args.episodes, frames=args.frames, image_size=args.image_size, preset=args.preset,
-        epochs=args.epochs, encoder_weights=args.encoder_weights, bench_episodes=args.bench_episodes, weights=weights,
+        epochs=args.epochs or None, encoder_weights=args.encoder_weights, bench_episodes=args.bench_episodes, weights=weights,
         clients=args.clients, transport=args.transport, settings=settings, workers=args.workers, seed=args.seed,
         figures=not args.no_figures,
     )
     if args.quick:
         # The tiny preset's encoder reads 56 px images; one short plan per episode.
         cfg.preset, cfg.episodes, cfg.frames, cfg.image_size = "tiny", 4, 3, 56
-        cfg.epochs = cfg.epochs or 1
+        cfg.epochs = 1
         cfg.bench_episodes = 1
         cfg.settings = PlannerSettings(horizon=2, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=1)
     return cfg
