@@ -260,9 +260,14 @@ class GrpcPlannerClient(PlannerClient):
             pass
         field = meta.get("wmvae-field", "")
         message = details or code.name
+        status = HTTP_STATUS.get(code, 500)
+        if code == grpc.StatusCode.RESOURCE_EXHAUSTED and retry_after is None and "larger than" in details.lower():
+            # gRPC's own "message larger than max": too large, not overloaded; 413 as over
+            # HTTP, so that it is not retried.
+            status = 413
         if field and field not in message:
             message = f"{message} (field {field})"
-        return PlannerError(HTTP_STATUS.get(code, 500), message, code=code.name, url=self.url, retry_after_s=retry_after)
+        return PlannerError(status, message, code=code.name, url=self.url, retry_after_s=retry_after)
 
 
 def _set_state(req: Any, prefix: str, state: EncodedState) -> None:

@@ -69,7 +69,7 @@ class HttpPlannerClient(PlannerClient):
     ) -> PlanResult:
         body = wire.plan_request_json(
             observation, goal, model=model, novelty_weight=novelty_weight, horizon=horizon, samples=samples,
-            topk=topk, iterations=iterations, seed=seed, warm_start=warm_start,
+            topk=topk, iterations=iterations, seed=seed, warm_start=warm_start, deadline_s=wire.deadline_for(self._timeout(timeout_s)),
         )
         data, timings = self._request("POST", wire.HTTP_PLAN, body, timeout_s, "plan")
         return wire.plan_result_from_json(data, timings)
@@ -84,12 +84,15 @@ class HttpPlannerClient(PlannerClient):
         return_latents: bool = False,
         timeout_s: float | None = None,
     ) -> RolloutResult:
-        body = wire.rollout_request_json(observation, check_actions(actions), model=model, decode=decode, return_latents=return_latents)
+        body = wire.rollout_request_json(
+            observation, check_actions(actions), model=model, decode=decode, return_latents=return_latents,
+            deadline_s=wire.deadline_for(self._timeout(timeout_s)),
+        )
         data, timings = self._request("POST", wire.HTTP_ROLLOUT, body, timeout_s, "rollout")
         return wire.rollout_result_from_json(data, timings)
 
     def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
-        body = wire.novelty_request_json(states, model=model)
+        body = wire.novelty_request_json(states, model=model, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
         data, timings = self._request("POST", wire.HTTP_NOVELTY, body, timeout_s, "novelty")
         return wire.novelty_result_from_json(data, timings)
 
@@ -110,6 +113,9 @@ class HttpPlannerClient(PlannerClient):
         self._http.close()
 
     # ------------------------------------------------------------------ plumbing
+    def _timeout(self, timeout_s: float | None) -> float:
+        return self.timeout_s if timeout_s is None else float(timeout_s)
+
     def _probe(self, path: str, timeout: httpx.Timeout) -> tuple[bool, Any] | None:
         """(status is 2xx, body) of a GET, None when nothing answers; raises ServerUnavailable never."""
         try:

@@ -26,6 +26,13 @@ HTTP_HEALTH = "/healthz"
 HTTP_READY = "/readyz"
 
 SERVER_TIMING_KEYS = ("queue_s", "encode_s", "compute_s", "total_s")
+MAX_SENT_DEADLINE_S = 3600.0
+"""The server's default bound on deadline_s: longer client timeouts are not sent."""
+
+
+def deadline_for(timeout_s: float) -> float | None:
+    """The deadline_s to send for a client timeout: the server then stops work nobody waits for."""
+    return float(timeout_s) if 0 < timeout_s <= MAX_SENT_DEADLINE_S else None
 
 
 def _state_json(body: dict[str, Any], prefix: str, state: EncodedState) -> None:
@@ -75,10 +82,10 @@ def plan_request_json(
 
 
 def rollout_request_json(
-    observation: np.ndarray, actions: np.ndarray, *, model: str | None, decode: bool, return_latents: bool
+    observation: np.ndarray, actions: np.ndarray, *, model: str | None, decode: bool, return_latents: bool, deadline_s: float | None = None
 ) -> dict[str, Any]:
     body: dict[str, Any] = {}
-    _optional(body, model=model or None)
+    _optional(body, model=model or None, deadline_s=deadline_s)
     _state_json(body, "start", encode_state(observation, "observation"))
     body["actions"] = check_actions(actions).astype(float).tolist()
     body["return_latents"] = bool(return_latents)
@@ -86,9 +93,9 @@ def rollout_request_json(
     return body
 
 
-def novelty_request_json(states: np.ndarray | list[np.ndarray], *, model: str | None) -> dict[str, Any]:
+def novelty_request_json(states: np.ndarray | list[np.ndarray], *, model: str | None, deadline_s: float | None = None) -> dict[str, Any]:
     body: dict[str, Any] = {}
-    _optional(body, model=model or None)
+    _optional(body, model=model or None, deadline_s=deadline_s)
     if isinstance(states, np.ndarray) and np.issubdtype(states.dtype, np.floating):
         body["latents"] = latent_to_json(states)
         return body

@@ -194,3 +194,23 @@ def test_parse_retry_after():
     assert parse_retry_after(None) is None and parse_retry_after("soon") is None
     now = time.time()
     assert parse_retry_after(formatdate(now + 10, usegmt=True), now=now) == pytest.approx(10, abs=1)
+
+
+def test_grpc_message_too_large_is_not_retried(_grpc_server, script):
+    url, holder = _grpc_server
+    holder["script"] = script
+    script.fail, script.status, script.message = 5, 429, "Received message larger than max (20000000 vs. 16777216)"
+    with client.connect(url, retry=FAST_RETRY) as c:
+        with pytest.raises(PlannerError) as info:
+            c.plan(_image(), _image())
+    assert info.value.status == 413 and info.value.code == "RESOURCE_EXHAUSTED"
+    assert len(script.calls) == 1
+
+
+def test_http_sends_the_timeout_as_the_servers_deadline(_http_server, script):
+    url, holder = _http_server
+    holder["script"] = script
+    with client.connect(url, timeout_s=42.0) as c:
+        c.plan(_image(), _image(), horizon=2)
+        c.rollout(_image(), np.zeros((1, 4), np.float32), timeout_s=7.0)
+    assert script.requests[0]["deadline_s"] == 42.0 and script.requests[1]["deadline_s"] == 7.0
