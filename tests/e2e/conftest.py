@@ -48,4 +48,4 @@ def live_server(tmp_path_factory) -> Iterator[dict[str, str]]:
     log_path = root / "server.log"
     os.environ.setdefault("WMVAE_LOG", "WARNING")
     with serving([run_dir], transport="http", timeout_s=120, log_path=log_path, extra_args=["--threads", "1"]) as urls:
-        yield {"http": urls.http, "grpc": urls.grpc, "log": str(log_path)}
+        yield {"http": urls.http, "grpc": urls.grpc, "log": str(log_path), "checkpoint": str(run_dir)}
