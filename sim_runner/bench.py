@@ -125,7 +125,10 @@ def _mm(v: float, digits: int = 2) -> str:
 
 def encoder_note(encoders: dict[str, str]) -> str:
     """The line every table and plot carries: which encoder weights the numbers come from."""
-    parts = "; ".join(f"{scene}: {label}" for scene, label in encoders.items()) or "unknown"
+    groups: dict[str, list[str]] = {}
+    for scene, label in encoders.items():
+        groups.setdefault(label, []).append(scene)
+    parts = "; ".join(f"{', '.join(scenes)}: {label}" for label, scenes in groups.items()) or "unknown"
     if any("RANDOM-INIT" in label for label in encoders.values()):
         return f"RANDOM-INIT encoder, not a pretrained DINOv2 ({parts})"
     return f"encoder {parts}"
@@ -387,8 +390,15 @@ def write_report(
         for scene in cfg.scenes
     }
     plot = cfg.out / PLOT_FILE
+    title = f"Chamfer distance against novelty weight w. {encoder_note(encoders)}"
+    scene_plots = {}
     if any(per_scene.values()):
-        plot_cd_against_weight({k: v for k, v in per_scene.items() if v}, plot, title=f"Chamfer distance against novelty weight w. {encoder_note(encoders)}")
+        plot_cd_against_weight({k: v for k, v in per_scene.items() if v}, plot, title=title)
+        if len(cfg.scenes) > 1:
+            for scene, rows in per_scene.items():
+                if rows:
+                    path = cfg.out / f"cd_vs_w_{scene}.png"
+                    scene_plots[f"plot_{scene}"] = str(plot_cd_against_weight({scene: rows}, path, title=f"{scene}: {encoder_note({scene: encoders.get(scene, '')})}"))
     summary = {
         "server": cfg.server,
         "scenes": list(cfg.scenes),
@@ -410,6 +420,7 @@ def write_report(
     files = {"results": str(cfg.out / RESULTS_FILE), "table": str(cfg.out / TABLE_FILE), "summary": str(cfg.out / SUMMARY_FILE)}
     if plot.exists():
         files["plot"] = str(plot)
+    files.update(scene_plots)
     return BenchReport(cfg.out, cells, ran, skipped, failed, run_wall_s, files, encoders)
 
 

@@ -122,7 +122,7 @@ def plot_cd_against_weight(
         ax.grid(alpha=0.3)
     import textwrap
 
-    fig.suptitle(textwrap.fill(title, width=int(70 * max(1, len(scenes)))), fontsize=9)
+    fig.suptitle(textwrap.fill(title, width=int(52 * max(1, len(scenes)))), fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
