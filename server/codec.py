@@ -14,7 +14,7 @@ import io
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from PIL import Image
@@ -28,14 +28,22 @@ MAX_TENSOR_DIMS = 4
 
 @dataclass(frozen=True)
 class Observation:
-    """One observation on the way in: exactly one of a decoded image or a latent."""
+    """One observation on the way in: an image (encoded or decoded) or a latent.
+
+    The engine turns images into the encoder's input (``pixels``) when the request is
+    submitted, so that a queued request holds S x S pixels, not the image it arrived with.
+    """
 
     field: str
     """The wire field it came from (``start_image``, ``goal_latent``, ...), for messages."""
+    image_bytes: bytes | None = None
+    """PNG or JPEG file bytes, not decoded yet."""
     image: np.ndarray | None = None
-    """uint8 (H_img, W_img, 3)."""
+    """uint8 (H_img, W_img, 3), already decoded."""
     latent: np.ndarray | None = None
     """float32 (N, D), or (H, N, D) for a start history."""
+    pixels: Any = None
+    """The encoder's normalised input (3, S, S) (a torch tensor; set by the engine)."""
 
 
 @dataclass(frozen=True)
@@ -47,12 +55,12 @@ class WireTensor:
     dtype: str = "float32"
 
 
-def decode_observation(prefix: str, image: bytes | None, latent: WireTensor | None, limits: Limits) -> Observation:
-    """``<prefix>_image`` or ``<prefix>_latent`` (exactly one) -> an Observation."""
+def decode_observation(prefix: str, image: bytes | None, latent: WireTensor | None) -> Observation:
+    """``<prefix>_image`` or ``<prefix>_latent`` (exactly one) -> an Observation (images stay encoded)."""
     if (image is None) == (latent is None):
         raise InvalidArgument(f"{prefix}_image", f"give exactly one of {prefix}_image or {prefix}_latent")
     if image is not None:
-        return Observation(f"{prefix}_image", image=decode_image(image, f"{prefix}_image", limits))
+        return Observation(f"{prefix}_image", image_bytes=image)  # decoded by the engine
     field = f"{prefix}_latent"
     return Observation(field, latent=decode_tensor(latent.data, latent.shape, field, latent.dtype))
 
@@ -91,7 +99,7 @@ def decode_image(data: bytes, field: str, limits: Limits) -> np.ndarray:
         raise InvalidArgument(field, f"image refused as a decompression bomb: {exc}") from None
     except Exception as exc:  # PIL raises many types (OSError, SyntaxError, ValueError, ...) on junk
         raise InvalidArgument(field, f"is not a decodable PNG or JPEG image ({type(exc).__name__}: {exc})") from None
-    return np.asarray(rgb, dtype=np.uint8)
+    return np.array(rgb, dtype=np.uint8)  # a writable copy (torch warns on read-only arrays)
 
 
 def _check_image_size(width: int, height: int, field: str, limits: Limits) -> None:

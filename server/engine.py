@@ -7,7 +7,7 @@ The worker loops over *turns*. One turn:
 2. admits queued plan requests, first come first served, while the samples of the plans
    active on a model stay within ``max_batch_samples`` (one plan at a time with
    ``batching=False``), encodes the start and goal images of all newly admitted plans in
-   one encoder batch per model and image size, and starts their CEM states;
+   one encoder batch per model, and starts their CEM states;
 3. runs up to ``max_jobs_per_turn`` rollout / novelty jobs;
 4. runs ONE ``planner.step`` per model over every active plan of that model, i.e. one CEM
    iteration of all of them in one batched world-model call;
@@ -21,14 +21,17 @@ from the plan's own seeded generator, so a plan gets the same actions alone or b
 (up to the last float bits of batched matmuls; see :mod:`wmvae.planning.cem`).
 
 Transports call :meth:`Engine.submit_plan` (and the rollout / novelty variants) from a
-thread of their own: it validates the request, raising :class:`InvalidArgument`, and
-returns a :class:`Ticket` whose future the transport awaits. Settling or cancelling the
+thread of their own: it validates the request, raising :class:`InvalidArgument`, decodes
+its images and resizes them to the encoder's input (so that a queued request holds S x S
+pixels whatever size it arrived at), and returns a :class:`Ticket` whose future the
+transport awaits. Settling or cancelling the
 future from outside frees the request's place at once (queued) or at the next turn (active).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import logging
 import math
 import threading
@@ -40,7 +43,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from server.codec import Observation, check_count, check_matrix, encode_png
+from server.codec import Observation, check_count, check_matrix, decode_image, encode_png
 from server.errors import (
     Cancelled,
     DeadlineExceeded,
@@ -104,11 +107,11 @@ class RolloutInput:
 
 @dataclass
 class NoveltyInput:
-    """A novelty request, decoded: latents (B, N, D) or (N, D), or a list of images."""
+    """A novelty request, decoded: latents (B, N, D) or (N, D), or a list of image observations."""
 
     model: str | None
     latents: np.ndarray | None = None
-    images: list[np.ndarray] | None = None
+    images: list[Observation] | None = None
     deadline_s: float | None = None
     received_at: float = field(default_factory=time.perf_counter)
 
@@ -271,7 +274,7 @@ class Engine:
         tickets = []
         for name, model in self.models.items():
             size = int(model.config.encoder.image_size)
-            blank = Observation(field="warmup", image=np.zeros((size, size, 3), np.uint8))
+            blank = Observation(field="warmup_image", image=np.zeros((size, size, 3), np.uint8))
             samples = min(8, self.settings.max_batch_samples)
             inp = PlanInput(model=name, start=blank, goal=blank, horizon=2, samples=samples, topk=min(2, samples), iterations=1)
             tickets.append(self.submit_plan(inp))
@@ -373,7 +376,7 @@ class Engine:
         model = self.models[name]
         start = self._check_start(model, inp.start)
         actions = check_matrix(inp.actions, "actions", model.step_action_dim, self.settings.limits.max_rollout_steps)
-        run = lambda left_queue: self._run_rollout(name, start, actions, inp, left_queue)  # noqa: E731
+        run = functools.partial(self._run_rollout, name, start, actions, inp)
         return self._submit_job("rollout", run, inp.received_at, inp.deadline_s)
 
     def submit_novelty(self, inp: NoveltyInput) -> Ticket:
@@ -390,11 +393,11 @@ class Engine:
                     "latents", f"must be (B, N, D) = (B, {model.latent_shape[0]}, {model.latent_shape[1]}) with "
                     f"1 <= B <= {limit}, or (N, D); got shape {list(inp.latents.shape)}"
                 )
-            payload: np.ndarray | list[np.ndarray] = z
+            payload: np.ndarray | list[Observation] = z
         else:
-            check_count("images", len(inp.images), limit)
-            payload = list(inp.images)
-        run = lambda left_queue: self._run_novelty(name, payload, inp, left_queue)  # noqa: E731
+            check_count("images", len(inp.images), limit)  # before any decoding
+            payload = [self._prepare_image(model, obs) for obs in inp.images]
+        run = functools.partial(self._run_novelty, name, payload, inp)
         return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
 
     def _submit_job(self, operation: str, run: Callable[[float], Any], received_at: float, deadline_s: float | None) -> Ticket:
@@ -455,7 +458,7 @@ class Engine:
     def _check_start(self, model: WorldModel, obs: Observation) -> Observation:
         """A start observation: an image, or a latent (N, D) / (H, N, D) of this model."""
         if obs.latent is None:
-            return _check_image_obs(obs)
+            return self._prepare_image(model, obs)
         n, d = model.latent_shape
         h = model.history
         shape = tuple(obs.latent.shape)
@@ -468,11 +471,29 @@ class Engine:
 
     def _check_goal(self, model: WorldModel, obs: Observation) -> Observation:
         if obs.latent is None:
-            return _check_image_obs(obs)
+            return self._prepare_image(model, obs)
         n, d = model.latent_shape
         if tuple(obs.latent.shape) != (n, d):
             raise InvalidArgument(f"{obs.field}.shape", f"must be (N, D) = {[n, d]} for this model, got {list(obs.latent.shape)}")
         return obs
+
+    def _prepare_image(self, model: WorldModel, obs: Observation) -> Observation:
+        """Decode an image observation (header checked first) and resize it to the encoder's input."""
+        if obs.pixels is not None:
+            return obs
+        if obs.image is not None:
+            image = obs.image
+        elif obs.image_bytes is not None:
+            image = decode_image(obs.image_bytes, obs.field, self.settings.limits)
+        else:
+            raise InvalidArgument(obs.field, "must be an image or a latent")
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
+            raise InvalidArgument(obs.field, f"must be a uint8 RGB image (H, W, 3), got {image.dtype} {list(image.shape)}")
+        with torch.no_grad():
+            # The encoder's own preprocessing (crop, antialiased resize, normalisation): the
+            # same numbers as model.encode(image), computed here, not on the worker thread.
+            pixels = model.encoder.preprocess(image[None])[0]
+        return Observation(obs.field, pixels=pixels)
 
     # --- the worker ------------------------------------------------------------------------------
     def _wake(self) -> None:
@@ -581,7 +602,7 @@ class Engine:
                 for job in jobs:
                     _settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
                 continue
-            encode_s = time.perf_counter() - t0 if any(o.image is not None for j in jobs for o in (j.inp.start, j.inp.goal)) else 0.0
+            encode_s = time.perf_counter() - t0 if any(o.latent is None for j in jobs for o in (j.inp.start, j.inp.goal)) else 0.0
             for i, job in enumerate(jobs):
                 z_start, z_goal = latents[2 * i], latents[2 * i + 1]
                 job.encode_s = encode_s
@@ -593,20 +614,17 @@ class Engine:
                 self._active[name].append(job)
 
     def _encode_observations(self, name: str, observations: list[Observation]) -> list[torch.Tensor]:
-        """Latents of ``observations`` in order; images are encoded in one batch per image size."""
+        """Latents of ``observations`` in order; all their images go through the encoder in one batch."""
         model = self.models[name]
         out: list[torch.Tensor | None] = [None] * len(observations)
-        groups: dict[tuple[int, ...], list[int]] = {}
+        images = [i for i, obs in enumerate(observations) if obs.latent is None]
         for i, obs in enumerate(observations):
             if obs.latent is not None:
                 out[i] = torch.from_numpy(np.ascontiguousarray(obs.latent)).to(model.device)
-            else:
-                groups.setdefault(tuple(obs.image.shape), []).append(i)
-        for indices in groups.values():
-            batch = np.stack([observations[i].image for i in indices])
-            self.metrics.encode_images.labels(name).observe(len(indices))
-            z = model.encode(batch)  # (B, N, D)
-            for i, zi in zip(indices, z):
+        if images:
+            self.metrics.encode_images.labels(name).observe(len(images))
+            z = model.encode_normalized(torch.stack([observations[i].pixels for i in images]))  # (B, N, D)
+            for i, zi in zip(images, z):
                 out[i] = zi
         return out  # type: ignore[return-value]
 
@@ -687,18 +705,18 @@ class Engine:
         latents = z[0].float().cpu().numpy() if inp.return_latents else None
         done = time.perf_counter()
         timings = Timings(
-            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if start.image is not None else 0.0,
+            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if start.latent is None else 0.0,
             compute_s=done - t1, total_s=done - inp.received_at,
         )
         return RolloutOutput(model=name, novelty=novelty, latents=latents, frames=frames, timings=timings)
 
-    def _run_novelty(self, name: str, payload: np.ndarray | list[np.ndarray], inp: NoveltyInput, left_queue: float) -> NoveltyOutput:
+    def _run_novelty(self, name: str, payload: np.ndarray | list[Observation], inp: NoveltyInput, left_queue: float) -> NoveltyOutput:
         model = self.models[name]
         t0 = time.perf_counter()
         if isinstance(payload, np.ndarray):
             z = torch.from_numpy(np.ascontiguousarray(payload)).to(model.device)
         else:
-            z = torch.stack(self._encode_observations(name, [Observation("images", image=im) for im in payload]))
+            z = torch.stack(self._encode_observations(name, payload))
         t1 = time.perf_counter()
         scores = model.novelty(z).float().cpu().numpy()
         done = time.perf_counter()
@@ -742,12 +760,6 @@ def _int_in(field_name: str, value: int | None, default: int, low: int, high: in
     if not low <= value <= high:
         raise InvalidArgument(field_name, f"must be in [{low}, {high}], got {value}")
     return int(value)
-
-
-def _check_image_obs(obs: Observation) -> Observation:
-    if obs.image is None or obs.image.ndim != 3 or obs.image.shape[2] != 3 or obs.image.dtype != np.uint8:
-        raise InvalidArgument(obs.field, "must be an RGB image or a latent")
-    return obs
 
 
 def _model_info(name: str, model: WorldModel) -> ModelInfo:

@@ -2,7 +2,7 @@
 
 Next to it the server carries the standard health service (``grpc.health.v1.Health``; the
 empty service name and ``wmvae.v1.Planner`` are SERVING once the engine is ready) and
-server reflection. Handlers decode the request in a thread (image decoding is CPU work),
+server reflection. Handlers decode and submit the request in a thread (image decoding is CPU work),
 submit it to the engine and await the ticket; a cancelled call or one past its gRPC deadline
 cancels the ticket. Errors abort with the status code named by the ServiceError, the same
 message as over HTTP, and trailing metadata ``wmvae-field`` (the field at fault) and, for
@@ -27,7 +27,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
-from server.codec import WireTensor, check_count, decode_image, decode_observation, decode_tensor, encode_tensor
+from server.codec import Observation, WireTensor, decode_observation, decode_tensor, encode_tensor
 from server.engine import (
     Engine,
     ModelInfo,
@@ -43,7 +43,7 @@ from server.errors import Code, InvalidArgument, ServiceError
 from server.grpc_gen import planner_pb2 as pb
 from server.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.metrics import Metrics
-from server.settings import Limits, ServerSettings, public_limits
+from server.settings import ServerSettings, public_limits
 from server.waiting import await_ticket
 
 log = logging.getLogger(__name__)
@@ -63,11 +63,11 @@ def _tensor(array: np.ndarray) -> pb.Tensor:
     return pb.Tensor(data=data, shape=shape, dtype="float32")
 
 
-def _observation(req: Any, prefix: str, limits: Limits) -> Any:
+def _observation(req: Any, prefix: str) -> Observation:
     which = req.WhichOneof(prefix)
     image = getattr(req, f"{prefix}_image") if which == f"{prefix}_image" else None
     latent = _wire(getattr(req, f"{prefix}_latent")) if which == f"{prefix}_latent" else None
-    return decode_observation(prefix, image, latent, limits)
+    return decode_observation(prefix, image, latent)
 
 
 def _optional(req: Any, name: str) -> Any:
@@ -82,9 +82,9 @@ def _matrix(req: Any, name: str, required: bool) -> np.ndarray | None:
     return decode_tensor(getattr(req, name).data, list(getattr(req, name).shape), name, getattr(req, name).dtype)
 
 
-def plan_input(req: pb.PlanRequest, limits: Limits, received_at: float) -> PlanInput:
+def plan_input(req: pb.PlanRequest, received_at: float) -> PlanInput:
     return PlanInput(
-        model=req.model, start=_observation(req, "start", limits), goal=_observation(req, "goal", limits),
+        model=req.model, start=_observation(req, "start"), goal=_observation(req, "goal"),
         horizon=_optional(req, "horizon"), samples=_optional(req, "samples"), topk=_optional(req, "topk"),
         iterations=_optional(req, "iterations"), novelty_weight=_optional(req, "novelty_weight"),
         seed=_optional(req, "seed"), warm_start=_matrix(req, "warm_start", required=False),
@@ -92,18 +92,17 @@ def plan_input(req: pb.PlanRequest, limits: Limits, received_at: float) -> PlanI
     )
 
 
-def rollout_input(req: pb.RolloutRequest, limits: Limits, received_at: float) -> RolloutInput:
+def rollout_input(req: pb.RolloutRequest, received_at: float) -> RolloutInput:
     return RolloutInput(
-        model=req.model, start=_observation(req, "start", limits), actions=_matrix(req, "actions", required=True),
+        model=req.model, start=_observation(req, "start"), actions=_matrix(req, "actions", required=True),
         return_latents=req.return_latents, return_frames=req.return_frames,
         deadline_s=_optional(req, "deadline_s"), received_at=received_at,
     )
 
 
-def novelty_input(req: pb.NoveltyRequest, limits: Limits, received_at: float) -> NoveltyInput:
+def novelty_input(req: pb.NoveltyRequest, received_at: float) -> NoveltyInput:
     latents = decode_tensor(req.latents.data, list(req.latents.shape), "latents", req.latents.dtype) if req.HasField("latents") else None
-    check_count("images", len(req.images), limits.max_novelty_items)  # before the costly decoding
-    images = [decode_image(data, f"images[{i}]", limits) for i, data in enumerate(req.images)] or None
+    images = [Observation(f"images[{i}]", image_bytes=data) for i, data in enumerate(req.images)] or None
     return NoveltyInput(model=req.model, latents=latents, images=images, deadline_s=_optional(req, "deadline_s"), received_at=received_at)
 
 
@@ -151,12 +150,11 @@ class PlannerService(pb_grpc.PlannerServicer):
         self.engine = engine
         self.settings = settings
         self.metrics = metrics
-        self.limits = engine.settings.limits
         self.executor = executor
 
     async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
         async def work(received: float) -> pb.PlanResponse:
-            ticket = await self._offload(lambda: self.engine.submit_plan(plan_input(request, self.limits, received)))
+            ticket = await self._offload(lambda: self.engine.submit_plan(plan_input(request, received)))
             out = await await_ticket(ticket, deadline_at=_deadline_at(request, received))
             return plan_response(out, received)
 
@@ -164,14 +162,14 @@ class PlannerService(pb_grpc.PlannerServicer):
 
     async def Rollout(self, request: pb.RolloutRequest, context: grpc.aio.ServicerContext) -> pb.RolloutResponse:
         async def work(received: float) -> pb.RolloutResponse:
-            ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, self.limits, received)))
+            ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, received)))
             return rollout_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
         return await self._handle("rollout", context, work)
 
     async def Novelty(self, request: pb.NoveltyRequest, context: grpc.aio.ServicerContext) -> pb.NoveltyResponse:
         async def work(received: float) -> pb.NoveltyResponse:
-            ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, self.limits, received)))
+            ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, received)))
             return novelty_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
         return await self._handle("novelty", context, work)

@@ -50,7 +50,6 @@ def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: 
     """The HTTP API over ``engine``; ``metrics`` defaults to the engine's (one registry per server)."""
     settings = settings or ServerSettings()
     metrics = metrics or engine.metrics
-    limits = engine.settings.limits
     app = FastAPI(
         title="WM-VAE planner",
         version="1",
@@ -69,21 +68,21 @@ def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: 
     async def plan(body: schemas.PlanRequest, request: Request) -> schemas.PlanResponse:
         """Plan actions from a start to a goal observation (CEM, eq. 4)."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_plan(body.to_input(limits, received)))
+        ticket = await run_in_threadpool(lambda: engine.submit_plan(body.to_input(received)))
         return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.post("/v1/rollout", response_model=schemas.RolloutResponse, dependencies=[authorized])
     async def rollout(body: schemas.RolloutRequest, request: Request) -> schemas.RolloutResponse:
         """Predict the latents of an action sequence; novelty per step, latents and frames on request."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_rollout(body.to_input(limits, received)))
+        ticket = await run_in_threadpool(lambda: engine.submit_rollout(body.to_input(received)))
         return schemas.RolloutResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, dependencies=[authorized])
     async def novelty(body: schemas.NoveltyRequest, request: Request) -> schemas.NoveltyResponse:
         """Novelty score of each latent or image."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_novelty(body.to_input(limits, received)))
+        ticket = await run_in_threadpool(lambda: engine.submit_novelty(body.to_input(received)))
         return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.get("/v1/models", response_model=schemas.ModelsResponse, dependencies=[authorized])

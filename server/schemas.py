@@ -17,17 +17,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from server import engine as eng
 from server.codec import (
+    Observation,
     WireTensor,
     b64decode,
     b64encode,
-    check_count,
-    decode_image,
     decode_observation,
     decode_tensor,
     encode_tensor,
 )
 from server.errors import InvalidArgument
-from server.settings import Limits
 
 
 class _Strict(BaseModel):
@@ -87,13 +85,13 @@ class PlanRequest(_Strict):
     warm_start: list[list[float]] | None = Field(None, description="(T', A) initial mean in scene units")
     deadline_s: float | None = Field(None, description="seconds the caller will wait")
 
-    def to_input(self, limits: Limits, received_at: float) -> eng.PlanInput:
-        """Decode base64 and images (call off the event loop: PNG decoding is CPU work)."""
+    def to_input(self, received_at: float) -> eng.PlanInput:
+        """Decode base64 and tensors (call off the event loop: large bodies take a while)."""
         start = decode_observation(
-            "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent"), limits
+            "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent")
         )
         goal = decode_observation(
-            "goal", _image(self.goal_image, "goal_image"), self.goal_latent and self.goal_latent.wire("goal_latent"), limits
+            "goal", _image(self.goal_image, "goal_image"), self.goal_latent and self.goal_latent.wire("goal_latent")
         )
         return eng.PlanInput(
             model=self.model, start=start, goal=goal, horizon=self.horizon, samples=self.samples, topk=self.topk,
@@ -137,9 +135,9 @@ class RolloutRequest(_Strict):
     return_frames: bool = Field(False, description="return one decoded PNG per step")
     deadline_s: float | None = None
 
-    def to_input(self, limits: Limits, received_at: float) -> eng.RolloutInput:
+    def to_input(self, received_at: float) -> eng.RolloutInput:
         start = decode_observation(
-            "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent"), limits
+            "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent")
         )
         return eng.RolloutInput(
             model=self.model, start=start, actions=_matrix(self.actions, "actions"), return_latents=self.return_latents,
@@ -172,12 +170,11 @@ class NoveltyRequest(_Strict):
     images: list[str] | None = Field(None, description="base64 PNG/JPEG images, each encoded first")
     deadline_s: float | None = None
 
-    def to_input(self, limits: Limits, received_at: float) -> eng.NoveltyInput:
+    def to_input(self, received_at: float) -> eng.NoveltyInput:
         latents = self.latents.array("latents") if self.latents is not None else None
         images = None
         if self.images is not None:
-            check_count("images", len(self.images), limits.max_novelty_items)  # before the costly decoding
-            images = [decode_image(b64decode(s, f"images[{i}]"), f"images[{i}]", limits) for i, s in enumerate(self.images)]
+            images = [Observation(f"images[{i}]", image_bytes=b64decode(s, f"images[{i}]")) for i, s in enumerate(self.images)]
         return eng.NoveltyInput(model=self.model, latents=latents, images=images, deadline_s=self.deadline_s, received_at=received_at)
 
 

@@ -1,6 +1,6 @@
 """Helpers of the server tests: images, tensors, a gated planner, engines, polling.
 
-``GatedPlanner`` lets a test hold the engine inside a CEM iteration (``gate.clear()``) so
+``GatedPlanner`` lets a test hold the engine inside a CEM iteration (:func:`hold`) so
 that queues fill, deadlines pass and cancellations happen at a known moment, without
 relying on how fast the machine is.
 """
@@ -98,7 +98,15 @@ def huge_png_header(width: int = 20000, height: int = 20000) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 16)) + chunk(b"IEND", b"")
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+def hold(engine: Engine, gate: threading.Event) -> threading.Event:
+    """Close ``gate``: the engine's next CEM step waits. Returns the event set once it does."""
+    gate.clear()
+    planner = engine.planners["test"]
+    planner.entered.clear()
+    return planner.entered
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 30.0) -> bool:
     """Poll ``predicate`` until true (bounded); returns its last value."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:

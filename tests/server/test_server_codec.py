@@ -66,8 +66,9 @@ def test_tensor_round_trip_and_errors():
 
 def test_observation_needs_exactly_one_of_image_and_latent():
     with pytest.raises(InvalidArgument, match="exactly one of start_image or start_latent"):
-        decode_observation("start", None, None, LIMITS)
+        decode_observation("start", None, None)
     latent = WireTensor(*encode_tensor(np.zeros((2, 2), np.float32)))
     with pytest.raises(InvalidArgument, match="exactly one"):
-        decode_observation("start", png_bytes(0), latent, LIMITS)
-    assert decode_observation("goal", None, latent, LIMITS).field == "goal_latent"
+        decode_observation("start", png_bytes(0), latent)
+    assert decode_observation("goal", None, latent).field == "goal_latent"
+    assert decode_observation("goal", b"bytes", None).image_bytes == b"bytes"  # decoded later, by the engine

@@ -11,7 +11,7 @@ import pytest
 from server.codec import Observation
 from server.engine import NoveltyInput, PlanInput, RolloutInput
 from server.errors import Cancelled, DeadlineExceeded, InvalidArgument, QueueFull, Unavailable
-from server_helpers import SMALL_PLAN, histogram, make_engine, wait_until
+from server_helpers import SMALL_PLAN, histogram, hold, make_engine, wait_until
 
 pytestmark = pytest.mark.unit
 
@@ -40,9 +40,9 @@ def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
         solo = [engine.submit_plan(_plan(seed)).future.result(30).plan for seed in range(5)]
         # Hold the worker inside the first plan's first iteration so that the others queue up
         # and are admitted together at the next turn.
-        gate.clear()
+        entered = hold(engine, gate)
         tickets = [engine.submit_plan(_plan(0))]
-        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        assert wait_until(entered.is_set)
         tickets += [engine.submit_plan(_plan(seed)) for seed in range(1, 5)]
         gate.set()
         batched = [t.future.result(30).plan for t in tickets]
@@ -59,9 +59,9 @@ def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
 def test_sample_budget_bounds_each_batch(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_batch_samples=32)  # two plans of 16 samples
     try:
-        gate.clear()
+        entered = hold(engine, gate)
         tickets = [engine.submit_plan(_plan(seed)) for seed in range(5)]
-        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        assert wait_until(entered.is_set)
         gate.set()
         for t in tickets:
             t.future.result(30)
@@ -89,9 +89,9 @@ def test_no_batching_plans_one_request_at_a_time(world_model):
 def test_queue_full_then_cancel_frees_the_place(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_queue=2)
     try:
-        gate.clear()
+        entered = hold(engine, gate)
         running = engine.submit_plan(_plan(0))
-        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        assert wait_until(entered.is_set)
         queued = [engine.submit_plan(_plan(1)), engine.submit_plan(_plan(2))]
         with pytest.raises(QueueFull) as info:
             engine.submit_plan(_plan(3))
@@ -143,7 +143,7 @@ def test_rollout_and_novelty_outputs(world_model, engine):
     assert out.latents.shape == (3, 16, 32) and len(out.frames) == 3 and out.frames[0][:4] == b"\x89PNG"
     scores = engine.submit_novelty(NoveltyInput("test", latents=out.latents)).future.result(30).scores
     np.testing.assert_allclose(scores, out.novelty, rtol=1e-5)
-    by_image = engine.submit_novelty(NoveltyInput("test", images=[start.image] * 2)).future.result(30).scores
+    by_image = engine.submit_novelty(NoveltyInput("test", images=[start, start])).future.result(30).scores
     assert by_image.shape == (2,) and np.isfinite(by_image).all()
 
 

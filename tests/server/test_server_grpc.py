@@ -12,7 +12,7 @@ from server.grpc_gen import planner_pb2 as pb
 from server.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_helpers import SMALL_PLAN, TOKEN, histogram, huge_png_header, make_engine, png_bytes, wait_until
+from server_helpers import SMALL_PLAN, TOKEN, histogram, hold, huge_png_header, make_engine, png_bytes, wait_until
 
 pytestmark = pytest.mark.integration
 AUTH = (("authorization", f"Bearer {TOKEN}"),)
@@ -145,9 +145,9 @@ def gated(world_model, gate):
 def test_concurrent_plans_are_batched_and_match_solo_runs(gated, gate):
     engine, stub = gated
     solo = [_array(stub.Plan(_plan(s), timeout=TIMEOUT_S).actions) for s in range(3)]
-    gate.clear()
+    entered = hold(engine, gate)
     first = stub.Plan.future(_plan(0), timeout=TIMEOUT_S)
-    assert wait_until(lambda: engine.planners["test"].entered.is_set())
+    assert wait_until(entered.is_set)
     rest = [stub.Plan.future(_plan(s), timeout=TIMEOUT_S) for s in (1, 2)]
     assert wait_until(lambda: engine.queued() == 2)
     gate.set()
@@ -159,9 +159,9 @@ def test_concurrent_plans_are_batched_and_match_solo_runs(gated, gate):
 
 def test_queue_full_deadline_and_cancellation(gated, gate):
     engine, stub = gated
-    gate.clear()
+    entered = hold(engine, gate)
     running = stub.Plan.future(_plan(0), timeout=TIMEOUT_S)
-    assert wait_until(lambda: engine.planners["test"].entered.is_set())
+    assert wait_until(entered.is_set)
 
     late = _error(stub.Plan, _plan(1, deadline_s=0.2))
     assert late.code() == grpc.StatusCode.DEADLINE_EXCEEDED

@@ -21,6 +21,7 @@ from server_helpers import (
     TOKEN,
     b64,
     histogram,
+    hold,
     huge_png_header,
     jpeg_bytes,
     latent_json,
@@ -155,10 +156,10 @@ def test_concurrent_plans_are_batched_and_match_solo_runs(world_model, gate):
     engine = make_engine(world_model, gate=gate)
     with TestClient(create_app(engine, ServerSettings())) as c:
         solo = [c.post("/v1/plan", json=_plan_body(s)).json()["actions"] for s in range(4)]
-        gate.clear()
+        entered = hold(engine, gate)
         with ThreadPoolExecutor(4) as pool:
             first = pool.submit(c.post, "/v1/plan", json=_plan_body(0))
-            assert wait_until(lambda: engine.planners["test"].entered.is_set())
+            assert wait_until(entered.is_set)
             rest = [pool.submit(c.post, "/v1/plan", json=_plan_body(s)) for s in range(1, 4)]
             assert wait_until(lambda: engine.queued() == 3)
             gate.set()
@@ -173,9 +174,9 @@ def test_concurrent_plans_are_batched_and_match_solo_runs(world_model, gate):
 def test_queue_full_gets_429_with_retry_after_and_deadline_gets_504(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_queue=1)
     with TestClient(create_app(engine, ServerSettings())) as c, ThreadPoolExecutor(2) as pool:
-        gate.clear()
+        entered = hold(engine, gate)
         running = pool.submit(c.post, "/v1/plan", json=_plan_body(0))
-        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        assert wait_until(entered.is_set)
         late = c.post("/v1/plan", json=_plan_body(1, deadline_s=0.2))  # queued, then past its deadline
         _assert_error(late, 504, "DEADLINE_EXCEEDED")
         queued = pool.submit(c.post, "/v1/plan", json=_plan_body(2))  # takes the freed place

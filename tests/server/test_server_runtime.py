@@ -20,7 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from server.cli import checkpoint_dirs, load_models
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_helpers import SMALL_PLAN, b64, make_engine, png_bytes, wait_until
+from server_helpers import SMALL_PLAN, b64, hold, make_engine, png_bytes, wait_until
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,10 +36,10 @@ def test_http_client_that_disconnects_frees_its_place(world_model, gate):
     server = PlannerServer(engine, ServerSettings(http_port=0, grpc_port=0)).start_background()
     url = f"http://127.0.0.1:{server.http_port}/v1/plan"
     try:
-        gate.clear()
+        entered = hold(engine, gate)
         running = threading.Thread(target=lambda: httpx.post(url, json=_plan_body(0), timeout=30))
         running.start()
-        assert wait_until(lambda: engine.planners["test"].entered.is_set())
+        assert wait_until(entered.is_set)
         with pytest.raises(httpx.ReadTimeout):
             httpx.post(url, json=_plan_body(1), timeout=httpx.Timeout(0.5, connect=5))
         assert wait_until(lambda: engine.queued() == 0, timeout_s=5), "the disconnected request kept its place"
