@@ -11,7 +11,7 @@ import torch
 from server.engine import Engine
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_helpers import TOKEN
+from server_testkit import TOKEN
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import pytest
 from server.codec import WireTensor, decode_image, decode_observation, decode_tensor, encode_png, encode_tensor
 from server.errors import InvalidArgument
 from server.settings import Limits
-from server_helpers import huge_png_header, jpeg_bytes, png_bytes
+from server_testkit import huge_png_header, jpeg_bytes, png_bytes
 
 pytestmark = pytest.mark.unit
 LIMITS = Limits()

@@ -11,7 +11,7 @@ import pytest
 from server.codec import Observation
 from server.engine import NoveltyInput, PlanInput, RolloutInput
 from server.errors import Cancelled, DeadlineExceeded, InvalidArgument, QueueFull, Unavailable
-from server_helpers import SMALL_PLAN, histogram, hold, make_engine, wait_until
+from server_testkit import SMALL_PLAN, histogram, hold, make_engine, wait_until
 
 pytestmark = pytest.mark.unit
 

@@ -12,7 +12,7 @@ from server.grpc_gen import planner_pb2 as pb
 from server.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_helpers import SMALL_PLAN, TOKEN, histogram, hold, huge_png_header, make_engine, png_bytes, wait_until
+from server_testkit import SMALL_PLAN, TOKEN, histogram, hold, huge_png_header, make_engine, png_bytes, wait_until
 
 pytestmark = pytest.mark.integration
 AUTH = (("authorization", f"Bearer {TOKEN}"),)

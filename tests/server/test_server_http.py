@@ -16,7 +16,7 @@ with warnings.catch_warnings():  # this Starlette's TestClient warns about its h
 
 from server.http_app import create_app
 from server.settings import ServerSettings
-from server_helpers import (
+from server_testkit import (
     SMALL_PLAN,
     TOKEN,
     b64,

@@ -20,7 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from server.cli import checkpoint_dirs, load_models
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_helpers import SMALL_PLAN, b64, hold, make_engine, png_bytes, wait_until
+from server_testkit import SMALL_PLAN, b64, hold, make_engine, png_bytes, wait_until
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]

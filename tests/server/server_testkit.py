@@ -1,4 +1,4 @@
-"""Helpers of the server tests: images, tensors, a gated planner, engines, polling.
+"""Test kit of the server tests: images, tensors, a gated planner, engines, polling.
 
 ``GatedPlanner`` lets a test hold the engine inside a CEM iteration (:func:`hold`) so
 that queues fill, deadlines pass and cancellations happen at a known moment, without
