@@ -6,11 +6,20 @@ Verbs (shapes: B batch, T steps, H history, N patches, D channels, A model-step 
 - ``rollout(z_history, actions)``: (B, H, N, D), normalised (B, T, A) -> (B, T, N, D)   eq. 2
 - ``novelty(z)``: (B, [T,] N, D) -> (B, [T])  reconstruction MSE of the VAE          eq. 3
 - ``decode(z)``: (B, [T,] N, D) -> uint8 (B, [T,] S, S, 3)  for visualisation only
+- ``rollout_with_novelty(z_history, actions)``: both of the above in one pass -> ((B, T, N, D), (B, T))
+
+Inference precision. :meth:`WorldModel.set_inference_dtype` makes ``rollout``,
+``novelty`` and ``rollout_with_novelty`` run on copies of the predictor and the VAE cast once
+to bfloat16 (``'auto'``: where the hardware has fast bf16, AMX / AVX512-BF16 on CPU, bf16 on
+CUDA; float32 elsewhere). Outputs stay float32. Training (``model.train()`` or grad enabled)
+always uses the float32 modules.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
+from typing import Literal
 
 import numpy as np
 import torch
@@ -19,7 +28,7 @@ from torch import nn
 from wmvae import encoders
 from wmvae.config import WorldModelConfig
 from wmvae.models.decoder import ImageDecoder, to_uint8_images
-from wmvae.models.predictor import TransitionModel
+from wmvae.models.predictor import InferencePredictor, TransitionModel
 from wmvae.models.vae import NoveltyVAE
 
 log = logging.getLogger(__name__)
@@ -29,6 +38,48 @@ def encoder_from_config(config: WorldModelConfig, device: torch.device | str | N
     """Load the frozen encoder that ``config`` names (``weights`` overrides config.encoder.weights)."""
     enc = config.encoder
     return encoders.load(enc.name, weights=weights or enc.weights, image_size=enc.image_size, seed=enc.seed, device=device)
+
+
+Precision = Literal["auto", "float32", "bfloat16"]
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def fast_bf16_available(device: torch.device | str) -> bool:
+    """True where bfloat16 matmuls run in hardware: CUDA with bf16 support, or a CPU with AMX-BF16
+    or AVX512-BF16 (read from /proc/cpuinfo where it exists, else from oneDNN's own check)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    flags = _cpu_flags()
+    if flags:
+        return bool(flags & {"amx_bf16", "avx512_bf16"})
+    # No cpuinfo (macOS, Windows): torch's own probe says whether oneDNN has native bf16 kernels.
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(probe()) if probe is not None else False
+
+
+def resolve_precision(precision: "Precision | torch.dtype", device: torch.device | str) -> torch.dtype:
+    """'auto' -> bfloat16 where :func:`fast_bf16_available`, else float32; names and dtypes pass through."""
+    if isinstance(precision, torch.dtype):
+        return precision
+    if precision == "auto":
+        return torch.bfloat16 if fast_bf16_available(device) else torch.float32
+    if precision in ("float32", "bfloat16"):
+        return getattr(torch, precision)
+    raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} or a torch dtype, got {precision!r}")
 
 
 class WorldModel(nn.Module):
@@ -62,6 +113,13 @@ class WorldModel(nn.Module):
         high = torch.tensor(config.action_high or [np.inf] * config.action_dim, dtype=torch.float32)
         self.register_buffer("action_low", low, persistent=False)
         self.register_buffer("action_high", high, persistent=False)
+        self.inference_dtype: torch.dtype = torch.float32
+        """Compute dtype of rollout / novelty at inference (see :meth:`set_inference_dtype`)."""
+        self.inference_chunk: int | None = None
+        """Largest number of trajectories per predictor call at inference (None: all at once)."""
+        self.fused_linear: bool | None = None
+        """oneDNN fused linear in the inference copy (None: where available)."""
+        self._fast: tuple[InferencePredictor, NoveltyVAE] | None = None
 
     @classmethod
     def build(cls, config: WorldModelConfig, device: torch.device | str | None = None, encoder: nn.Module | None = None) -> "WorldModel":
@@ -105,6 +163,62 @@ class WorldModel(nn.Module):
         self.config.action_low = [float(v) for v in low]
         self.config.action_high = [float(v) for v in high]
 
+    # --- inference precision -------------------------------------------------------------------
+    def set_inference_dtype(
+        self,
+        precision: "Precision | torch.dtype" = "auto",
+        *,
+        chunk: int | None = None,
+        fused_linear: bool | None = None,
+    ) -> torch.dtype:
+        """Choose the compute dtype of ``rollout`` / ``novelty`` at inference; returns it.
+
+        precision: 'float32' (the reference path: the trained modules as they are),
+            'bfloat16', 'auto' (bfloat16 where :func:`fast_bf16_available`) or a dtype.
+        chunk: at most this many trajectories per predictor call (None: one call).
+        fused_linear: use oneDNN's fused linear kernels in the reduced-precision copy (None:
+            where available).
+        The reduced-precision copies are built on first use after this call and rebuilt
+        whenever the weights or the device change (``load_state_dict``, ``.to()``).
+        """
+        if chunk is not None and chunk < 1:
+            raise ValueError(f"chunk must be >= 1 or None, got {chunk}")
+        self.inference_dtype = resolve_precision(precision, self.device)
+        self.inference_chunk = chunk
+        self.fused_linear = fused_linear
+        self._fast = None
+        return self.inference_dtype
+
+    def _apply(self, fn, *args, **kwargs):  # .to(), .cuda(), .half(): the copies are stale
+        self._fast = None
+        return super()._apply(fn, *args, **kwargs)
+
+    def load_state_dict(self, *args, **kwargs):
+        self._fast = None
+        return super().load_state_dict(*args, **kwargs)
+
+    def _use_fast(self) -> bool:
+        return self.inference_dtype != torch.float32 and not self.training and not torch.is_grad_enabled()
+
+    def _fast_modules(self) -> tuple[InferencePredictor, NoveltyVAE]:
+        if self._fast is None:
+            vae = copy.deepcopy(self.vae).to(self.inference_dtype).eval()
+            vae.requires_grad_(False)
+            self._fast = (InferencePredictor(self.transition, self.inference_dtype, fused=self.fused_linear), vae)
+        return self._fast
+
+    def _chunks(self, batch: int) -> list[slice]:
+        size = self.inference_chunk or batch
+        return [slice(i, min(i + size, batch)) for i in range(0, batch, size)]
+
+    def _novelty_fast(self, vae: NoveltyVAE, z: torch.Tensor) -> torch.Tensor:
+        """L_r of (B, T, N, D) latents in the VAE copy's dtype; the MSE is taken in float32."""
+        lead = z.shape[:-2]
+        flat = z.reshape(-1, *self.latent_shape)
+        x = flat.to(self.inference_dtype)
+        recon = vae.decode(vae.encode(x)[0])
+        return (recon.float() - flat.float()).pow(2).mean(dim=(1, 2)).reshape(lead)
+
     # --- the verbs ----------------------------------------------------------------------------
     @torch.no_grad()
     def encode(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -118,11 +232,44 @@ class WorldModel(nn.Module):
 
     def rollout(self, z_history: torch.Tensor, actions: torch.Tensor, past_actions: torch.Tensor | None = None) -> torch.Tensor:
         """(B, H, N, D) latent history + normalised actions (B, T, A) -> predicted (B, T, N, D) (eq. 2)."""
-        return self.transition.rollout(z_history, actions, past_actions)
+        if not self._use_fast() and self.inference_chunk is None:
+            return self.transition.rollout(z_history, actions, past_actions)
+        return self.rollout_with_novelty(z_history, actions, past_actions, novelty=False)[0]
 
     def novelty(self, z: torch.Tensor) -> torch.Tensor:
         """VAE reconstruction MSE per latent (eq. 3): (B, N, D) -> (B,), (B, T, N, D) -> (B, T)."""
-        return self.vae.score(z)
+        if not self._use_fast():
+            return self.vae.score(z)
+        return self._novelty_fast(self._fast_modules()[1], z)
+
+    def rollout_with_novelty(
+        self,
+        z_history: torch.Tensor,
+        actions: torch.Tensor,
+        past_actions: torch.Tensor | None = None,
+        *,
+        novelty: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``rollout`` and ``novelty`` of its predictions in one pass, chunk by chunk.
+
+        (B, H, N, D), (B, T, A) [, (B, H-1, A)] -> z (B, T, N, D) float32, L_r (B, T) float32
+        (None with ``novelty=False``). Each chunk of ``inference_chunk`` trajectories is rolled
+        out and scored while its latents are still in cache, and the reduced-precision
+        latents go to the VAE without a round trip through float32.
+        """
+        fast = self._use_fast()
+        predictor, vae = self._fast_modules() if fast else (self.transition, self.vae)
+        z_out, nov_out = [], []
+        for part in self._chunks(actions.shape[0]):
+            past = past_actions[part] if past_actions is not None else None
+            z = predictor.rollout(z_history[part], actions[part], past)
+            if novelty:
+                nov_out.append(self._novelty_fast(vae, z) if fast else vae.score(z))
+            z_out.append(z.float())
+        z_pred = z_out[0] if len(z_out) == 1 else torch.cat(z_out)
+        if not novelty:
+            return z_pred, None
+        return z_pred, nov_out[0] if len(nov_out) == 1 else torch.cat(nov_out)
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,8 @@ D output channels of a frame's tokens are the predicted next latent of that fram
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -156,20 +158,143 @@ class TransitionModel(nn.Module):
         taken at the earlier history frames (zeros, the normalised mean, when None).
         Returns (B, T, N, D): the predicted latents after each action.
         """
-        b, h, n, d = z_history.shape
-        if h != self.history:
-            raise ValueError(f"z_history must hold H={self.history} frames, got {h}")
-        if actions.ndim != 3 or actions.shape[0] != b:
-            raise ValueError(f"actions must be (B={b}, T, A), got {tuple(actions.shape)}")
-        if past_actions is None:
-            past_actions = actions.new_zeros(b, h - 1, actions.shape[-1])
-        window_z = z_history
-        window_a = torch.cat([past_actions, actions[:, :1]], dim=1)
-        predictions = []
-        for step in range(actions.shape[1]):
-            z_next = self.forward(window_z, window_a)[:, -1]
-            predictions.append(z_next)
-            if step + 1 < actions.shape[1]:
-                window_z = torch.cat([window_z[:, 1:], z_next[:, None]], dim=1)
-                window_a = torch.cat([window_a[:, 1:], actions[:, step + 1 : step + 2]], dim=1)
-        return torch.stack(predictions, dim=1)
+        return sliding_rollout(self.forward, self.history, z_history, actions, past_actions)
+
+
+def sliding_rollout(
+    forward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    history: int,
+    z_history: torch.Tensor,
+    actions: torch.Tensor,
+    past_actions: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The rollout loop of :meth:`TransitionModel.rollout` around any ``forward(z, a)``.
+
+    forward: (B, t, N, D), (B, t, A) -> (B, t, N, D); z_history (B, H, N, D); actions
+    (B, T, A); past_actions (B, H-1, A) or None. Returns (B, T, N, D) in forward's dtype.
+    """
+    b, h, n, d = z_history.shape
+    if h != history:
+        raise ValueError(f"z_history must hold H={history} frames, got {h}")
+    if actions.ndim != 3 or actions.shape[0] != b:
+        raise ValueError(f"actions must be (B={b}, T, A), got {tuple(actions.shape)}")
+    if past_actions is None:
+        past_actions = actions.new_zeros(b, h - 1, actions.shape[-1])
+    window_z = z_history
+    window_a = torch.cat([past_actions, actions[:, :1]], dim=1)
+    predictions = []
+    for step in range(actions.shape[1]):
+        z_next = forward(window_z, window_a)[:, -1]
+        predictions.append(z_next)
+        if step + 1 < actions.shape[1]:
+            window_z = torch.cat([window_z[:, 1:], z_next[:, None].to(window_z.dtype)], dim=1)
+            window_a = torch.cat([window_a[:, 1:], actions[:, step + 1 : step + 2]], dim=1)
+    return torch.stack(predictions, dim=1)
+
+
+def fused_linear_available(device: torch.device | str) -> bool:
+    """True where oneDNN's fused linear (bias + GELU / residual add in the matmul) runs: CPU builds with mkldnn."""
+    return (
+        torch.device(device).type == "cpu"
+        and torch.backends.mkldnn.is_available()
+        and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    )
+
+
+class InferencePredictor:
+    """A frozen, inference-only copy of a :class:`TransitionModel` in ``dtype``.
+
+    The weights are cast ONCE here (not per call as autocast does). With ``fused`` (default:
+    where :func:`fused_linear_available`), each linear runs through oneDNN's fused kernel so
+    that the bias, the GELU and the residual add are applied inside the matmul's epilogue:
+    on CPU these memory-bound passes otherwise take about as long as the bf16 matmuls
+    themselves. The math is the model's eval forward (no dropout); only the rounding differs.
+    Build a new copy after the model's weights change.
+
+    Args:
+        model: the trained predictor (any device; the copy lives on the same device).
+        dtype: compute dtype of the copy (torch.bfloat16, torch.float32, ...).
+        fused: use the oneDNN fused linear (CPU only); None picks it where available.
+    """
+
+    def __init__(self, model: TransitionModel, dtype: torch.dtype, fused: bool | None = None) -> None:
+        self.dtype = dtype
+        self.history = model.history
+        self.num_patches, self.latent_dim, self.token_dim = model.num_patches, model.latent_dim, model.token_dim
+        self.heads = model.cfg.heads
+        device = model.pos_embedding.device
+        self.fused = fused_linear_available(device) if fused is None else bool(fused and fused_linear_available(device))
+
+        def cast(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.detach().to(dtype).contiguous()
+
+        self.action_w, self.action_b = cast(model.action_encoder.weight), cast(model.action_encoder.bias)
+        self.proprio = (
+            (cast(model.proprio_encoder.weight), cast(model.proprio_encoder.bias)) if model.proprio_encoder is not None else None
+        )
+        self.pos = cast(model.pos_embedding)
+        self.eps = model.norm.eps
+        self.blocks = [
+            {
+                "ln1": (cast(blk.attn.norm.weight), cast(blk.attn.norm.bias)),
+                "qkv": cast(blk.attn.to_qkv.weight),
+                "out": (cast(blk.attn.to_out[0].weight), cast(blk.attn.to_out[0].bias)),
+                "ln2": (cast(blk.ff.net[0].weight), cast(blk.ff.net[0].bias)),
+                "fc1": (cast(blk.ff.net[1].weight), cast(blk.ff.net[1].bias)),
+                "fc2": (cast(blk.ff.net[4].weight), cast(blk.ff.net[4].bias)),
+            }
+            for blk in model.blocks
+        ]
+        self.final_ln = (cast(model.norm.weight), cast(model.norm.bias))
+        mask = model.causal_mask
+        self.causal_mask = mask if mask.numel() else None
+
+    # --- fused or plain linear variants: x (R, in) -> (R, out) ----------------------------------
+    def _linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        if self.fused:
+            return torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+        return F.linear(x, w, b)
+
+    def _linear_gelu(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        if self.fused:  # exact (erf) GELU as nn.GELU()
+            return torch.ops.mkldnn._linear_pointwise(x, w, b, "gelu", [], "none")
+        return F.gelu(F.linear(x, w, b))
+
+    def _linear_add(self, x: torch.Tensor, residual: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """residual + x @ w.T + b."""
+        if self.fused:
+            return torch.ops.mkldnn._linear_pointwise.binary(x, residual, w, b, "add")
+        return torch.addmm(residual, x, w.t()) + b if b is not None else torch.addmm(residual, x, w.t())
+
+    def forward(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """z (B, t, N, D), actions (B, t, A) normalised -> next latents (B, t, N, D) in ``dtype``."""
+        b, t, n, d = z.shape
+        if t > self.history or (n, d) != (self.num_patches, self.latent_dim):
+            raise ValueError(f"expected (B, t<={self.history}, {self.num_patches}, {self.latent_dim}), got {tuple(z.shape)}")
+        if self.proprio is not None:
+            raise ValueError("this predictor was built with proprio_dim > 0: use TransitionModel.forward with proprio")
+        z = z.to(self.dtype)
+        emb = F.linear(actions.to(self.dtype), self.action_w, self.action_b)  # (B, t, E)
+        x = torch.cat([z, emb[:, :, None, :].expand(b, t, n, -1)], dim=-1).reshape(b, t * n, self.token_dim)
+        x = (x + self.pos[:, : t * n]).reshape(b * t * n, self.token_dim)  # rows (R, dim), R = B t N
+        length = t * n
+        mask = None if t == 1 or self.causal_mask is None else self.causal_mask[:length, :length]
+        for blk in self.blocks:
+            h = F.layer_norm(x, (self.token_dim,), *blk["ln1"], self.eps)
+            qkv = self._linear(h, blk["qkv"], None).view(b, length, 3, self.heads, -1)
+            q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, L, dim_head)
+            att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            att = att.transpose(1, 2).reshape(b * length, -1)
+            x = self._linear_add(att, x, *blk["out"])
+            h = F.layer_norm(x, (self.token_dim,), *blk["ln2"], self.eps)
+            x = self._linear_add(self._linear_gelu(h, *blk["fc1"]), x, *blk["fc2"])
+        x = F.layer_norm(x, (self.token_dim,), *self.final_ln, self.eps)
+        return x.view(b, t, n, self.token_dim)[..., :d]
+
+    __call__ = forward
+
+    def rollout(
+        self, z_history: torch.Tensor, actions: torch.Tensor, past_actions: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """As :meth:`TransitionModel.rollout`; returns (B, T, N, D) in ``dtype``."""
+        return sliding_rollout(self.forward, self.history, z_history.to(self.dtype), actions, past_actions)
