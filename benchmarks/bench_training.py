@@ -2,6 +2,7 @@
 
     python benchmarks/bench_training.py [--presets tiny,cpu,paper] [--steps 8] [--repeats 3]
                                         [--precision float32,bfloat16] [--json OUT.json]
+                                        [--loss-data DATA.h5 [--loss-steps 40]]
 
 1. Transition-model training samples per second with latents read from the cache (what
    ``wmvae train`` does) and with every batch's frames encoded on the fly by the frozen
@@ -14,7 +15,11 @@
    The ``paper`` preset is far too slow for whole epochs on a CPU: a few steps are timed and
    extrapolated the same way (the printout says so).
 
-Weights are random and the data is synthetic (random frames): only speed is measured.
+3. With ``--loss-data``: the loss of each stage after ``--loss-steps`` steps in float32 and in
+   bfloat16 autocast from the same initial weights and batches, on that data set's cached
+   latents: bfloat16 is only worth its speed if the loss goes down as far.
+
+Weights are random and, for 1 and 2, the data is synthetic (random frames): only speed is measured.
 Medians over ``--repeats`` runs of ``--steps`` steps each, after one warm-up step.
 """
 
@@ -171,6 +176,72 @@ def bench_presets(presets: list[str], precisions: list[str], steps: int, repeats
     return rows
 
 
+def bench_precision_loss(data_path: str, steps: int, cache_dir: str | None) -> dict[str, Any]:
+    """Does bfloat16 autocast still train? Loss of every stage after ``steps`` steps in each precision.
+
+    Same initial weights, same batches (seeded) in both precisions, on a real data set's cached
+    latents (cpu preset); validation losses are computed in float32.
+    """
+    from wmvae.training.cache import cached_latents
+    from wmvae.training.data import open_training_data
+    from wmvae.training.windows import action_stats, gather_windows, split_episodes, step_actions, window_starts
+
+    torch.manual_seed(0)
+    model = WorldModel.build(world_model_preset("cpu", encoder_weights="random"))
+    batch = train_preset("cpu").batch_size
+    n, d = model.latent_shape
+    with open_training_data(data_path) as data:
+        latents, _ = cached_latents(model.encoder, data.images, data_sha256=data.sha256, cache_dir=cache_dir, batch_size=32)
+        split = split_episodes(data.num_episodes, 0.1, 0)
+        mean, std = action_stats(data.actions, split.train, 1)
+        acts = (torch.as_tensor(step_actions(data.actions, 1)) - mean) / std.clamp_min(1e-6)
+        with torch.no_grad():
+            frames = {int(e): model.encoder.preprocess(data.images[e]) for e in np.concatenate([split.train, split.val])}
+    t = latents.shape[1]
+    train_w, val_w = window_starts(split.train, t, 1, 1), window_starts(split.val, t, 1, 1)
+    train_z, val_z = latents[split.train].reshape(-1, n, d), latents[split.val].reshape(-1, n, d)
+    to_u8 = lambda x: ((x * 0.5 + 0.5) * 255).round().clamp(0, 255).to(torch.uint8)  # noqa: E731
+    train_x = to_u8(torch.cat([frames[int(e)] for e in split.train]))
+    val_x = to_u8(torch.cat([frames[int(e)] for e in split.val]))
+    model.vae.set_input_stats(train_z)
+    init = {name: {k: v.clone() for k, v in getattr(model, name).state_dict().items()} for name in ("transition", "vae", "decoder")}
+
+    def losses(name: str, idx: torch.Tensor, val: bool = False) -> torch.Tensor:
+        if name == "transition":
+            z, a, target = gather_windows(latents, acts, (val_w if val else train_w)[idx.numpy()], 1, 1)
+            return transition_loss(model.transition, z, a, target)
+        zs, xs = (val_z, val_x) if val else (train_z, train_x)
+        if name == "vae":
+            return model.vae.loss(zs[idx])["recon" if val else "loss"]
+        return decoder_loss(model.decoder, zs[idx], xs[idx])
+
+    sizes = {"transition": (len(train_w), len(val_w)), "vae": (len(train_z), len(val_z)), "decoder": (len(train_z), len(val_z))}
+    out: dict[str, Any] = {"data": str(data_path), "steps": steps, "batch": batch}
+    for name, (n_train, n_val) in sizes.items():
+        module = getattr(model, name)
+        for precision in ("float32", "bfloat16"):
+            module.load_state_dict(init[name])
+            optimizer = (torch.optim.AdamW if name == "transition" else torch.optim.Adam)(module.parameters(), lr={"transition": 5e-4, "vae": 1e-3, "decoder": 3e-4}[name])
+            gen = torch.Generator().manual_seed(1)
+            curve = []
+            module.train()
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                idx = torch.randint(0, n_train, (batch,), generator=gen)
+                with autocast_context(precision):
+                    loss = losses(name, idx)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                curve.append(round(float(loss.detach()), 5))
+            seconds = time.perf_counter() - t0
+            module.eval()
+            with torch.no_grad():
+                val = float(losses(name, torch.arange(min(n_val, 256)), val=True))
+            out[f"{name}_{precision}"] = {"first": curve[0], "last": curve[-1], "val_float32": round(val, 5), "seconds": round(seconds, 1)}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", default="tiny,cpu,paper", help="comma-separated: tiny, cpu, paper")
@@ -180,6 +251,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--skip-cache", action="store_true", help="skip the cache vs on-the-fly comparison")
     parser.add_argument("--json", default="", help="also write the results to this JSON file")
+    parser.add_argument("--loss-data", default="", help="data set for the bfloat16-vs-float32 loss check (skipped when empty)")
+    parser.add_argument("--loss-steps", type=int, default=40, help="optimisation steps per stage and precision in the loss check")
+    parser.add_argument("--cache-dir", default=None, help="latent cache for the loss check (default: $WMVAE_CACHE or ~/.cache)")
+    parser.add_argument("--only-loss-check", action="store_true", help="run only the bfloat16-vs-float32 loss check")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     precisions = [p for p in args.precision.split(",") if p]
@@ -193,6 +268,18 @@ def main() -> None:
     )
     print(header)
     results: dict[str, Any] = {"machine": header, "steps": args.steps, "repeats": args.repeats}
+    if args.loss_data:
+        check = bench_precision_loss(args.loss_data, args.loss_steps, args.cache_dir)
+        results["loss_check"] = check
+        print(f"loss after {check['steps']} steps of batch {check['batch']} on {check['data']} (cpu preset; same init and batches):")
+        for key, value in check.items():
+            if isinstance(value, dict):
+                print(f"  {key:<22} first {value['first']:.5f}  last {value['last']:.5f}  val (fp32) {value['val_float32']:.5f}  {value['seconds']:.1f} s")
+        if args.only_loss_check:
+            if args.json:
+                with open(args.json, "w") as handle:
+                    json.dump(results, handle, indent=2)
+            return
     if not args.skip_cache:
         ratio = bench_cache_ratio(args.steps, args.repeats, precisions[0])
         results["cache"] = ratio

@@ -102,9 +102,12 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # Seconds on the tiny synthetic data of the tests.
     "tiny": dict(epochs=2, batch_size=8, rollout_horizon=3, novelty_samples=64, encode_batch_size=16, lr=1e-3),
-    # The paper's Granular size (100 x 20) in under 20 minutes on 2 CPU cores; see
-    # benchmarks/bench_training.py for the measurement behind these numbers.
-    "cpu": dict(epochs=40, vae_epochs=40, decoder_epochs=20, batch_size=32),
+    # The paper's Granular size (100 x 20) in under 20 minutes on 2 CPU cores (see
+    # benchmarks/bench_training.py). bfloat16 autocast where the CPU has it: in CPU time a
+    # transition step is ~1.6x faster, the VAE's ~2x, and the losses after the same steps match
+    # float32's to 0.1 % (transition, decoder) and 2 % (VAE). Fewer rollout windows keep
+    # validation under a tenth of an epoch.
+    "cpu": dict(epochs=40, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64),
     # DINO-WM's schedule, for a GPU.
     "paper": dict(epochs=100, batch_size=32),
 }
