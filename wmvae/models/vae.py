@@ -113,3 +113,30 @@ class NoveltyVAE(nn.Module):
         mu, _ = self.encode(flat)
         recon = self.decode(mu)
         return (recon - flat).pow(2).mean(dim=(1, 2)).reshape(lead)
+
+    @torch.no_grad()
+    def flops_per_score(self) -> int:
+        """Multiply-add FLOPs (2 per MAC) of :meth:`score` on one latent: every conv and
+        transposed conv that score runs (encoder, mean and log-variance heads, decoder), counted by
+        running one latent through with hooks; element-wise work is left out."""
+        total = 0
+
+        def hook(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+            nonlocal total
+            k = module.kernel_size[0] * module.kernel_size[1] // module.groups
+            if isinstance(module, nn.ConvTranspose2d):  # every input pixel scatters into out_channels x k
+                total += 2 * inputs[0].numel() * module.out_channels * k
+            else:
+                total += 2 * output.numel() * module.in_channels * k
+
+        convs = [m for m in self.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+        handles = [m.register_forward_hook(hook) for m in convs]
+        try:
+            p = next(self.parameters())
+            mu, _ = self.encode(torch.zeros(1, self.num_patches, self.latent_dim, device=p.device, dtype=p.dtype))
+            self.decode(mu)
+        finally:
+            for h in handles:
+                h.remove()
+        return total
+

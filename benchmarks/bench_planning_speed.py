@@ -1,0 +1,261 @@
+"""Planning speed: the reduced-precision inference path against the float32 reference, in one run.
+
+    python benchmarks/bench_planning_speed.py [--iterations 5] [--samples 64] [--topk 8] [--horizon 5]
+        [--batch-problems 16] [--chunk 64] [--repeats 1] [--lever-repeats 3] [--skip-levers]
+        [--json OUT.json]
+
+The world model has DINO-WM's predictor (depth 6, 16 heads x 64, MLP 2048, history 1) on
+64 patches of dim 384 (ViT-S/14 at 112 px, random weights: only speed and agreement are
+measured), with ``action_emb_dim=20`` so that the token dim is 384 + 20 = 404 like DINO-WM's
+(which appends a 10-dim action and a 10-dim proprio embedding), and the cpu preset's VAE.
+
+It prints, in this order, so that every ratio compares numbers taken minutes apart:
+
+1. a 4096^3 matmul in float32 and bfloat16 (the machine's matmul rates in this run);
+2. levers, each on its own: wall seconds of ONE CEM iteration of one problem (5 predictor
+   calls of ``samples`` trajectories) per inference configuration, median of
+   ``--lever-repeats``; then chunking at ``--batch-problems`` problems;
+3. final figures: a whole plan (``--iterations``) of one problem in float32 (the same-run
+   baseline; DINO-WM's loop plans problems one after another, so that is also our serial
+   per-problem cost) and in the fast path, and ``--batch-problems`` problems planned
+   together in the fast path; seconds per plan and per problem, achieved GFLOP/s and its
+   share of the bf16 matmul;
+4. agreement of the fast path with float32 on fixed seeds: elite-set overlap of the first
+   iteration (identical samples in both precisions) over ``--agree-problems`` problems, and
+   the final plan's max |action difference| relative to the final sampling std.
+
+FLOPs: ``TransitionModel.flops_per_forward`` (qkv, attention, projection and MLP matmuls)
+x horizon x samples x iterations, plus ``NoveltyVAE.flops_per_score`` per predicted latent
+when the novelty weight is > 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from wmvae.config import PredictorConfig
+from wmvae.planning import CEMPlanner, Plan, PlanProblem
+from wmvae.presets import world_model_preset
+from wmvae.world_model import WorldModel, fast_bf16_available
+
+
+def build_model() -> WorldModel:
+    torch.manual_seed(0)
+    config = world_model_preset("cpu", encoder_weights="random")
+    config.history = 1
+    config.predictor = PredictorConfig(depth=6, heads=16, dim_head=64, mlp_dim=2048, action_emb_dim=20)
+    return WorldModel.build(config).eval()
+
+
+def make_problems(model: WorldModel, count: int, args: argparse.Namespace, iterations: int) -> list[PlanProblem]:
+    n, d = model.latent_shape
+    g = torch.Generator().manual_seed(1234)
+    return [
+        PlanProblem(
+            z_start=torch.randn(model.history, n, d, generator=g), z_goal=torch.randn(n, d, generator=g),
+            horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=iterations,
+            novelty_weight=args.novelty_weight, seed=i,
+        )
+        for i in range(count)
+    ]
+
+
+def plan_flops(model: WorldModel, problems: list[PlanProblem], iterations: int, novelty: bool) -> int:
+    """Matmul/conv FLOPs of planning ``problems`` for ``iterations`` CEM iterations."""
+    rows = sum(p.samples * p.horizon for p in problems) * iterations  # predictor calls x trajectories
+    per_row = model.transition.flops_per_forward(1, model.history)
+    if novelty:
+        per_row += model.vae.flops_per_score()
+    return rows * per_row
+
+
+def median_s(fn, repeats: int, warmup: bool = True) -> float:
+    if warmup:
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def matmul_gflops(dtype: torch.dtype, repeats: int = 3, n: int = 4096) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return 2 * n**3 / median_s(lambda: a @ b, repeats) / 1e9
+
+
+def configure(model: WorldModel, name: str, chunk: int | None = None) -> None:
+    """Set one inference configuration by name (see LEVERS)."""
+    if name == "float32":
+        model.set_inference_dtype("float32", chunk=chunk)
+    elif name == "bf16 autocast":
+        model.set_inference_dtype("float32", chunk=chunk)
+    elif name == "bf16 cast-once":
+        model.set_inference_dtype("bfloat16", chunk=chunk, fused_linear=False)
+    elif name == "bf16 cast-once fused":
+        model.set_inference_dtype("bfloat16", chunk=chunk, fused_linear=True)
+    else:
+        raise ValueError(name)
+
+
+LEVERS = ["float32", "bf16 autocast", "bf16 cast-once", "bf16 cast-once fused"]
+
+
+def run_plan(planner: CEMPlanner, model: WorldModel, name: str, problems: list[PlanProblem]) -> list[Plan]:
+    if name == "bf16 autocast":
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return planner.plan(problems)
+    return planner.plan(problems)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--topk", type=int, default=8)
+    parser.add_argument("--horizon", type=int, default=5)
+    parser.add_argument("--novelty-weight", type=float, default=0.0, help="w of eq. 4 in the final figures (0: DINO-WM)")
+    parser.add_argument("--batch-problems", type=int, default=16)
+    parser.add_argument("--chunk", type=int, default=64, help="trajectories per predictor call in the batched fast path (0: one call)")
+    parser.add_argument("--agree-problems", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=1, help="repeats of each whole plan")
+    parser.add_argument("--lever-repeats", type=int, default=3)
+    parser.add_argument("--skip-levers", action="store_true")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--json", help="write every figure to this JSON file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out: dict = {"args": vars(args)}
+    model = build_model()
+    planner = CEMPlanner(model)
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    out["machine"] = {
+        "cpu": cpu, "fast_bf16": fast_bf16_available("cpu"), "capability": torch.backends.cpu.get_cpu_capability(),
+        "torch": torch.__version__, "threads": args.threads, "load_start": load,
+    }
+    n, d = model.latent_shape
+    print(
+        f"# {cpu}; fast bf16 (AMX/AVX512-BF16): {fast_bf16_available('cpu')}; capability "
+        f"{torch.backends.cpu.get_cpu_capability()}; torch {torch.__version__}; {args.threads} threads; "
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+    )
+    print(
+        f"# predictor depth {model.config.predictor.depth}, {model.config.predictor.heads}x{model.config.predictor.dim_head} heads, "
+        f"MLP {model.config.predictor.mlp_dim}, token dim {model.transition.token_dim}, N={n}, D={d}, H={model.history}; "
+        f"samples {args.samples}, top-k {args.topk}, horizon {args.horizon}, iterations {args.iterations}"
+    )
+    mm = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
+    out["matmul_gflops"] = mm
+    print(f"matmul 4096^3: float32 {mm['float32']:.0f} GFLOP/s, bfloat16 {mm['bfloat16']:.0f} GFLOP/s")
+
+    # --- 2. levers, one CEM iteration of one problem each --------------------------------------
+    one_iter = make_problems(model, 1, args, 1)
+    it_flops = plan_flops(model, one_iter, 1, False)
+    levers: dict[str, float] = {}
+    if not args.skip_levers:
+        print(f"\n{'lever (1 CEM iteration, 1 problem)':<44} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7}")
+        for name in LEVERS:
+            configure(model, name)
+            levers[name] = median_s(lambda: run_plan(planner, model, name, one_iter), args.lever_repeats)
+            print(f"{name:<44} {levers[name]:>8.3f} {it_flops / levers[name] / 1e9:>8.0f} {levers['float32'] / levers[name]:>7.2f}")
+        # Fused novelty: the planner's one rollout_with_novelty call against rollout + novelty.
+        nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
+        configure(model, "bf16 cast-once fused")
+        t_fused = median_s(lambda: planner.plan(nov), args.lever_repeats)
+        planner._fused = False
+        t_split = median_s(lambda: planner.plan(nov), args.lever_repeats)
+        planner._fused = True
+        levers["novelty w=0.5 fused"], levers["novelty w=0.5 rollout+novelty"] = t_fused, t_split
+        nf = plan_flops(model, nov, 1, True)
+        print(f"{'bf16 fused + novelty (rollout_with_novelty)':<44} {t_fused:>8.3f} {nf / t_fused / 1e9:>8.0f}")
+        print(f"{'bf16 fused + novelty (rollout, then novelty)':<44} {t_split:>8.3f} {nf / t_split / 1e9:>8.0f}")
+        # Chunking at P problems planned together (P x samples trajectories per call).
+        many = make_problems(model, args.batch_problems, args, 1)
+        mf = plan_flops(model, many, 1, False)
+        for chunk in sorted({0, args.samples, 4 * args.samples}):
+            configure(model, "bf16 cast-once fused", chunk=chunk or None)
+            t = median_s(lambda: planner.plan(many), max(1, args.lever_repeats - 1), warmup=False)
+            levers[f"P={args.batch_problems} chunk={chunk or 'none'}"] = t
+            print(f"{f'bf16 fused, P={args.batch_problems}, chunk {chunk or None}':<44} {t:>8.3f} {mf / t / 1e9:>8.0f}   ({t / args.batch_problems:.3f} s/iter per problem)")
+        out["levers_s_per_iteration"] = levers
+
+    # --- 3. final figures: whole plans -------------------------------------------------------
+    w = args.novelty_weight > 0
+    single = make_problems(model, 1, args, args.iterations)
+    batch = make_problems(model, args.batch_problems, args, args.iterations)
+    f1, fb = plan_flops(model, single, args.iterations, w), plan_flops(model, batch, args.iterations, w)
+    results: dict[str, dict] = {}
+    plans: dict[str, list[Plan]] = {}
+    runs = [
+        ("float32, 1 problem", "float32", None, single),
+        ("fast, 1 problem", "bf16 cast-once fused", None, single),
+        (f"fast, {args.batch_problems} problems together", "bf16 cast-once fused", args.chunk or None, batch),
+    ]
+    print(f"\n{'whole plan':<34} {'s/plan':>8} {'s/problem':>10} {'GFLOP/s':>8} {'% bf16 mm':>9} {'x fp32':>7} {'x DINO-WM':>9}")
+    for label, name, chunk, probs in runs:
+        configure(model, name, chunk)
+        planner.plan(make_problems(model, 1, args, 1))  # warm-up (builds the inference copy)
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            plans[label] = planner.plan(probs)
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times)
+        flops = f1 if len(probs) == 1 else fb
+        per_problem = t / len(probs)
+        results[label] = {"s_per_plan": t, "s_per_problem": per_problem, "gflops": flops / t / 1e9, "flops": flops}
+        base = results["float32, 1 problem"]["s_per_problem"]
+        dino = 21.6 * args.iterations / 5 if (args.samples, args.topk, args.horizon) == (64, 8, 5) else float("nan")
+        print(
+            f"{label:<34} {t:>8.2f} {per_problem:>10.2f} {flops / t / 1e9:>8.0f} {100 * flops / t / 1e9 / mm['bfloat16']:>8.0f}% "
+            f"{base / per_problem:>7.2f} {dino / per_problem:>9.2f}"
+        )
+    out["plans"] = results
+    out["flops_per_plan"] = f1
+    print(f"# FLOPs per plan of one problem: {f1 / 1e12:.3f} TFLOP "
+          f"({model.transition.flops_per_forward(1, 1) / 1e9:.3f} GFLOP per trajectory-step"
+          + (f" + VAE {model.vae.flops_per_score() / 1e6:.0f} MFLOP per latent" if w else "") + ")")
+    print("# x DINO-WM: its 21.6 s per plan (one problem, 5 iterations) measured on this machine earlier, not in this run")
+
+    # --- 4. agreement with float32 -------------------------------------------------------------
+    agree = make_problems(model, args.agree_problems, args, 1)
+    configure(model, "float32")
+    ref = planner.plan(agree)
+    configure(model, "bf16 cast-once fused")
+    fast = planner.plan(agree)
+    overlaps = [len(set(a.elite_indices.tolist()) & set(b.elite_indices.tolist())) / len(a.elite_indices) for a, b in zip(ref, fast)]
+    same_best = sum(int(a.elite_indices[0] == b.elite_indices[0]) for a, b in zip(ref, fast))
+    p32, pf = plans["float32, 1 problem"][0], plans["fast, 1 problem"][0]
+    dmean = float(np.abs(p32.final_mean - pf.final_mean).max())
+    std = float(p32.final_std.mean())
+    cost_rel = abs(p32.total_cost - pf.total_cost) / abs(p32.total_cost)
+    out["agreement"] = {
+        "first_iteration_elite_overlap": overlaps, "same_best_sample": same_best,
+        "final_mean_max_abs_diff": dmean, "final_std_mean": std, "final_cost_rel_diff": cost_rel,
+    }
+    print(
+        f"\nagreement (fixed seeds): first-iteration elite overlap {np.mean(overlaps):.3f} "
+        f"(min {min(overlaps):.3f}) over {len(overlaps)} problems, same best sample {same_best}/{len(overlaps)}; "
+        f"after {args.iterations} iterations: max |final mean diff| {dmean:.4f} = {dmean / std:.3f} x the mean final std "
+        f"{std:.4f}; best-cost relative difference {cost_rel:.2e}"
+    )
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    out["machine"]["load_end"] = load
+    print(f"# load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
