@@ -35,6 +35,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
+from wmvae.world_model import fast_bf16_available
+
 log = logging.getLogger(__name__)
 
 CACHE_FORMAT_VERSION = 1
@@ -50,9 +52,8 @@ def default_cache_dir() -> Path:
 
 
 def cpu_has_bf16() -> bool:
-    """True when this CPU runs bfloat16 matmuls natively (AMX tiles or avx512_bf16)."""
-    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+    """True when this CPU runs bfloat16 matmuls natively (AMX-BF16 or AVX512-BF16)."""
+    return fast_bf16_available("cpu")
 
 
 def autocast_context(precision: str, device: torch.device | str = "cpu"):
@@ -194,11 +195,11 @@ def cached_latents(
 
     rel_err: float | None = None
     chosen = precision
-    on_cpu = torch.device(getattr(encoder, "device", "cpu")).type == "cpu"
+    device = torch.device(getattr(encoder, "device", "cpu"))
     if precision in ("auto", "bfloat16"):
-        if on_cpu and not cpu_has_bf16():
+        if not fast_bf16_available(device):
             if precision == "bfloat16":
-                raise ValueError("encode_precision=bfloat16 needs a CPU with AMX or avx512_bf16; use float32 or auto")
+                raise ValueError(f"encode_precision=bfloat16 needs native bf16 on {device} (AMX / AVX512-BF16 on a CPU); use float32 or auto")
             chosen = "float32"
         else:
             first = np.asarray(images[0])

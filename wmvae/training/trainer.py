@@ -42,10 +42,10 @@ from tqdm.auto import tqdm
 from wmvae.checkpoint import CONFIG_FILE, save_config, save_part
 from wmvae.config import WorldModelConfig
 from wmvae.training import novelty as novelty_mod
-from wmvae.training.cache import CacheInfo, autocast_context, cached_latents, cpu_has_bf16
+from wmvae.training.cache import CacheInfo, autocast_context, cached_latents
 from wmvae.training.config import TrainConfig
 from wmvae.training.data import TrainingData, open_training_data
-from wmvae.training.report import STRIP_FILE, MetricsLog, finite_or_none, plot_curves, save_strip, CURVES_FILE
+from wmvae.training.report import CURVES_FILE, STRIP_FILE, MetricsLog, finite_or_none, plot_curves, save_strip
 from wmvae.training.state import StageState, load_stage, read_run_info, save_stage, write_run_info
 from wmvae.training.windows import (
     EpisodeSplit,
@@ -57,7 +57,7 @@ from wmvae.training.windows import (
     step_actions,
     window_starts,
 )
-from wmvae.world_model import WorldModel
+from wmvae.world_model import WorldModel, fast_bf16_available
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +129,7 @@ def resolve_device(name: str) -> torch.device:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """'float32' or 'bfloat16' for ``precision`` on ``device`` (auto: bf16 where native)."""
-    native = cpu_has_bf16() if device.type == "cpu" else (device.type == "cuda" and torch.cuda.is_bf16_supported())
+    native = fast_bf16_available(device)
     if precision == "auto":
         return "bfloat16" if native else "float32"
     if precision == "bfloat16" and not native:
