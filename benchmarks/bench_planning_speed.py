@@ -3,6 +3,7 @@
     python benchmarks/bench_planning_speed.py [--iterations 5] [--samples 64] [--topk 8] [--horizon 5]
         [--batch-problems 16] [--chunk 64] [--repeats 1] [--lever-repeats 3] [--skip-levers]
         [--json OUT.json]
+    python benchmarks/bench_planning_speed.py --mpc RUN_DIR [--episodes 10] [--budget 5] [--execute 5]
 
 The world model has DINO-WM's predictor (depth 6, 16 heads x 64, MLP 2048, history 1) on
 64 patches of dim 384 (ViT-S/14 at 112 px, random weights: only speed and agreement are
@@ -23,6 +24,10 @@ It prints, in this order, so that every ratio compares numbers taken minutes apa
 4. agreement of the fast path with float32 on fixed seeds: elite-set overlap of the first
    iteration (identical samples in both precisions) over ``--agree-problems`` problems, and
    the final plan's max |action difference| relative to the final sampling std.
+
+With ``--mpc RUN_DIR`` it instead runs MPC episodes of a trained checkpoint in its scene,
+in-process (CEMPlanner + MPCController, the encoder once per image), once in float32 and once
+in the fast path on the same seeds, and prints the final Chamfer distance of each.
 
 FLOPs: ``TransitionModel.flops_per_forward`` (qkv, attention, projection and MLP matmuls)
 x horizon x samples x iterations, plus ``NoveltyVAE.flops_per_score`` per predicted latent
@@ -117,6 +122,53 @@ def run_plan(planner: CEMPlanner, model: WorldModel, name: str, problems: list[P
     return planner.plan(problems)
 
 
+def run_mpc(args: argparse.Namespace) -> dict:
+    """Final Chamfer distance of ``--episodes`` MPC episodes per precision on the same seeds."""
+    from sim_runner.metrics import chamfer_distance
+    from sim_runner.scenes import make_scene
+    from wmvae.checkpoint import load_checkpoint
+    from wmvae.planning import MPCController
+
+    model = load_checkpoint(args.mpc).eval()
+    scene = make_scene(model.config.scene)
+    planner = CEMPlanner(model)
+    out: dict = {"checkpoint": str(args.mpc), "scene": model.config.scene, "episodes": args.episodes}
+    for precision in ("float32", "bfloat16"):
+        model.set_inference_dtype(precision)
+        finals, initials, t_plan = [], [], 0.0
+        for e in range(args.episodes):
+            obs, info = scene.reset(1000 + e)
+            goal = scene.sample_goal(2000 + e)
+            z_goal = model.encode(goal.image[None])[0]  # one encoder call per image
+            initials.append(float(chamfer_distance(info["particles"], goal.particles)))
+            mpc = MPCController(planner, execute=args.execute)
+            done, plan_index = 0, 0
+            while done < args.budget:
+                z_obs = model.encode(obs[None])  # (1, N, D): H = 1, once per observation
+                problem = PlanProblem(
+                    z_start=z_obs, z_goal=z_goal, horizon=args.horizon, samples=args.samples, topk=args.topk,
+                    iterations=args.iterations, novelty_weight=args.novelty_weight, seed=100 * e + plan_index,
+                )
+                t0 = time.perf_counter()
+                step = mpc.act(problem)
+                t_plan += time.perf_counter() - t0
+                for action in step.actions[: args.budget - done]:
+                    obs, _, _, _, info = scene.step(action)
+                    done += 1
+                plan_index += 1
+            finals.append(float(chamfer_distance(info["particles"], goal.particles)))
+        out[precision] = {"final_cd": finals, "initial_cd": initials, "plan_s": t_plan}
+        print(
+            f"{precision:>9}: final CD mean {np.mean(finals):.5f} median {np.median(finals):.5f} "
+            f"(initial mean {np.mean(initials):.5f}); planning {t_plan:.1f} s; per episode {[round(v, 5) for v in finals]}"
+        )
+    a, b = np.array(out["float32"]["final_cd"]), np.array(out["bfloat16"]["final_cd"])
+    out["fast_minus_float32_mean"] = float((b - a).mean())
+    print(f"fast - float32 final CD: mean {float((b - a).mean()):+.5f}, episodes where fast is worse by > 1e-4: {int(((b - a) > 1e-4).sum())}/{len(a)}")
+    scene.close()
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=5)
@@ -132,8 +184,18 @@ def main() -> None:
     parser.add_argument("--skip-levers", action="store_true")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--json", help="write every figure to this JSON file")
+    parser.add_argument("--mpc", help="a trained checkpoint directory: run the MPC Chamfer-distance check instead")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--budget", type=int, default=5, help="actions executed per MPC episode")
+    parser.add_argument("--execute", type=int, default=5, help="actions of each plan executed before re-planning")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.mpc:
+        result = run_mpc(args)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(result, f, indent=1)
+        return
     out: dict = {"args": vars(args)}
     model = build_model()
     planner = CEMPlanner(model)
