@@ -244,7 +244,7 @@ def main() -> None:
         # Chunking at P problems planned together (P x samples trajectories per call).
         many = make_problems(model, args.batch_problems, args, 1)
         mf = plan_flops(model, many, 1, False)
-        for chunk in sorted({0, args.samples, 4 * args.samples}):
+        for chunk in sorted({0, args.samples}):
             configure(model, "bf16 cast-once fused", chunk=chunk or None)
             t = median_s(lambda: planner.plan(many), max(1, args.lever_repeats - 1), warmup=False)
             levers[f"P={args.batch_problems} chunk={chunk or 'none'}"] = t
