@@ -32,6 +32,8 @@ from client.results import PlanResult
 
 log = logging.getLogger(__name__)
 
+ACTION_DIM = 4
+"""Numbers in one environment action: (x_start, y_start, x_end, y_end)."""
 CD_UNITS_PER_METRE = 1000.0
 """Tables and plots report the Chamfer distance in millimetres (scenes speak metres)."""
 
@@ -49,9 +51,10 @@ class PlannerSettings:
     iterations: int = 5
     """CEM iterations per plan (DINO-WM: 30)."""
     actions_per_plan: int = 1
-    """k: actions of each plan executed before re-planning (DINO-WM: 5)."""
+    """k: actions (model steps) of each plan executed before re-planning (DINO-WM: 5)."""
     budget: int = 5
-    """Actions executed per episode in all."""
+    """Actions (model steps) executed per episode in all; with frameskip F each is F
+    environment actions."""
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):
@@ -179,11 +182,11 @@ class EpisodeResult:
     final_cd: float
     """Chamfer distance (metres) after the last executed action: the metric."""
     cd_per_step: list[float]
-    """(K,) Chamfer distance after each executed action, metres."""
+    """(K,) Chamfer distance after each executed action (model step), metres."""
     predicted_novelty: list[float]
     """(K,) L_r the plan predicted for each executed action's resulting state."""
     actions: list[list[float]]
-    """(K, 4) executed actions, metres, as clipped by the scene."""
+    """(K * F, 4) executed environment actions, metres, as clipped by the scene."""
     plans: list[PlanRecord]
     timings: EpisodeTimings
     model: str = ""
@@ -284,8 +287,8 @@ def run_episode(
         plans: list[PlanRecord] = []
         clipped = 0
         warm: np.ndarray | None = None
-        while len(executed) < s.budget:
-            k = min(s.actions_per_plan, s.budget - len(executed))
+        while len(cds) < s.budget:
+            k = min(s.actions_per_plan, s.budget - len(cds))
             plan_seed = (plan_seed0 + len(plans)) % (2**31)
             plan = planner.plan(
                 obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=s.horizon, samples=s.samples,
@@ -295,14 +298,16 @@ def run_episode(
             timings.planning_s += plan.timings.server_total_s
             timings.transport_s += plan.timings.transport_s
             timings.retry_wait_s += plan.timings.retry_wait_s
-            plans.append(_plan_record(len(executed), k, plan_seed, plan))
+            plans.append(_plan_record(len(cds), k, plan_seed, plan))
             plan_starts.append((len(frames) - 1, plan.actions[:k]))
-            for i, action in enumerate(plan.actions[:k]):
-                t1 = time.perf_counter()
-                obs, _, _, _, info = scene.step(action)
-                timings.sim_s += time.perf_counter() - t1
-                clipped += int(bool(info.get("clipped", False)))
-                executed.append(np.asarray(info.get("action", action), dtype=np.float32))
+            for i, row in enumerate(plan.actions[:k]):
+                # One model step is frameskip environment actions of 4 numbers (the paper: 1).
+                for action in np.asarray(row).reshape(-1, ACTION_DIM):
+                    t1 = time.perf_counter()
+                    obs, _, _, _, info = scene.step(action)
+                    timings.sim_s += time.perf_counter() - t1
+                    clipped += int(bool(info.get("clipped", False)))
+                    executed.append(np.asarray(info.get("action", action), dtype=np.float32))
                 cds.append(chamfer_distance(info["particles"], goal_particles))
                 frames.append(obs)
                 novelty.append(float(plan.novelty[i]) if i < len(plan.novelty) else float("nan"))
