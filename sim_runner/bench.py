@@ -495,8 +495,9 @@ def timing_markdown(t: dict[str, Any]) -> str:
             f"| {f(t['episode_wall_s'])} | {f(t['episode_simulation_s'])} | {f(t['episode_planning_s'])} | {f(t['episode_transport_s'])} | "
             f"{f(t['episode_retry_wait_s'])} | {f(t['episode_figure_s'])} | {f(t['plan_round_trip_s'])} | {f(t['plan_queue_s'])} |",
             "",
-            f"{t.get('episodes_run', 0)} episodes run with {t['clients']} client(s) in {f(t['run_wall_s'])} s "
-            f"({f(t.get('episodes_per_min', math.nan))} episodes/min).",
+            f"Means over the {t['episodes']} episodes in the table. The last invocation ran {t.get('episodes_run', 0)} new "
+            f"episode(s) with {t['clients']} client(s) in {f(t['run_wall_s'])} s"
+            + (f" ({f(t['episodes_per_min'])} episodes/min)." if t.get("episodes_run") else "."),
         ]
     )
 
