@@ -13,6 +13,7 @@ from wmvae.config import tiny_config
 from wmvae.data import DatasetError
 from wmvae.encoders import DinoV2Encoder
 from wmvae.training import TrainConfig, train, train_preset
+from wmvae.training.novelty import GROUPS
 from wmvae.training.trainer import decoder_loss, transition_loss
 from wmvae.training.windows import gather_windows, window_starts
 from wmvae.world_model import WorldModel
@@ -60,8 +61,9 @@ def test_cli_run_writes_a_complete_run_directory(first_run):
     assert len(config["action_mean"]) == 4 and config["action_low"] == [-1.0] * 4
     assert config["novelty_train_mean"] > 0 and "random" in config["encoder_weights_source"]
     report = json.loads((run_dir / "novelty_report.json").read_text())
-    assert set(report["groups"]) == {"validation", "predicted_id", "predicted_ood", "other_scene"}
-    assert 0.0 <= report["auroc"]["validation_vs_predicted_ood"] <= 1.0
+    assert set(report["groups"]) == set(GROUPS)
+    assert all(0.0 <= value <= 1.0 for value in report["auroc"].values())
+    assert set(report["auroc"]) >= {"validation_vs_predicted_ood", "validation_vs_other_scene", "rollout_id_vs_rollout_ood"}
     assert [(r["stage"], r["epoch"]) for r in _records(run_dir)] == [("transition", 1), ("vae", 1), ("decoder", 1)]
     transition = _records(run_dir)[0]
     assert len(transition["val_rollout_mse"]) == 3 and transition["val_one_step_mse"] > 0

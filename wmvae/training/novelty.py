@@ -19,6 +19,12 @@ probability that a random latent of the second group scores higher than one of t
 (1.0 = perfectly separated, 0.5 = chance). AUROC(validation vs predicted_id) is the
 false-alarm side: near 0.5 means in-distribution predictions are not flagged.
 
+Predicted latents are smoother than encoded ones (an MSE-trained predictor regresses to the
+mean), so they may score lower than any encoded frame; AUROC(predicted_id vs predicted_ood)
+compares predictions with predictions, which is what the planner's cost ranks. The groups
+``rollout_id`` / ``rollout_ood`` do the same for the last step of horizon-K open-loop
+rollouts (every step's action out of distribution), as the planner sums L_r over a horizon.
+
     RUN_DIR/novelty_report.json
     RUN_DIR/novelty_hist.png
 """
@@ -38,7 +44,7 @@ from wmvae.training.report import _pyplot, _savefig, finite_or_none
 REPORT_FILE = "novelty_report.json"
 HIST_FILE = "novelty_hist.png"
 
-GROUPS = ("validation", "predicted_id", "predicted_ood", "other_scene")
+GROUPS = ("validation", "predicted_id", "predicted_ood", "other_scene", "rollout_id", "rollout_ood")
 
 
 def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
@@ -144,9 +150,12 @@ def write_report(run_dir: str | Path, groups: dict[str, np.ndarray], info: dict[
             "validation_vs_predicted_ood": finite_or_none(auroc(val, groups["predicted_ood"])),
             "validation_vs_other_scene": finite_or_none(auroc(val, groups["other_scene"])),
             "validation_vs_predicted_id": finite_or_none(auroc(val, groups["predicted_id"])),
+            "predicted_id_vs_predicted_ood": finite_or_none(auroc(groups["predicted_id"], groups["predicted_ood"])),
         },
         **info,
     }
+    if "rollout_id" in groups and "rollout_ood" in groups:
+        report["auroc"]["rollout_id_vs_rollout_ood"] = finite_or_none(auroc(groups["rollout_id"], groups["rollout_ood"]))
     if kinds is not None:
         kinds = np.asarray(kinds)
         other = np.asarray(groups["other_scene"])

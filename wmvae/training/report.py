@@ -50,6 +50,27 @@ class MetricsLog:
             handle.flush()
             os.fsync(handle.fileno())
 
+    def truncate(self, stage: str, epochs: int) -> None:
+        """Drop ``stage``'s records after epoch ``epochs``: logged by an earlier run whose state was
+        not saved (a crash right after logging) or was deleted to retrain the stage."""
+        if not self.path.is_file():
+            return
+        kept, dropped = [], 0
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                dropped += 1
+                continue
+            if record.get("stage") == stage and int(record.get("epoch", 0)) > epochs:
+                dropped += 1
+                continue
+            kept.append(line)
+        if dropped:
+            tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
+
     def records(self) -> list[dict[str, Any]]:
         """Every epoch's record in order; an epoch logged twice (a crash after logging) keeps its last."""
         if not self.path.is_file():

@@ -46,7 +46,7 @@ from wmvae.training.cache import CacheInfo, autocast_context, cached_latents
 from wmvae.training.config import TrainConfig
 from wmvae.training.data import TrainingData, open_training_data
 from wmvae.training.report import CURVES_FILE, STRIP_FILE, MetricsLog, finite_or_none, plot_curves, save_strip
-from wmvae.training.state import StageState, load_stage, read_run_info, save_stage, write_run_info
+from wmvae.training.state import StageState, load_stage, read_run_info, save_stage, state_dir, write_run_info
 from wmvae.training.windows import (
     EpisodeSplit,
     action_stats,
@@ -199,6 +199,7 @@ class _Run:
             torch.manual_seed(_stage_seed(tc.seed, stage))
             if on_start is not None:
                 on_start()
+        self.metrics.truncate(stage, done)
         if done >= epochs:
             log.info("%s: %d epochs already trained (asked for %d); nothing to do", stage, done, epochs)
             module.eval()
@@ -282,6 +283,9 @@ def _check_resume(run_dir: Path, data: TrainingData, config: WorldModelConfig, t
                 "choose another --out"
             )
         return None
+    if not any((state_dir(run_dir) / f"{stage}.pt").is_file() for stage in STAGES):
+        log.info("%s: no epoch finished yet; starting the run afresh", run_dir)
+        return None
     started = f"run {run_dir} was started on {info.get('data_path')!r}"
     if info.get("scene") != data.scene:
         raise ValueError(
@@ -329,11 +333,13 @@ def train(
         torch.set_num_threads(tc.threads)
     device = resolve_device(tc.device)
     precision = resolve_precision(tc.precision, device)
-    config = dataclasses.replace(config)
     with open_training_data(data_path) as data:
-        config.scene = data.scene
-        config.action_dim = int(data.actions.shape[-1])
-        config = WorldModelConfig.from_dict(config.to_dict())  # re-validate, deep copy
+        # A deep copy with the data's scene and action size; from_dict re-validates it.
+        config = WorldModelConfig.from_dict({**config.to_dict(), "scene": data.scene, "action_dim": int(data.actions.shape[-1])})
+        try:
+            window_starts(np.arange(1), data.num_frames, config.history, config.frameskip)
+        except ValueError as exc:
+            raise ValueError(f"data set {data.path}: {exc}") from None
         previous = _check_resume(run_dir, data, config, tc)
 
         torch.manual_seed(tc.seed)
@@ -596,6 +602,15 @@ def _novelty_report(
     pred_id = _batched(lambda s: model.rollout(zh[s], a[s], past[s])[:, 0], len(windows))
     ood = torch.as_tensor(novelty_mod.ood_actions(tuple(a.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a.device)
     pred_ood = _batched(lambda s: model.rollout(zh[s], ood[s], past[s])[:, 0], len(windows))
+    # The planner scores every step of a horizon-K rollout: compare the last step of open-loop
+    # rollouts under the recorded and under out-of-distribution actions too.
+    horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
+    long = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
+    long = long[_subsample(len(long), k)]
+    zh_k, past_k, a_k, _ = gather_rollouts(latents, acts, long, h, f, horizon)
+    ood_k = torch.as_tensor(novelty_mod.ood_actions(tuple(a_k.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a_k.device)
+    roll_id = _batched(lambda s: model.rollout(zh_k[s], a_k[s], past_k[s])[:, -1], len(long))
+    roll_ood = _batched(lambda s: model.rollout(zh_k[s], ood_k[s], past_k[s])[:, -1], len(long))
 
     other_info: dict[str, Any]
     if tc.novelty_other_data:
@@ -627,6 +642,8 @@ def _novelty_report(
         "predicted_id": score(pred_id),
         "predicted_ood": score(pred_ood),
         "other_scene": score(other_z.to(latents.device)),
+        "rollout_id": score(roll_id),
+        "rollout_ood": score(roll_ood),
     }
     ood_scene = model.denormalize_actions(ood).reshape(-1, cfg.frameskip, cfg.action_dim)
     info: dict[str, Any] = {
@@ -648,7 +665,10 @@ def _novelty_report(
             "predicted_ood": "one-step predictions from the same frames under actions of normalised magnitude "
             f"{tc.novelty_ood_low:g} to {tc.novelty_ood_high:g} per dimension",
             "other_scene": other_info["other_scene_source"],
+            "rollout_id": f"last step of {horizon}-step open-loop rollouts from validation frames under their recorded actions",
+            "rollout_ood": f"last step of the same rollouts under out-of-distribution actions at every step",
         },
+        "rollout_steps": horizon,
         **other_info,
     }
     if kinds is not None:
