@@ -281,20 +281,32 @@ def main() -> None:
                     json.dump(results, handle, indent=2)
             return
     if not args.skip_cache:
-        ratio = bench_cache_ratio(args.steps, args.repeats, precisions[0])
-        results["cache"] = ratio
-        print(
-            f"transition training, cpu preset, batch {ratio['batch']} ({ratio['precision']}): "
-            f"cached latents {ratio['cached_samples_per_s']} samples/s, encoding on the fly "
-            f"{ratio['on_the_fly_samples_per_s']} samples/s ({ratio['frames_encoded_per_step']} frames per step) "
-            f"-> cache x{ratio['ratio']}"
-        )
+        results["cache"] = []
+        for precision in precisions:
+            ratio = bench_cache_ratio(args.steps, args.repeats, precision)
+            results["cache"].append(ratio)
+            print(
+                f"transition training, cpu preset, batch {ratio['batch']} ({ratio['precision']}): "
+                f"cached latents {ratio['cached_samples_per_s']} samples/s, encoding on the fly "
+                f"{ratio['on_the_fly_samples_per_s']} samples/s ({ratio['frames_encoded_per_step']} frames per step) "
+                f"-> cache x{ratio['ratio']}"
+            )
     rows = bench_presets([p for p in args.presets.split(",") if p], precisions, args.steps, args.repeats)
     results["presets"] = rows
+    if rows:
+        print_presets(rows)
+    print(f"# load average at the end {os.getloadavg()[0]:.1f} (a loaded machine inflates wall times; CPU seconds per step are in --json)")
+    results["load_average_end"] = os.getloadavg()[0]
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump(results, handle, indent=2)
+
+
+def print_presets(rows: list[dict[str, Any]]) -> None:
     print("\nper-epoch time on Granular 100 x 20 (90 training episodes), from the median step time x steps per epoch:")
     print(f"{'preset':<7} {'precision':<9} {'batch':>5} | {'transition s/epoch':>18} {'vae s/epoch':>11} {'decoder s/epoch':>15} | {'schedule':>10}")
     for r in rows:
-        sched = f"{r['schedule_s'] / 60:.1f} min" if r["schedule_s"] < 36000 else f"{r['schedule_s'] / 3600:.1f} h"
+        sched = f"{r['schedule_s'] / 60:.1f} min" if r["schedule_s"] < 7200 else f"{r['schedule_s'] / 3600:.1f} h"
         print(
             f"{r['preset']:<7} {r['precision']:<9} {r['batch']:>5} | {r['transition']['epoch_s']:>18.1f} "
             f"{r['vae']['epoch_s']:>11.1f} {r['decoder']['epoch_s']:>15.1f} | {sched:>10}"
@@ -303,11 +315,6 @@ def main() -> None:
     print("schedule = the preset's epochs of every stage (" + ", ".join(
         f"{r['preset']}: {r['transition']['epochs']}/{r['vae']['epochs']}/{r['decoder']['epochs']}" for r in rows if r["precision"] == rows[0]["precision"]
     ) + " transition/vae/decoder epochs), without validation and the one-off latent encoding")
-    print(f"# load average at the end {os.getloadavg()[0]:.1f} (a loaded machine inflates wall times; CPU seconds per step are in --json)")
-    results["load_average_end"] = os.getloadavg()[0]
-    if args.json:
-        with open(args.json, "w") as handle:
-            json.dump(results, handle, indent=2)
 
 
 if __name__ == "__main__":

@@ -137,6 +137,18 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
+def _warn_if_oversubscribed() -> None:
+    # Intra-op threads wait for each other at every op: when other processes hold the cores,
+    # a multi-threaded step can take many times longer than a single-threaded one.
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if torch.get_num_threads() > 1 and load > cores:
+        log.warning(
+            "load average %.1f on %d cores: %d torch threads will wait on each other; --threads 1 may train faster",
+            load, cores, torch.get_num_threads(),
+        )
+
+
 def _stage_seed(seed: int, stage: str) -> int:
     # Each stage starts from its own seed, so a stage's result does not depend on how many
     # random numbers an earlier stage (or an earlier, interrupted run) drew.
@@ -331,6 +343,7 @@ def train(
     run_dir = Path(run_dir)
     if tc.threads:
         torch.set_num_threads(tc.threads)
+    _warn_if_oversubscribed()
     device = resolve_device(tc.device)
     precision = resolve_precision(tc.precision, device)
     with open_training_data(data_path) as data:
