@@ -23,25 +23,13 @@ from wmvae.config import WorldModelConfig
 from wmvae.presets import PRESETS, world_model_preset
 from wmvae.training.config import TrainConfig, train_preset
 from wmvae.training.state import read_run_info
+from wmvae.training.trainer import DERIVED_FIELDS
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PRESET = "cpu"
 # World-model fields the trainer derives from the data set and the encoder, not options.
-_DERIVED = (
-    "scene",
-    "action_dim",
-    "latent_shape",
-    "encoder_weights_source",
-    "encoder_weights_sha256",
-    "action_mean",
-    "action_std",
-    "action_low",
-    "action_high",
-    "novelty_train_mean",
-    "data_sha256",
-    "format_version",
-)
+_DERIVED = DERIVED_FIELDS + ("format_version",)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

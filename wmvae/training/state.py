@@ -3,7 +3,8 @@
     RUN_DIR/training/run.json          what the run was started on: data set hash and scene,
                                        world-model architecture, training config
     RUN_DIR/training/<stage>.pt        after every finished epoch: epoch, module and optimizer
-                                       state, RNG states (global torch and the shuffling generator)
+                                       state, RNG states (global torch, CUDA when training on a
+                                       GPU, and the shuffling generator)
 
 Stage files hold tensors, numbers and strings only (``torch.save`` of plain containers) and
 are read back with ``torch.load(weights_only=True)``: no pickled code runs on resume. Both are
@@ -45,6 +46,7 @@ class StageState:
     optimizer: dict[str, Any]
     torch_rng: torch.Tensor
     shuffle_rng: torch.Tensor
+    cuda_rng: torch.Tensor | None = None  # the current CUDA device's generator (dropout on a GPU)
 
 
 def save_stage(run_dir: str | Path, stage: str, state: StageState) -> Path:
@@ -60,6 +62,8 @@ def save_stage(run_dir: str | Path, stage: str, state: StageState) -> Path:
         "torch_rng": state.torch_rng,
         "shuffle_rng": state.shuffle_rng,
     }
+    if state.cuda_rng is not None:
+        payload["cuda_rng"] = state.cuda_rng
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -83,6 +87,7 @@ def load_stage(run_dir: str | Path, stage: str) -> StageState | None:
         optimizer=payload["optimizer"],
         torch_rng=payload["torch_rng"],
         shuffle_rng=payload["shuffle_rng"],
+        cuda_rng=payload.get("cuda_rng"),
     )
 
 

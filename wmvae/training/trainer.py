@@ -205,6 +205,8 @@ class _Run:
             module.load_state_dict(state.module)
             optimizer.load_state_dict(state.optimizer)
             torch.set_rng_state(state.torch_rng)
+            if state.cuda_rng is not None and self.device.type == "cuda":
+                torch.cuda.set_rng_state(state.cuda_rng, self.device)
             shuffle.set_state(state.shuffle_rng)
             done = state.epoch
         else:
@@ -264,7 +266,14 @@ class _Run:
             save_stage(
                 self.run_dir,
                 stage,
-                StageState(epoch, module.state_dict(), optimizer.state_dict(), torch.get_rng_state(), shuffle.get_state()),
+                StageState(
+                    epoch,
+                    module.state_dict(),
+                    optimizer.state_dict(),
+                    torch.get_rng_state(),
+                    shuffle.get_state(),
+                    torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
+                ),
             )
             self.epochs_run[stage].append(epoch)
             if time.perf_counter() - last_plot > PLOT_EVERY_SECONDS:
