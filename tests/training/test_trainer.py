@@ -102,6 +102,7 @@ def test_rerun_resumes_after_the_last_epoch_and_reuses_the_cache(first_run, tmp_
     summary = json.loads((run_dir / "train_summary.json").read_text())
     assert summary["epochs_run"] == {"transition": [2], "vae": [2], "decoder": [2]}
     assert summary["cache"]["hit"] is True
+    assert [i["epochs_run"]["transition"] for i in summary["invocations"]] == [[1, 1], [2, 2]]
 
 
 def test_a_few_steps_lower_the_losses(tiny_h5):

@@ -709,6 +709,28 @@ def _render_scene(name: str, frames: int, seed: int) -> np.ndarray:
 
 
 def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device: torch.device) -> None:
+    """train_summary.json: the latest results, and one entry per invocation (a resumed run's
+    earlier invocations keep their wall times there)."""
+    path = result.run_dir / SUMMARY_FILE
+    invocations: list[dict[str, Any]] = []
+    if path.is_file():
+        try:
+            invocations = list(json.loads(path.read_text()).get("invocations", []))
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            invocations = []
+    invocations.append(
+        {
+            "seconds": result.seconds,
+            "stage_seconds": result.stage_seconds,
+            "epochs_run": {stage: [min(e), max(e)] if e else [] for stage, e in result.epochs_run.items()},
+            "device": str(device),
+            "precision": precision,
+            "threads": torch.get_num_threads(),
+            "load_average": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+            "cache_hit": result.cache.hit,
+            "encode_seconds": result.cache.encode_seconds,
+        }
+    )
     summary = {
         "seconds": result.seconds,
         "stage_seconds": result.stage_seconds,
@@ -721,8 +743,8 @@ def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device:
         "novelty_train_mean": result.config.novelty_train_mean,
         "final_metrics": result.final_metrics,
         "train_config": tc.to_dict(),
+        "invocations": invocations,
     }
-    path = result.run_dir / SUMMARY_FILE
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(summary, indent=2, default=finite_or_none))
     os.replace(tmp, path)
