@@ -51,6 +51,8 @@ from wmvae.planning import CEMPlanner, Plan, PlanProblem
 from wmvae.presets import world_model_preset
 from wmvae.world_model import WorldModel, fast_bf16_available
 
+from timing import matmul_gflops, median_s
+
 
 def build_model() -> WorldModel:
     torch.manual_seed(0)
@@ -80,22 +82,6 @@ def plan_flops(model: WorldModel, problems: list[PlanProblem], iterations: int, 
     if novelty:
         per_row += model.vae.flops_per_score()
     return rows * per_row
-
-
-def median_s(fn, repeats: int, warmup: bool = True) -> float:
-    if warmup:
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def matmul_gflops(dtype: torch.dtype, repeats: int = 3, n: int = 4096) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    return 2 * n**3 / median_s(lambda: a @ b, repeats) / 1e9
 
 
 def configure(model: WorldModel, name: str, chunk: int | None = None) -> None:

@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import platform
-import statistics
-import time
 
 import torch
 
@@ -22,29 +20,16 @@ from wmvae import encoders
 from wmvae.models.predictor import TransitionModel
 from wmvae.presets import world_model_preset
 
+from timing import matmul_gflops, median_s
+
 # (preset, rollout samples, rollout steps): the CPU-sized plan batch and the paper's CEM batch.
 SIZES = {"cpu": ("cpu", 64, 5), "paper": ("paper", 300, 5)}
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def autocast(dtype: torch.dtype):
     if dtype == torch.float32:
         return contextlib.nullcontext()
     return torch.autocast("cpu", dtype=dtype)
-
-
-def matmul_gflops(dtype: torch.dtype, repeats: int, n: int = 4096) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    return 2 * n**3 / median_time(lambda: a @ b, repeats) / 1e9
 
 
 def main() -> None:
@@ -71,8 +56,8 @@ def main() -> None:
         flops = steps * model.flops_per_forward(samples, cfg.history)
         for dtype in dtypes:
             with torch.no_grad(), autocast(dtype):
-                t_enc = median_time(lambda: enc.encode_images(images), args.repeats)
-                t_roll = median_time(lambda: model.rollout(z, actions), args.repeats)
+                t_enc = median_s(lambda: enc.encode_images(images), args.repeats)
+                t_roll = median_s(lambda: model.rollout(z, actions), args.repeats)
             print(
                 f"{size:>5} {str(dtype):>15}: encoder {enc.name}@{cfg.encoder.image_size}px {16 / t_enc:7.1f} img/s | "
                 f"rollout {samples}x{steps} of N={n} D={d} depth={cfg.predictor.depth} in {t_roll:6.2f} s = "
