@@ -51,6 +51,7 @@ from wmvae.planning.problem import (
     PlanProblem,
 )
 from wmvae.planning.protocol import PlanningModel
+from wmvae.runtime import retain_freed_memory
 
 
 def _cost_dtype(device: torch.device) -> torch.dtype:
@@ -207,6 +208,10 @@ class CEMPlanner:
             of one call padded to the longest horizon.
         profile: synchronise CUDA around the world-model calls so that :attr:`stats` splits
             time exactly (costs a little throughput).
+
+    On CPU the constructor calls :func:`wmvae.runtime.retain_freed_memory` (process-wide;
+    ``WMVAE_MALLOC_TUNING=0`` opts out): without it a CEM iteration spends about a quarter
+    of its time faulting in freshly mapped activation memory.
     """
 
     def __init__(
@@ -224,6 +229,8 @@ class CEMPlanner:
         self.stats = PlannerStats()
         self._fused = callable(getattr(model, "rollout_with_novelty", None))
         self._cost_dtype = _cost_dtype(self.device)
+        if self.device.type == "cpu":
+            retain_freed_memory()
 
     # --- public API --------------------------------------------------------------------------
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
