@@ -17,13 +17,36 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 @pytest.mark.parametrize("history", [1, 3])
 @pytest.mark.parametrize("fused", [False, True])
-def test_float32_copy_matches_the_module(history, fused):
+@pytest.mark.parametrize("pad", [False, True])
+def test_float32_copy_matches_the_module(history, fused, pad):
+    # Token dim 12 + 4 = 16, padded to 32: the padded residual stream is the same model.
     torch.manual_seed(0)
     model = TransitionModel((9, 12), step_action_dim=4, history=history, cfg=CFG).eval()
-    copy = InferencePredictor(model, torch.float32, fused=fused)
+    copy = InferencePredictor(model, torch.float32, fused=fused, pad=pad)
+    assert copy.width == (32 if pad else 16)
     z, a = torch.randn(5, history, 9, 12), torch.randn(5, 4, 4)
     with torch.no_grad():
         torch.testing.assert_close(copy.rollout(z, a), model.rollout(z, a), rtol=1e-5, atol=1e-5)
+
+
+def test_padded_stream_keeps_the_token_mean_in_the_extra_channels():
+    # The invariant the padding relies on (see InferencePredictor): after every block the
+    # extra channels equal the mean of the real ones, so LayerNorm over all of them is exact.
+    torch.manual_seed(0)
+    model = TransitionModel((9, 12), step_action_dim=4, history=1, cfg=CFG).eval()
+    copy = InferencePredictor(model, torch.float32, fused=False, pad=True)
+    with torch.no_grad():
+        x = copy._embed(torch.randn(3, 1, 9, 12), torch.randn(3, 1, 4))
+        torch.testing.assert_close(x[:, 16:], x[:, :16].mean(-1, keepdim=True).expand(-1, 16))
+        attention_output = torch.randn(x.shape[0], CFG.heads * CFG.dim_head)
+        x = copy._linear_add(attention_output, x, *copy.blocks[0]["out"])
+    real, extra = x[:, :16], x[:, 16:]
+    torch.testing.assert_close(extra, real.mean(-1, keepdim=True).expand_as(extra), rtol=1e-5, atol=1e-5)
+
+
+def test_padding_is_skipped_when_the_width_is_aligned():
+    model = TransitionModel((9, 28), step_action_dim=4, history=1, cfg=CFG).eval()  # 28 + 4 = 32
+    assert InferencePredictor(model, torch.float32, fused=False, pad=True).width == 32
 
 
 @pytest.mark.parametrize("fused", [False, True])
