@@ -1,8 +1,8 @@
 """Planning speed: the reduced-precision inference path against the float32 reference, in one run.
 
     python benchmarks/bench_planning_speed.py [--iterations 5] [--samples 64] [--topk 8] [--horizon 5]
-        [--batch-problems 16] [--chunk 64] [--repeats 1] [--lever-repeats 3] [--skip-levers]
-        [--json OUT.json]
+        [--batch-problems 16] [--chunk 64] [--repeats 3] [--lever-rounds 5] [--allocator-rounds 2]
+        [--skip-levers] [--skip-compile] [--json OUT.json]
     python benchmarks/bench_planning_speed.py --mpc RUN_DIR [--episodes 10] [--budget 5] [--execute 5]
 
 The world model has DINO-WM's predictor (depth 6, 16 heads x 64, MLP 2048, history 1) on
@@ -13,14 +13,17 @@ measured), with ``action_emb_dim=20`` so that the token dim is 384 + 20 = 404 li
 It prints, in this order, so that every ratio compares numbers taken minutes apart:
 
 1. a 4096^3 matmul in float32 and bfloat16 (the machine's matmul rates in this run);
-2. levers, each on its own: wall seconds of ONE CEM iteration of one problem (5 predictor
-   calls of ``samples`` trajectories) per inference configuration, median of
-   ``--lever-repeats``; then chunking at ``--batch-problems`` problems;
+2. levers: wall seconds of ONE CEM iteration of one problem (5 predictor calls of
+   ``samples`` trajectories), each configuration timed once per round, round-robin, median
+   of ``--lever-rounds`` (a noisy machine slows every lever alike). Each precision row adds
+   one lever to the row above; then one thread instead of all, novelty fused into the
+   rollout pass or not, torch.compile, malloc tuning on or off (in alternating child
+   processes: it is process-wide), and chunking at ``--batch-problems`` problems;
 3. final figures: a whole plan (``--iterations``) of one problem in float32 (the same-run
    baseline; DINO-WM's loop plans problems one after another, so that is also our serial
-   per-problem cost) and in the fast path, and ``--batch-problems`` problems planned
-   together in the fast path; seconds per plan and per problem, achieved GFLOP/s and its
-   share of the bf16 matmul;
+   per-problem cost), in the fast path, in the fast path with early stopping (patience 1),
+   and ``--batch-problems`` problems planned together in the fast path; seconds per plan
+   and per problem, achieved GFLOP/s and its share of the bf16 matmul;
 4. agreement of the fast path with float32 on fixed seeds: elite-set overlap of the first
    iteration (identical samples in both precisions) over ``--agree-problems`` problems, and
    the final plan's max |action difference| relative to the final sampling std.
@@ -37,11 +40,15 @@ when the novelty weight is > 0.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -49,6 +56,7 @@ import torch
 from wmvae.config import PredictorConfig
 from wmvae.planning import CEMPlanner, Plan, PlanProblem
 from wmvae.presets import world_model_preset
+from wmvae.runtime import retain_freed_memory
 from wmvae.world_model import WorldModel, fast_bf16_available
 
 from timing import matmul_gflops, median_s
@@ -84,28 +92,91 @@ def plan_flops(model: WorldModel, problems: list[PlanProblem], iterations: int, 
     return rows * per_row
 
 
-def configure(model: WorldModel, name: str, chunk: int | None = None) -> None:
-    """Set one inference configuration by name (see LEVERS)."""
-    if name == "float32":
-        model.set_inference_dtype("float32", chunk=chunk)
-    elif name == "bf16 autocast":
-        model.set_inference_dtype("float32", chunk=chunk)
-    elif name == "bf16 cast-once":
-        model.set_inference_dtype("bfloat16", chunk=chunk, fused_linear=False)
-    elif name == "bf16 cast-once fused":
-        model.set_inference_dtype("bfloat16", chunk=chunk, fused_linear=True)
-    else:
-        raise ValueError(name)
+LEVERS: dict[str, dict] = {
+    # name: keyword arguments of configure(); each row adds one lever to the row above it
+    "float32 (the trained modules)": {"precision": "float32"},
+    "bf16 autocast (weights cast every call)": {"precision": "float32", "autocast": True},
+    "bf16 weights cast once": {"precision": "bfloat16", "fused_linear": False, "pad_width": False},
+    "+ oneDNN fused bias/GELU/residual": {"precision": "bfloat16", "fused_linear": True, "pad_width": False},
+    "+ residual stream padded to 32x (fast path)": {"precision": "bfloat16", "fused_linear": True, "pad_width": True},
+}
+FAST = "+ residual stream padded to 32x (fast path)"
+FAST_SETTINGS = LEVERS[FAST]
 
 
-LEVERS = ["float32", "bf16 autocast", "bf16 cast-once", "bf16 cast-once fused"]
+def configure(model: WorldModel, precision: str, fused_linear: bool | None = None, pad_width: bool | None = None,
+              chunk: int | None = None, autocast: bool = False) -> bool:
+    """Set one inference configuration (builds the reduced-precision copies now); returns ``autocast``."""
+    model.set_inference_dtype(precision, chunk=chunk, fused_linear=fused_linear, pad_width=pad_width)
+    return autocast
 
 
-def run_plan(planner: CEMPlanner, model: WorldModel, name: str, problems: list[PlanProblem]) -> list[Plan]:
-    if name == "bf16 autocast":
+def run_plan(planner: CEMPlanner, problems: list[PlanProblem], autocast: bool = False) -> list[Plan]:
+    if autocast:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return planner.plan(problems)
     return planner.plan(problems)
+
+
+def interleaved(cases: dict[str, Callable[[], Callable[[], object]]], rounds: int) -> dict[str, float]:
+    """Median wall seconds per case, timed round-robin (one call of each case per round, after
+    one warm-up round) so that slow phases of a noisy machine hit every case alike.
+
+    cases: name -> setup(), which configures the model and returns the call to time.
+    """
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    for r in range(rounds + 1):
+        for name, setup in cases.items():
+            fn = setup()
+            t0 = time.perf_counter()
+            fn()
+            if r:  # round 0 warms every case up
+                times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def allocator_child(args: argparse.Namespace) -> None:
+    """(child process) Median seconds of one fast-path CEM iteration; prints one JSON line."""
+    model = build_model()
+    planner = CEMPlanner(model)  # applies the malloc tuning unless WMVAE_MALLOC_TUNING=0
+    configure(model, **FAST_SETTINGS)
+    one = make_problems(model, 1, args, 1)
+    t = median_s(lambda: planner.plan(one), args.lever_rounds)
+    print(json.dumps({"s_per_iteration": t, "malloc_tuned": retain_freed_memory()}))
+
+
+def allocator_lever(args: argparse.Namespace) -> dict[str, float]:
+    """The fast path with and without the malloc tuning, in alternating child processes
+    (mallopt is process-wide and cannot be undone, so it cannot be switched in one process)."""
+    times: dict[str, list[float]] = {"malloc tuned (default)": [], "malloc untouched": []}
+    cmd = [sys.executable, os.path.abspath(__file__), "--allocator-child", "--threads", str(args.threads),
+           "--samples", str(args.samples), "--topk", str(args.topk), "--horizon", str(args.horizon),
+           "--lever-rounds", str(args.lever_rounds)]
+    for _ in range(args.allocator_rounds):
+        for name, flag in (("malloc tuned (default)", "1"), ("malloc untouched", "0")):
+            env = {**os.environ, "WMVAE_MALLOC_TUNING": flag}
+            res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            times[name].append(json.loads(res.stdout.strip().splitlines()[-1])["s_per_iteration"])
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def compile_lever(model: WorldModel, planner: CEMPlanner, one: list[PlanProblem], rounds: int) -> tuple[float, float, str]:
+    """(first-call seconds, steady seconds per iteration, note) of the fast path's predictor
+    forward under torch.compile (inductor does its own fusion, so the plain bf16 copy is compiled)."""
+    configure(model, "bfloat16", fused_linear=False, pad_width=True)
+    predictor = model._fast_modules()[0]
+    try:
+        predictor.forward = torch.compile(predictor.forward, dynamic=False)
+        t0 = time.perf_counter()
+        planner.plan(one)
+        first = time.perf_counter() - t0
+    except Exception as exc:  # no C++ compiler, unsupported platform, ...
+        return float("nan"), float("nan"), f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+    return first, median_s(lambda: planner.plan(one), rounds), "ok"
+
+
+def print_lever(name: str, t: float, flops: float, ref: float) -> None:
+    print(f"{name:<46} {t:>8.3f} {flops / t / 1e9:>8.0f} {ref / t:>7.2f}")
 
 
 def run_mpc(args: argparse.Namespace) -> dict:
@@ -165,9 +236,12 @@ def main() -> None:
     parser.add_argument("--batch-problems", type=int, default=16)
     parser.add_argument("--chunk", type=int, default=64, help="trajectories per predictor call in the batched fast path (0: one call)")
     parser.add_argument("--agree-problems", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=1, help="repeats of each whole plan")
-    parser.add_argument("--lever-repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="repeats of each whole plan of one problem (median)")
+    parser.add_argument("--lever-rounds", type=int, default=5, help="interleaved timing rounds of the levers (median)")
+    parser.add_argument("--allocator-rounds", type=int, default=2, help="child processes per malloc setting (0: skip)")
     parser.add_argument("--skip-levers", action="store_true")
+    parser.add_argument("--skip-compile", action="store_true", help="skip the torch.compile lever (~30 s of compilation)")
+    parser.add_argument("--allocator-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--json", help="write every figure to this JSON file")
     parser.add_argument("--mpc", help="a trained checkpoint directory: run the MPC Chamfer-distance check instead")
@@ -176,6 +250,9 @@ def main() -> None:
     parser.add_argument("--execute", type=int, default=5, help="actions of each plan executed before re-planning")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.allocator_child:
+        allocator_child(args)
+        return
     if args.mpc:
         result = run_mpc(args)
         if args.json:
@@ -206,35 +283,75 @@ def main() -> None:
     out["matmul_gflops"] = mm
     print(f"matmul 4096^3: float32 {mm['float32']:.0f} GFLOP/s, bfloat16 {mm['bfloat16']:.0f} GFLOP/s")
 
-    # --- 2. levers, one CEM iteration of one problem each --------------------------------------
-    one_iter = make_problems(model, 1, args, 1)
-    it_flops = plan_flops(model, one_iter, 1, False)
+    # --- 2. levers, one CEM iteration of one problem each -------------------------------------
+    one = make_problems(model, 1, args, 1)
+    it_flops = plan_flops(model, one, 1, False)
     levers: dict[str, float] = {}
     if not args.skip_levers:
-        print(f"\n{'lever (1 CEM iteration, 1 problem)':<44} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7}")
-        for name in LEVERS:
-            configure(model, name)
-            levers[name] = median_s(lambda: run_plan(planner, model, name, one_iter), args.lever_repeats)
-            print(f"{name:<44} {levers[name]:>8.3f} {it_flops / levers[name] / 1e9:>8.0f} {levers['float32'] / levers[name]:>7.2f}")
-        # Fused novelty: the planner's one rollout_with_novelty call against rollout + novelty.
+        print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7}")
+
+        def case(settings: dict, problems: list[PlanProblem] = one, threads: int = args.threads):
+            def setup():
+                torch.set_num_threads(threads)
+                autocast = configure(model, **settings)
+                return lambda: run_plan(planner, problems, autocast)
+            return setup
+
         nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
-        configure(model, "bf16 cast-once fused")
-        t_fused = median_s(lambda: planner.plan(nov), args.lever_repeats)
-        planner._fused = False
-        t_split = median_s(lambda: planner.plan(nov), args.lever_repeats)
+
+        def split_novelty():  # the planner's rollout, then a separate novelty call
+            planner._fused = False
+            configure(model, **FAST_SETTINGS)
+            return lambda: planner.plan(nov)
+
+        def fused_novelty():
+            planner._fused = True
+            configure(model, **FAST_SETTINGS)
+            return lambda: planner.plan(nov)
+
+        cases = {name: case(settings) for name, settings in LEVERS.items()}
+        cases["fast path, 1 thread"] = case(FAST_SETTINGS, threads=1)
+        cases["fast path + novelty w=0.5, fused pass"] = fused_novelty
+        cases["fast path + novelty w=0.5, separate call"] = split_novelty
+        levers = interleaved(cases, args.lever_rounds)
+        torch.set_num_threads(args.threads)
         planner._fused = True
-        levers["novelty w=0.5 fused"], levers["novelty w=0.5 rollout+novelty"] = t_fused, t_split
-        nf = plan_flops(model, nov, 1, True)
-        print(f"{'bf16 fused + novelty (rollout_with_novelty)':<44} {t_fused:>8.3f} {nf / t_fused / 1e9:>8.0f}")
-        print(f"{'bf16 fused + novelty (rollout, then novelty)':<44} {t_split:>8.3f} {nf / t_split / 1e9:>8.0f}")
+        ref = levers["float32 (the trained modules)"]
+        nov_flops = plan_flops(model, nov, 1, True)
+        for name, t in levers.items():
+            print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref)
+        print(f"# {args.lever_rounds} interleaved rounds, median; 'x fp32' against the first row")
+
+        if not args.skip_compile:
+            first, t, note = compile_lever(model, planner, one, args.lever_rounds)
+            configure(model, **FAST_SETTINGS)
+            fast_now = median_s(lambda: planner.plan(one), args.lever_rounds)
+            levers["torch.compile (inductor), bf16 padded"] = t
+            levers["fast path, timed beside torch.compile"] = fast_now
+            if note == "ok":
+                print_lever("torch.compile (inductor), bf16 padded", t, it_flops, ref)
+                print_lever("fast path, timed right after it", fast_now, it_flops, ref)
+                print(f"# torch.compile first call (compilation): {first:.1f} s")
+            else:
+                print(f"torch.compile: {note}")
+        if args.allocator_rounds:
+            alloc = allocator_lever(args)
+            levers.update(alloc)
+            for name, t in alloc.items():
+                print_lever(f"fast path, {name}", t, it_flops, ref)
+            print(f"# malloc: {args.allocator_rounds} alternating child processes each, median of their medians")
+
         # Chunking at P problems planned together (P x samples trajectories per call).
         many = make_problems(model, args.batch_problems, args, 1)
         mf = plan_flops(model, many, 1, False)
-        for chunk in sorted({0, args.samples}):
-            configure(model, "bf16 cast-once fused", chunk=chunk or None)
-            t = median_s(lambda: planner.plan(many), max(1, args.lever_repeats - 1), warmup=False)
-            levers[f"P={args.batch_problems} chunk={chunk or 'none'}"] = t
-            print(f"{f'bf16 fused, P={args.batch_problems}, chunk {chunk or None}':<44} {t:>8.3f} {mf / t / 1e9:>8.0f}   ({t / args.batch_problems:.3f} s/iter per problem)")
+        chunk_cases = {
+            f"fast path, P={args.batch_problems}, chunk {chunk or None}": case({**FAST_SETTINGS, "chunk": chunk or None}, many)
+            for chunk in sorted({0, args.samples})
+        }
+        chunked = interleaved(chunk_cases, max(1, args.lever_rounds // 2))
+        for name, t in chunked.items():
+            print(f"{name:<46} {t:>8.3f} {mf / t / 1e9:>8.0f}          ({t / args.batch_problems:.3f} s/iter per problem)")
+        levers.update(chunked)
         out["levers_s_per_iteration"] = levers
 
     # --- 3. final figures: whole plans -------------------------------------------------------
@@ -244,29 +361,34 @@ def main() -> None:
     f1, fb = plan_flops(model, single, args.iterations, w), plan_flops(model, batch, args.iterations, w)
     results: dict[str, dict] = {}
     plans: dict[str, list[Plan]] = {}
+    early = [dataclasses.replace(p, patience=1) for p in single]
     runs = [
-        ("float32, 1 problem", "float32", None, single),
-        ("fast, 1 problem", "bf16 cast-once fused", None, single),
-        (f"fast, {args.batch_problems} problems together", "bf16 cast-once fused", args.chunk or None, batch),
+        ("float32, 1 problem", {"precision": "float32"}, single),
+        ("fast, 1 problem", FAST_SETTINGS, single),
+        ("fast, 1 problem, early stop", FAST_SETTINGS, early),
+        (f"fast, {args.batch_problems} problems together", {**FAST_SETTINGS, "chunk": args.chunk or None}, batch),
     ]
     print(f"\n{'whole plan':<34} {'s/plan':>8} {'s/problem':>10} {'GFLOP/s':>8} {'% bf16 mm':>9} {'x fp32':>7} {'x DINO-WM':>9}")
-    for label, name, chunk, probs in runs:
-        configure(model, name, chunk)
-        planner.plan(make_problems(model, 1, args, 1))  # warm-up (builds the inference copy)
+    for label, settings, probs in runs:
+        configure(model, **settings)
+        planner.plan(make_problems(model, 1, args, 1))  # warm-up
         times = []
-        for _ in range(args.repeats):
+        for _ in range(args.repeats if len(probs) == 1 else 1):
             t0 = time.perf_counter()
             plans[label] = planner.plan(probs)
             times.append(time.perf_counter() - t0)
         t = statistics.median(times)
-        flops = f1 if len(probs) == 1 else fb
+        iterations_run = sum(p.iterations for p in plans[label])
+        flops = plan_flops(model, probs, 1, w) * iterations_run // len(probs)
         per_problem = t / len(probs)
-        results[label] = {"s_per_plan": t, "s_per_problem": per_problem, "gflops": flops / t / 1e9, "flops": flops}
+        results[label] = {"s_per_plan": t, "s_per_problem": per_problem, "gflops": flops / t / 1e9, "flops": flops,
+                          "iterations_run": iterations_run, "repeats": len(times)}
         base = results["float32, 1 problem"]["s_per_problem"]
         dino = 21.6 * args.iterations / 5 if (args.samples, args.topk, args.horizon) == (64, 8, 5) else float("nan")
         print(
             f"{label:<34} {t:>8.2f} {per_problem:>10.2f} {flops / t / 1e9:>8.0f} {100 * flops / t / 1e9 / mm['bfloat16']:>8.0f}% "
             f"{base / per_problem:>7.2f} {dino / per_problem:>9.2f}"
+            + (f"   ({iterations_run} iterations run)" if iterations_run != args.iterations * len(probs) else "")
         )
     out["plans"] = results
     out["flops_per_plan"] = f1
@@ -279,7 +401,7 @@ def main() -> None:
     agree = make_problems(model, args.agree_problems, args, 1)
     configure(model, "float32")
     ref = planner.plan(agree)
-    configure(model, "bf16 cast-once fused")
+    configure(model, **FAST_SETTINGS)
     fast = planner.plan(agree)
     overlaps = [len(set(a.elite_indices.tolist()) & set(b.elite_indices.tolist())) / len(a.elite_indices) for a, b in zip(ref, fast)]
     same_best = sum(int(a.elite_indices[0] == b.elite_indices[0]) for a, b in zip(ref, fast))

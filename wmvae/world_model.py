@@ -119,6 +119,8 @@ class WorldModel(nn.Module):
         """Largest number of trajectories per predictor call at inference (None: all at once)."""
         self.fused_linear: bool | None = None
         """oneDNN fused linear in the inference copy (None: where available)."""
+        self.pad_width: bool | None = None
+        """Padded residual stream in the inference copy (None: where the fused linear runs)."""
         self._fast: tuple[InferencePredictor, NoveltyVAE] | None = None
 
     @classmethod
@@ -170,6 +172,7 @@ class WorldModel(nn.Module):
         *,
         chunk: int | None = None,
         fused_linear: bool | None = None,
+        pad_width: bool | None = None,
     ) -> torch.dtype:
         """Choose the compute dtype of ``rollout`` / ``novelty`` at inference; returns it.
 
@@ -178,15 +181,20 @@ class WorldModel(nn.Module):
         chunk: at most this many trajectories per predictor call (None: one call).
         fused_linear: use oneDNN's fused linear kernels in the reduced-precision copy (None:
             where available).
-        The reduced-precision copies are built on first use after this call and rebuilt
-        whenever the weights or the device change (``load_state_dict``, ``.to()``).
+        pad_width: carry the predictor's residual stream padded to a multiple of 32 channels
+            (exact; see :class:`InferencePredictor`; None: where the fused linear runs).
+        The reduced-precision copies are built here and rebuilt on first use whenever the
+        weights or the device change (``load_state_dict``, ``.to()``).
         """
         if chunk is not None and chunk < 1:
             raise ValueError(f"chunk must be >= 1 or None, got {chunk}")
         self.inference_dtype = resolve_precision(precision, self.device)
         self.inference_chunk = chunk
         self.fused_linear = fused_linear
+        self.pad_width = pad_width
         self._fast = None
+        if self.inference_dtype != torch.float32:
+            self._fast_modules()
         return self.inference_dtype
 
     def _apply(self, fn, *args, **kwargs):  # .to(), .cuda(), .half(): the copies are stale
@@ -204,7 +212,9 @@ class WorldModel(nn.Module):
         if self._fast is None:
             vae = copy.deepcopy(self.vae).to(self.inference_dtype).eval()
             vae.requires_grad_(False)
-            self._fast = (InferencePredictor(self.transition, self.inference_dtype, fused=self.fused_linear), vae)
+            self._fast = (InferencePredictor(
+                self.transition, self.inference_dtype, fused=self.fused_linear, pad=self.pad_width
+            ), vae)
         return self._fast
 
     def _chunks(self, batch: int) -> list[slice]:
