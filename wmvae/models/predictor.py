@@ -279,7 +279,9 @@ class InferencePredictor:
         self.blocks = [
             {
                 "ln1": norm(blk.attn.norm),
-                "qkv": reader(blk.attn.to_qkv.weight),
+                # q, k and v as three GEMMs: their (B, L, heads, dh) outputs are less strided
+                # views for SDPA than slices of one (B, L, 3 x heads x dh) output (measured faster).
+                "qkv": tuple(reader(w) for w in blk.attn.to_qkv.weight.chunk(3, dim=0)),
                 "out": writer(blk.attn.to_out[0].weight, blk.attn.to_out[0].bias),
                 "ln2": norm(blk.ff.net[0]),
                 "fc1": (reader(blk.ff.net[1].weight), cast(blk.ff.net[1].bias)),
@@ -331,8 +333,8 @@ class InferencePredictor:
         mask = None if t == 1 or self.causal_mask is None else self.causal_mask[:length, :length]
         for blk in self.blocks:
             h = F.layer_norm(x, (self.width,), *blk["ln1"], self.eps)
-            qkv = self._linear(h, blk["qkv"], None).view(b, length, 3, self.heads, -1)
-            q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, L, dim_head)
+            # each (B, heads, L, dim_head)
+            q, k, v = (self._linear(h, w, None).view(b, length, self.heads, -1).transpose(1, 2) for w in blk["qkv"])
             att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
             att = att.transpose(1, 2).reshape(b * length, -1)
             x = self._linear_add(att, x, *blk["out"])
