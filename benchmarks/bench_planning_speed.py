@@ -40,6 +40,7 @@ when the novelty weight is > 0.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -118,21 +119,41 @@ def run_plan(planner: CEMPlanner, problems: list[PlanProblem], autocast: bool = 
     return planner.plan(problems)
 
 
-def interleaved(cases: dict[str, Callable[[], Callable[[], object]]], rounds: int) -> dict[str, float]:
+def interleaved(cases: dict[str, Callable[[], object]], rounds: int) -> dict[str, float]:
     """Median wall seconds per case, timed round-robin (one call of each case per round, after
-    one warm-up round) so that slow phases of a noisy machine hit every case alike.
-
-    cases: name -> setup(), which configures the model and returns the call to time.
-    """
+    one warm-up round) so that slow phases of a noisy machine hit every case alike."""
     times: dict[str, list[float]] = {name: [] for name in cases}
     for r in range(rounds + 1):
-        for name, setup in cases.items():
-            fn = setup()
+        for name, fn in cases.items():
             t0 = time.perf_counter()
             fn()
             if r:  # round 0 warms every case up
                 times[name].append(time.perf_counter() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def lever_case(model: WorldModel, settings: dict, problems: list[PlanProblem], threads: int,
+               fused_novelty: bool = True, compiled: bool = False) -> Callable[[], object]:
+    """The call that plans ``problems`` with a deep copy of ``model`` configured ONCE (so that
+    switching cases between rounds rebuilds nothing) and its own planner."""
+    own = copy.deepcopy(model)
+    autocast = configure(own, **settings)
+    planner = CEMPlanner(own)
+    if not fused_novelty:
+        planner._fused = False  # the rollout, then a separate novelty call
+    if compiled:  # inductor does its own fusion: the plain (unfused) bf16 copy is compiled
+        predictor = own._fast_modules()[0]
+        predictor.forward = torch.compile(predictor.forward, dynamic=False)
+    default_threads = torch.get_num_threads()
+
+    def run() -> list[Plan]:
+        torch.set_num_threads(threads)
+        try:
+            return run_plan(planner, problems, autocast)
+        finally:
+            torch.set_num_threads(default_threads)
+
+    return run
 
 
 def allocator_child(args: argparse.Namespace) -> None:
@@ -158,21 +179,6 @@ def allocator_lever(args: argparse.Namespace) -> dict[str, float]:
             res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
             times[name].append(json.loads(res.stdout.strip().splitlines()[-1])["s_per_iteration"])
     return {name: statistics.median(ts) for name, ts in times.items()}
-
-
-def compile_lever(model: WorldModel, planner: CEMPlanner, one: list[PlanProblem], rounds: int) -> tuple[float, float, str]:
-    """(first-call seconds, steady seconds per iteration, note) of the fast path's predictor
-    forward under torch.compile (inductor does its own fusion, so the plain bf16 copy is compiled)."""
-    configure(model, "bfloat16", fused_linear=False, pad_width=True)
-    predictor = model._fast_modules()[0]
-    try:
-        predictor.forward = torch.compile(predictor.forward, dynamic=False)
-        t0 = time.perf_counter()
-        planner.plan(one)
-        first = time.perf_counter() - t0
-    except Exception as exc:  # no C++ compiler, unsupported platform, ...
-        return float("nan"), float("nan"), f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
-    return first, median_s(lambda: planner.plan(one), rounds), "ok"
 
 
 def print_lever(name: str, t: float, flops: float, ref: float) -> None:
@@ -290,50 +296,30 @@ def main() -> None:
     if not args.skip_levers:
         print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7}")
 
-        def case(settings: dict, problems: list[PlanProblem] = one, threads: int = args.threads):
-            def setup():
-                torch.set_num_threads(threads)
-                autocast = configure(model, **settings)
-                return lambda: run_plan(planner, problems, autocast)
-            return setup
-
         nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
-
-        def split_novelty():  # the planner's rollout, then a separate novelty call
-            planner._fused = False
-            configure(model, **FAST_SETTINGS)
-            return lambda: planner.plan(nov)
-
-        def fused_novelty():
-            planner._fused = True
-            configure(model, **FAST_SETTINGS)
-            return lambda: planner.plan(nov)
-
-        cases = {name: case(settings) for name, settings in LEVERS.items()}
-        cases["fast path, 1 thread"] = case(FAST_SETTINGS, threads=1)
-        cases["fast path + novelty w=0.5, fused pass"] = fused_novelty
-        cases["fast path + novelty w=0.5, separate call"] = split_novelty
+        cases = {name: lever_case(model, settings, one, args.threads) for name, settings in LEVERS.items()}
+        cases["fast path, 1 thread"] = lever_case(model, FAST_SETTINGS, one, 1)
+        cases["fast path + novelty w=0.5, fused pass"] = lever_case(model, FAST_SETTINGS, nov, args.threads)
+        cases["fast path + novelty w=0.5, separate call"] = lever_case(model, FAST_SETTINGS, nov, args.threads, fused_novelty=False)
+        compile_note = "skipped (--skip-compile)"
+        if not args.skip_compile:
+            name = "torch.compile (inductor), bf16 padded"
+            try:
+                fn = lever_case(model, {**FAST_SETTINGS, "fused_linear": False}, one, args.threads, compiled=True)
+                t0 = time.perf_counter()
+                fn()  # compiles
+                compile_note = f"first call (compilation) {time.perf_counter() - t0:.1f} s"
+                cases[name] = fn
+            except Exception as exc:  # no C++ compiler, unsupported platform, ...
+                compile_note = f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
         levers = interleaved(cases, args.lever_rounds)
-        torch.set_num_threads(args.threads)
-        planner._fused = True
         ref = levers["float32 (the trained modules)"]
         nov_flops = plan_flops(model, nov, 1, True)
         for name, t in levers.items():
             print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref)
-        print(f"# {args.lever_rounds} interleaved rounds, median; 'x fp32' against the first row")
+        print(f"# {args.lever_rounds} interleaved rounds, median; 'x fp32' against the first row; torch.compile: {compile_note}")
+        del cases
 
-        if not args.skip_compile:
-            first, t, note = compile_lever(model, planner, one, args.lever_rounds)
-            configure(model, **FAST_SETTINGS)
-            fast_now = median_s(lambda: planner.plan(one), args.lever_rounds)
-            levers["torch.compile (inductor), bf16 padded"] = t
-            levers["fast path, timed beside torch.compile"] = fast_now
-            if note == "ok":
-                print_lever("torch.compile (inductor), bf16 padded", t, it_flops, ref)
-                print_lever("fast path, timed right after it", fast_now, it_flops, ref)
-                print(f"# torch.compile first call (compilation): {first:.1f} s")
-            else:
-                print(f"torch.compile: {note}")
         if args.allocator_rounds:
             alloc = allocator_lever(args)
             levers.update(alloc)
@@ -345,7 +331,8 @@ def main() -> None:
         many = make_problems(model, args.batch_problems, args, 1)
         mf = plan_flops(model, many, 1, False)
         chunk_cases = {
-            f"fast path, P={args.batch_problems}, chunk {chunk or None}": case({**FAST_SETTINGS, "chunk": chunk or None}, many)
+            f"fast path, P={args.batch_problems}, chunk {chunk or None}":
+                lever_case(model, {**FAST_SETTINGS, "chunk": chunk or None}, many, args.threads)
             for chunk in sorted({0, args.samples})
         }
         chunked = interleaved(chunk_cases, max(1, args.lever_rounds // 2))
