@@ -119,9 +119,9 @@ def run_plan(planner: CEMPlanner, problems: list[PlanProblem], autocast: bool = 
     return planner.plan(problems)
 
 
-def interleaved(cases: dict[str, Callable[[], object]], rounds: int) -> dict[str, float]:
-    """Median wall seconds per case, timed round-robin (one call of each case per round, after
-    one warm-up round) so that slow phases of a noisy machine hit every case alike."""
+def interleaved(cases: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
+    """Wall seconds of each case in each round, timed round-robin (one call of each case per
+    round, after one warm-up round) so that slow phases of a noisy machine hit every case alike."""
     times: dict[str, list[float]] = {name: [] for name in cases}
     for r in range(rounds + 1):
         for name, fn in cases.items():
@@ -129,7 +129,12 @@ def interleaved(cases: dict[str, Callable[[], object]], rounds: int) -> dict[str
             fn()
             if r:  # round 0 warms every case up
                 times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+    return times
+
+
+def paired_ratio(base: list[float], other: list[float]) -> float:
+    """Median over rounds of base / other: the speed-up of ``other``, measured side by side."""
+    return statistics.median(b / o for b, o in zip(base, other))
 
 
 def lever_case(model: WorldModel, settings: dict, problems: list[PlanProblem], threads: int,
@@ -181,8 +186,8 @@ def allocator_lever(args: argparse.Namespace) -> dict[str, float]:
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def print_lever(name: str, t: float, flops: float, ref: float) -> None:
-    print(f"{name:<46} {t:>8.3f} {flops / t / 1e9:>8.0f} {ref / t:>7.2f}")
+def print_lever(name: str, t: float, flops: float, ref: float, gain: str = "") -> None:
+    print(f"{name:<46} {t:>8.3f} {flops / t / 1e9:>8.0f} {ref / t:>7.2f} {gain:>22}")
 
 
 def run_mpc(args: argparse.Namespace) -> dict:
@@ -294,7 +299,7 @@ def main() -> None:
     it_flops = plan_flops(model, one, 1, False)
     levers: dict[str, float] = {}
     if not args.skip_levers:
-        print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7}")
+        print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7} {'speed-up, paired':>22}")
 
         nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
         cases = {name: lever_case(model, settings, one, args.threads) for name, settings in LEVERS.items()}
@@ -312,12 +317,29 @@ def main() -> None:
                 cases[name] = fn
             except Exception as exc:  # no C++ compiler, unsupported platform, ...
                 compile_note = f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
-        levers = interleaved(cases, args.lever_rounds)
+        rounds = interleaved(cases, args.lever_rounds)
+        levers = {name: statistics.median(ts) for name, ts in rounds.items()}
         ref = levers["float32 (the trained modules)"]
         nov_flops = plan_flops(model, nov, 1, True)
+        chain = list(LEVERS)
+        gains: dict[str, float] = {}
         for name, t in levers.items():
-            print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref)
-        print(f"# {args.lever_rounds} interleaved rounds, median; 'x fp32' against the first row; torch.compile: {compile_note}")
+            if name in chain[1:]:  # this lever against the row above it
+                above = chain[chain.index(name) - 1]
+                gains[name] = paired_ratio(rounds[above], rounds[name])
+                gain = f"{gains[name]:.3f} vs row above"
+            elif name == "fast path + novelty w=0.5, separate call":
+                gains[name] = paired_ratio(rounds[name], rounds["fast path + novelty w=0.5, fused pass"])
+                gain = f"fused {gains[name]:.3f} x"
+            elif name not in chain:  # against the fast path
+                gains[name] = paired_ratio(rounds[FAST], rounds[name])
+                gain = f"{gains[name]:.3f} vs fast path"
+            else:
+                gain = ""
+            print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref, gain)
+        out["lever_paired_speedups"] = gains
+        print(f"# {args.lever_rounds} interleaved rounds: median seconds; 'x fp32' = ratio of medians; last column = median "
+              f"over rounds of the paired ratio; torch.compile: {compile_note}")
         del cases
 
         if args.allocator_rounds:
@@ -335,7 +357,7 @@ def main() -> None:
                 lever_case(model, {**FAST_SETTINGS, "chunk": chunk or None}, many, args.threads)
             for chunk in sorted({0, args.samples})
         }
-        chunked = interleaved(chunk_cases, max(1, args.lever_rounds // 2))
+        chunked = {name: statistics.median(ts) for name, ts in interleaved(chunk_cases, max(1, args.lever_rounds // 2)).items()}
         for name, t in chunked.items():
             print(f"{name:<46} {t:>8.3f} {mf / t / 1e9:>8.0f}          ({t / args.batch_problems:.3f} s/iter per problem)")
         levers.update(chunked)

@@ -39,8 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds in-flight requests may take to finish on SIGTERM / Ctrl-C")
     parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    parser.add_argument("--precision", default="float32", choices=["auto", "float32", "bfloat16"],
-                        help="inference dtype of rollout and novelty (auto: bfloat16 where the hardware has it)")
+    parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
+                        help="inference dtype of rollout and novelty (auto, the default: bfloat16 where the hardware "
+                             "has it, AMX / AVX512-BF16 / CUDA, else float32; float32: the trained modules exactly)")
     parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         log.warning("binding %s without --token-file: anyone who can reach it can use the server", settings.host)
     models = load_models(args.checkpoint, args.device, args.encoder_weights)
     for name, model in models.items():
-        log.info("model %s: inference in %s", name, model.set_inference_dtype(getattr(args, "precision", "float32")))
+        log.info("model %s: inference in %s", name, model.set_inference_dtype(getattr(args, "precision", "auto")))
     engine = Engine(models, engine_settings).start()
     if args.no_warmup:
         engine.mark_ready()
