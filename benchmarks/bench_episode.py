@@ -84,6 +84,8 @@ def main() -> int:
     parser.add_argument("--budget", type=int, default=4)
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--server-threads", type=int, default=0, help="torch threads of the started server (0: its default)")
+    parser.add_argument("--server-precision", default="auto", choices=["auto", "float32", "bfloat16"],
+                        help="--precision of the started server")
     parser.add_argument("--out", type=Path, default=Path("bench_out/episode"))
     args = parser.parse_args()
     quiet_http_logs()
@@ -105,6 +107,7 @@ def main() -> int:
         try:
             run_dir = args.checkpoint or untrained_checkpoint(args.preset, args.scene, tmp / "model")
             extra = ["--threads", str(args.server_threads)] if args.server_threads else []
+            extra += ["--precision", args.server_precision]
             with serving([run_dir], timeout_s=600, log_path=tmp / "server.log", extra_args=extra) as urls:
                 for transport in args.transports.split(","):
                     sweep(urls.for_transport(transport), transport)
