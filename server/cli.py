@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
                         help="inference dtype of rollout and novelty (auto, the default: bfloat16 where the hardware "
                              "has it, AMX / AVX512-BF16 / CUDA, else float32; float32: the trained modules exactly)")
+    parser.add_argument("--inference-chunk", type=int, default=256,
+                        help="most trajectories per world-model call inside a batch (bounds activation memory; "
+                             "0: the whole batch in one call)")
     parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
@@ -97,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
     from server.engine import Engine
     from server.runtime import PlannerServer
 
+    if getattr(args, "inference_chunk", 0) < 0:
+        raise ValueError(f"--inference-chunk must be >= 0 (0: one call per batch), got {args.inference_chunk}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     limits = Limits(max_horizon=args.max_horizon, max_iterations=args.max_iterations)
@@ -112,7 +117,9 @@ def run(args: argparse.Namespace) -> int:
         log.warning("binding %s without --token-file: anyone who can reach it can use the server", settings.host)
     models = load_models(args.checkpoint, args.device, args.encoder_weights)
     for name, model in models.items():
-        log.info("model %s: inference in %s", name, model.set_inference_dtype(getattr(args, "precision", "auto")))
+        log.info("model %s: inference in %s", name, model.set_inference_dtype(
+            getattr(args, "precision", "auto"), chunk=getattr(args, "inference_chunk", 0) or None
+        ))
     engine = Engine(models, engine_settings).start()
     if args.no_warmup:
         engine.mark_ready()

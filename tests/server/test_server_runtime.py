@@ -120,3 +120,16 @@ def test_wmvae_serve_starts_serves_both_transports_and_drains_on_sigterm(checkpo
             process.wait(10)
     log = "".join(lines) + process.stderr.read()
     assert "RANDOM-INIT encoder" in log and "draining" in log and "server stopped" in log
+
+
+def test_serve_rejects_a_negative_inference_chunk(tmp_path):
+    import argparse
+
+    from server.cli import add_arguments, run
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--checkpoint", str(tmp_path), "--inference-chunk", "-1"])
+    assert args.precision == "auto" and parser.parse_args(["--checkpoint", "x"]).inference_chunk == 256
+    with pytest.raises(ValueError, match="--inference-chunk"):
+        run(args)
