@@ -221,7 +221,7 @@ class InferencePredictor:
     Build a new copy after the model's weights change.
 
     Padded residual stream (``pad``). oneDNN's bf16 matmuls run 15 to 40 percent faster when
-    the token width is a multiple of 32 (DINO-WM's 404 is not; docs/benchmarks.md). With
+    the token width is a multiple of 32 (DINO-WM's 404 is not; docs/benchmarks-planning.md). With
     ``pad`` the residual stream is carried at width P = :func:`padded_width` (dim) and the P - dim
     extra channels hold, exactly up to rounding, the MEAN of the dim real channels of the
     token. The model is unchanged because:
