@@ -367,7 +367,7 @@ def main() -> None:
     w = args.novelty_weight > 0
     single = make_problems(model, 1, args, args.iterations)
     batch = make_problems(model, args.batch_problems, args, args.iterations)
-    f1, fb = plan_flops(model, single, args.iterations, w), plan_flops(model, batch, args.iterations, w)
+    f1 = plan_flops(model, single, args.iterations, w)
     results: dict[str, dict] = {}
     plans: dict[str, list[Plan]] = {}
     early = [dataclasses.replace(p, patience=1) for p in single]

@@ -5,8 +5,8 @@ the fly to at most 32 MiB) with a fresh ``mmap`` and returns it to the system on
 it also trims the top of the heap as soon as more than 128 KiB lies free there. A CEM
 iteration allocates and frees tens of activation tensors of 8 to 25 MiB per predictor call,
 so every one of them is faulted in page by page, again and again: about 100,000 minor page
-faults (400 MiB zeroed by the kernel) per 5-step rollout of 64 samples, a quarter of its
-wall time (see docs/benchmarks.md, "allocator"). :func:`retain_freed_memory` tells malloc to
+faults (400 MiB zeroed by the kernel) per 5-step rollout of 64 samples, 10 to 25 percent of
+its wall time in our measurements (docs/benchmarks-planning.md). :func:`retain_freed_memory` tells malloc to
 serve such blocks from the heap and to keep freed memory for reuse. The cost: the process
 keeps its peak heap instead of giving it back, as jemalloc or tcmalloc do too.
 

@@ -210,8 +210,8 @@ class CEMPlanner:
             time exactly (costs a little throughput).
 
     On CPU the constructor calls :func:`wmvae.runtime.retain_freed_memory` (process-wide;
-    ``WMVAE_MALLOC_TUNING=0`` opts out): without it a CEM iteration spends about a quarter
-    of its time faulting in freshly mapped activation memory.
+    ``WMVAE_MALLOC_TUNING=0`` opts out): without it a CEM iteration spends 10 to 25 percent
+    of its time faulting in freshly mapped activation memory (docs/benchmarks-planning.md).
     """
 
     def __init__(
