@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("sim_runner.collect", "collect a data set of random pushes in a PyBullet scene (HDF5)"),
     "data": ("wmvae.data.cli", "inspect and validate a collected data set"),
     "train": ("wmvae.training.cli", "train the world model, the novelty VAE and the decoder"),
+    "eval": ("wmvae.evaluation.cli", "the world model's health check on held-out episodes: skill per horizon, action ranks"),
     "serve": ("server.cli", "serve /plan, /rollout and /novelty over HTTP and gRPC"),
     "bench": ("sim_runner.bench", "run MPC episodes against a server for every (scene, w): the paper's tables"),
     "demo": ("sim_runner.demo", "the main job end to end, offline: collect, train, serve, benchmark"),

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 CONFIG_FORMAT_VERSION = 1
+ACTION_ENCODINGS = ("linear", "patch")
 
 
 def doc(help_text: str, default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
@@ -34,10 +35,18 @@ class EncoderConfig:
     )
     image_size: int = doc("images are resized to this many pixels square before encoding (multiple of 14)", 224)
     seed: int = doc("seed of the random-init encoder when weights='random'", 0)
+    layers: int = doc(
+        "read the patch tokens after this many transformer blocks (-1: all of them, the official "
+        "encoder; 0: the patch embedding alone). Fewer suit a random-init encoder, whose deep "
+        "tokens mix all patches",
+        -1,
+    )
 
     def __post_init__(self) -> None:
         if self.image_size <= 0 or self.image_size % 14 != 0:
             raise ValueError(f"encoder.image_size must be a positive multiple of 14, got {self.image_size}")
+        if self.layers < -1:
+            raise ValueError(f"encoder.layers must be -1 (all) or >= 0, got {self.layers}")
 
 
 @dataclass
@@ -53,9 +62,23 @@ class PredictorConfig:
     action_emb_dim: int = doc("each step's action is mapped linearly to this many channels, appended to every patch", 10)
     proprio_dim: int = doc("proprioceptive input size (0: no proprio, as in the paper)", 0)
     proprio_emb_dim: int = doc("channels of the proprio embedding when proprio_dim > 0", 10)
+    action_encoding: str = doc(
+        "how an action reaches the patches: 'linear' (the paper / DINO-WM: one linear embedding "
+        "repeated on every patch) or 'patch' (a small MLP of the action and each patch's grid "
+        "position, so every patch gets its own code of where the push runs relative to it)",
+        "linear",
+    )
+    patch_action_hidden: int = doc("hidden width of the 'patch' action encoder's MLP", 128)
+    predict_delta: bool = doc(
+        "predict the change z_{t+1} - z_t, added to the input latent (False: the next latent itself, as "
+        "DINO-WM). The change starts at zero, so an untrained model copies the last latent",
+        False,
+    )
 
     def __post_init__(self) -> None:
-        for name in ("depth", "heads", "dim_head", "mlp_dim", "action_emb_dim"):
+        if self.action_encoding not in ACTION_ENCODINGS:
+            raise ValueError(f"predictor.action_encoding must be one of {ACTION_ENCODINGS}, got {self.action_encoding!r}")
+        for name in ("depth", "heads", "dim_head", "mlp_dim", "action_emb_dim", "patch_action_hidden"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"predictor.{name} must be positive, got {getattr(self, name)}")
         if not 0.0 <= self.dropout < 1.0 or not 0.0 <= self.emb_dropout < 1.0:

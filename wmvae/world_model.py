@@ -37,7 +37,10 @@ log = logging.getLogger(__name__)
 def encoder_from_config(config: WorldModelConfig, device: torch.device | str | None = None, weights: str | None = None):
     """Load the frozen encoder that ``config`` names (``weights`` overrides config.encoder.weights)."""
     enc = config.encoder
-    return encoders.load(enc.name, weights=weights or enc.weights, image_size=enc.image_size, seed=enc.seed, device=device)
+    encoder = encoders.load(enc.name, weights=weights or enc.weights, image_size=enc.image_size, seed=enc.seed, device=device)
+    if enc.layers >= 0:
+        encoder.set_readout_layers(enc.layers)
+    return encoder
 
 
 Precision = Literal["auto", "float32", "bfloat16"]

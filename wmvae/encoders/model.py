@@ -56,6 +56,8 @@ class DinoV2Encoder(nn.Module):
         self.weights_source = "uninitialised"
         self.weights_sha256 = ""
         self.is_random = True
+        self.readout_layers = arch.depth
+        """Blocks run before the final norm (:meth:`set_readout_layers`); all of them by default."""
 
         d = arch.embed_dim
         # Declared in the official order so state_dict() iterates like an official checkpoint.
@@ -83,6 +85,23 @@ class DinoV2Encoder(nn.Module):
         self.freeze()
 
     # ------------------------------------------------------------------ state
+
+    def set_readout_layers(self, layers: int) -> "DinoV2Encoder":
+        """Read the patch tokens after the first ``layers`` blocks (0: the patch embedding alone).
+
+        ``layers`` = the architecture's depth (or 0 passed as ``None`` by configs) is the official
+        model. Fewer layers keep more of each patch's own content: a random-init ViT mixes the
+        patches in every block, so its deep tokens say little about where things are.
+        """
+        if not 0 <= layers <= self.arch.depth:
+            raise ValueError(f"readout layers must be in [0, {self.arch.depth}] for {self.name}, got {layers}")
+        self.readout_layers = int(layers)
+        return self
+
+    @property
+    def readout_name(self) -> str:
+        """``name``, with ``@L`` appended when the tokens are read after L < depth blocks."""
+        return self.name if self.readout_layers == self.arch.depth else f"{self.name}@{self.readout_layers}"
 
     def freeze(self) -> "DinoV2Encoder":
         """Eval mode and ``requires_grad=False`` on every parameter."""
@@ -176,7 +195,7 @@ class DinoV2Encoder(nn.Module):
         """
         x = self._check_float_input(x)
         tokens = self.prepare_tokens(x, masks)
-        for blk in self.blocks:
+        for blk in self.blocks[: self.readout_layers]:
             tokens = blk(tokens)
         normed = self.norm(tokens)
         r = self.num_register_tokens

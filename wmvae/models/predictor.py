@@ -9,6 +9,7 @@ D output channels of a frame's tokens are the predicted next latent of that fram
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Callable
 
@@ -80,6 +81,47 @@ def frame_causal_mask(frames: int, patches: int, device: torch.device | None = N
     return frame_of_token[None, :] <= frame_of_token[:, None]
 
 
+class PatchActionEncoder(nn.Module):
+    """Per-patch action code: an MLP of the action and the patch's grid position.
+
+    DINO-WM repeats one action embedding on every patch, so the ViT must itself work out which
+    patches a push runs through. Here each patch (u, v in [-1, 1] on the grid, plus a learned
+    code) gets its own embedding of the action, a function the MLP learns directly.
+    """
+
+    CODE_DIM = 8
+
+    def __init__(self, num_patches: int, step_action_dim: int, out_dim: int, hidden: int) -> None:
+        super().__init__()
+        side = math.isqrt(num_patches)
+        if side * side != num_patches:
+            raise ValueError(f"action_encoding='patch' needs a square patch grid, got {num_patches} patches")
+        axis = torch.linspace(-1.0, 1.0, side)
+        grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(num_patches, 2)  # (N, 2) row, col
+        self.register_buffer("grid", grid, persistent=False)
+        self.code = nn.Parameter(torch.randn(num_patches, self.CODE_DIM) * 0.1)
+        self.net = nn.Sequential(
+            nn.Linear(step_action_dim + 2 + self.CODE_DIM, hidden), nn.GELU(), nn.Linear(hidden, out_dim)
+        )
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        """actions (B, T, A) normalised -> (B, T, N, out_dim)."""
+        b, t, a = actions.shape
+        n = self.code.shape[0]
+        where = torch.cat([self.grid.to(self.code.dtype), self.code], dim=-1)  # (N, 2 + C)
+        x = torch.cat([actions[:, :, None, :].expand(b, t, n, a), where.to(actions.dtype).expand(b, t, n, -1)], dim=-1)
+        return self.net(x)
+
+
+def embed_actions(encoder: nn.Module, actions: torch.Tensor, num_patches: int) -> torch.Tensor:
+    """(B, T, A) -> (B, T, N, E) action channels of every patch, for either action encoding."""
+    emb = encoder(actions)
+    if emb.ndim == 3:  # linear: one embedding, the same on every patch
+        b, t, e = emb.shape
+        return emb[:, :, None, :].expand(b, t, num_patches, e)
+    return emb
+
+
 class TransitionModel(nn.Module):
     """Action encoder + (optional) proprio encoder + ViT predictor.
 
@@ -94,8 +136,11 @@ class TransitionModel(nn.Module):
         self.num_patches, self.latent_dim = latent_shape
         self.history = history
         self.cfg = cfg
-        # A kernel-1 conv over time in DINO-WM: a linear map applied to each step's action.
-        self.action_encoder = nn.Linear(step_action_dim, cfg.action_emb_dim)
+        if cfg.action_encoding == "patch":
+            self.action_encoder: nn.Module = PatchActionEncoder(self.num_patches, step_action_dim, cfg.action_emb_dim, cfg.patch_action_hidden)
+        else:
+            # A kernel-1 conv over time in DINO-WM: a linear map applied to each step's action.
+            self.action_encoder = nn.Linear(step_action_dim, cfg.action_emb_dim)
         self.proprio_encoder = nn.Linear(cfg.proprio_dim, cfg.proprio_emb_dim) if cfg.proprio_dim > 0 else None
         dim = self.latent_dim + cfg.action_emb_dim + (cfg.proprio_emb_dim if cfg.proprio_dim > 0 else 0)
         self.token_dim = dim
@@ -103,6 +148,11 @@ class TransitionModel(nn.Module):
         self.emb_dropout = nn.Dropout(cfg.emb_dropout)
         self.blocks = nn.ModuleList(Block(dim, cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(dim)
+        self.predict_delta = bool(cfg.predict_delta)
+        if self.predict_delta:
+            # The output is the change of the latent: start it at zero, i.e. at copying z_t.
+            nn.init.zeros_(self.norm.weight)
+            nn.init.zeros_(self.norm.bias)
         self.register_buffer(
             "causal_mask", frame_causal_mask(history, self.num_patches) if history > 1 else torch.ones(0, dtype=torch.bool),
             persistent=False,
@@ -136,7 +186,7 @@ class TransitionModel(nn.Module):
             raise ValueError(f"predictor sees at most H={self.history} frames, got {t}")
         if (n, d) != (self.num_patches, self.latent_dim):
             raise ValueError(f"latent shape {(n, d)} does not match the predictor's {(self.num_patches, self.latent_dim)}")
-        parts = [z, self.action_encoder(actions)[:, :, None, :].expand(b, t, n, -1)]
+        parts = [z, embed_actions(self.action_encoder, actions, n)]
         if self.proprio_encoder is not None:
             if proprio is None:
                 raise ValueError("this predictor was built with proprio_dim > 0: pass proprio")
@@ -146,8 +196,8 @@ class TransitionModel(nn.Module):
         mask = self._mask(t)
         for block in self.blocks:
             x = block(x, mask)
-        x = self.norm(x)
-        return x.view(b, t, n, self.token_dim)[..., :d]
+        out = self.norm(x).view(b, t, n, self.token_dim)[..., :d]
+        return z + out if self.predict_delta else out
 
     def rollout(
         self, z_history: torch.Tensor, actions: torch.Tensor, past_actions: torch.Tensor | None = None
@@ -270,7 +320,11 @@ class InferencePredictor:
         def norm(ln: nn.LayerNorm) -> tuple[torch.Tensor, torch.Tensor]:
             return cast(F.pad(ln.weight.detach().float() * ln_scale, (0, extra))), cast(F.pad(ln.bias.detach().float(), (0, extra)))
 
-        self.action_w, self.action_b = cast(model.action_encoder.weight), cast(model.action_encoder.bias)
+        # The action encoder is small: a cast copy of the module runs it (linear or per patch).
+        self.action_encoder = copy.deepcopy(model.action_encoder).to(dtype).eval()
+        for p in self.action_encoder.parameters():
+            p.requires_grad_(False)
+        self.predict_delta = model.predict_delta
         self.proprio = (
             (cast(model.proprio_encoder.weight), cast(model.proprio_encoder.bias)) if model.proprio_encoder is not None else None
         )
@@ -313,8 +367,8 @@ class InferencePredictor:
     def _embed(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """z (B, t, N, D), actions (B, t, A) -> residual stream rows (B t N, P)."""
         b, t, n, d = z.shape
-        emb = F.linear(actions.to(self.dtype), self.action_w, self.action_b)  # (B, t, E)
-        x = torch.cat([z.to(self.dtype), emb[:, :, None, :].expand(b, t, n, -1)], dim=-1).reshape(b, t * n, self.token_dim)
+        emb = embed_actions(self.action_encoder, actions.to(self.dtype), n)  # (B, t, N, E)
+        x = torch.cat([z.to(self.dtype), emb], dim=-1).reshape(b, t * n, self.token_dim)
         x = x + self.pos[:, : t * n]
         if self.width > self.token_dim:  # the extra channels start as the token's mean
             mean = x.float().mean(-1, keepdim=True).to(self.dtype)
@@ -341,7 +395,8 @@ class InferencePredictor:
             h = F.layer_norm(x, (self.width,), *blk["ln2"], self.eps)
             x = self._linear_add(self._linear_gelu(h, *blk["fc1"]), x, *blk["fc2"])
         x = F.layer_norm(x, (self.width,), *self.final_ln, self.eps)
-        return x.view(b, t, n, self.width)[..., :d]
+        out = x.view(b, t, n, self.width)[..., :d]
+        return z.to(self.dtype) + out if self.predict_delta else out
 
     __call__ = forward
 

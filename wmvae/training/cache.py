@@ -179,7 +179,8 @@ def cached_latents(
     preferring float32; else bfloat16 when the CPU supports it and the check passes).
     """
     cache = LatentCache(cache_dir)
-    name = str(encoder.name)
+    # The readout depth changes the latents, so it is part of the name the cache is keyed by.
+    name = str(getattr(encoder, "readout_name", encoder.name))
     sha = str(encoder.weights_sha256)
     size = int(encoder.image_size)
     candidates = ["float32", "bfloat16"] if precision == "auto" else [precision]

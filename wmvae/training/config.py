@@ -9,12 +9,25 @@ predictor and action encoder, Adam 3e-4 for the decoder, batch 32, 100 epochs, 9
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
 from wmvae.config import doc
 
 PRECISIONS = ("auto", "float32", "bfloat16")
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_factor(schedule: str, step: int, total_steps: int, warmup_steps: int) -> float:
+    """Multiplier of the base learning rate at optimiser step ``step`` (0-based) of ``total_steps``."""
+    if schedule == "constant":
+        return 1.0
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    floor = 0.01
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 @dataclass
@@ -30,6 +43,12 @@ class TrainConfig:
     weight_decay: float = doc("AdamW weight decay of the predictor (PyTorch's default, as DINO-WM)", 0.01)
     vae_lr: float = doc("Adam learning rate of the novelty VAE", 1e-3)
     decoder_lr: float = doc("Adam learning rate of the decoder (DINO-WM: 3e-4)", 3e-4)
+    lr_schedule: str = doc(
+        "learning-rate schedule of every stage: constant (DINO-WM) or cosine (linear warm-up, then cosine "
+        "decay to a hundredth of the rate by the stage's last step)",
+        "constant",
+    )
+    warmup_steps: int = doc("optimiser steps of linear warm-up with lr_schedule=cosine", 100)
     grad_clip: float = doc("clip the gradient norm of every step to this (0: no clipping, as DINO-WM)", 0.0)
     val_fraction: float = doc("fraction of episodes held out for validation (at least one episode)", 0.1)
     rollout_horizon: int = doc("model steps of the open-loop validation rollout (cut to what the episodes allow)", 5)
@@ -69,7 +88,9 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts", "novelty_scene_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("vae_epochs", "decoder_epochs", "threads"):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        for name in ("vae_epochs", "decoder_epochs", "threads", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "vae_lr", "decoder_lr"):

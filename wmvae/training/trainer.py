@@ -43,7 +43,7 @@ from wmvae.checkpoint import CONFIG_FILE, save_config, save_part
 from wmvae.config import WorldModelConfig
 from wmvae.training import novelty as novelty_mod
 from wmvae.training.cache import CacheInfo, autocast_context, cached_latents
-from wmvae.training.config import TrainConfig
+from wmvae.training.config import TrainConfig, lr_factor
 from wmvae.training.data import TrainingData, open_training_data
 from wmvae.training.report import CURVES_FILE, STRIP_FILE, MetricsLog, finite_or_none, plot_curves, save_strip
 from wmvae.training.state import StageState, load_stage, read_run_info, save_stage, state_dir, write_run_info
@@ -199,6 +199,8 @@ class _Run:
         """
         tc = self.tc
         shuffle = torch.Generator().manual_seed(_stage_seed(tc.seed, stage))
+        for group in optimizer.param_groups:  # saved with the optimiser, so a resumed run keeps it
+            group.setdefault("base_lr", group["lr"])
         state = load_stage(self.run_dir, stage)
         done = 0
         if state is not None:
@@ -221,6 +223,8 @@ class _Run:
         if done:
             log.info("%s: resuming after epoch %d of %d", stage, done, epochs)
         steps_per_epoch = math.ceil(num_items / tc.batch_size)
+        total_steps = epochs * steps_per_epoch
+        step_index = done * steps_per_epoch
         bar = tqdm(
             total=(epochs - done) * steps_per_epoch,
             desc=f"{stage} epoch {done + 1}/{epochs}",
@@ -236,6 +240,10 @@ class _Run:
             sums: dict[str, float] = defaultdict(float)
             order = torch.randperm(num_items, generator=shuffle)
             for idx in order.split(tc.batch_size):
+                factor = lr_factor(tc.lr_schedule, step_index, total_steps, tc.warmup_steps)
+                for group in optimizer.param_groups:
+                    group["lr"] = group["base_lr"] * factor
+                step_index += 1
                 with autocast_context(self.precision, self.device):
                     losses = step(idx)
                 optimizer.zero_grad(set_to_none=True)
@@ -254,6 +262,8 @@ class _Run:
             record = {
                 "stage": stage,
                 "epoch": epoch,
+                "steps": step_index,
+                "lr": optimizer.param_groups[0]["lr"],
                 **{f"train_{k}" if k != "loss" else "train_loss": v / num_items for k, v in sums.items()},
                 **val,
                 "train_seconds": round(train_seconds, 3),
@@ -671,7 +681,7 @@ def _novelty_report(
     info: dict[str, Any] = {
         "scene": cfg.scene,
         "novelty_train_mean": cfg.novelty_train_mean,
-        "encoder": cfg.encoder.name,
+        "encoder": str(getattr(model.encoder, "readout_name", cfg.encoder.name)),
         "encoder_weights_source": cfg.encoder_weights_source,
         "encoder_is_random": bool(getattr(model.encoder, "is_random", False)),
         "ood_normalised_magnitude": [tc.novelty_ood_low, tc.novelty_ood_high],

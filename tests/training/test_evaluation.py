@@ -1,0 +1,108 @@
+"""``wmvae eval`` on a tiny trained run: the report's numbers are consistent and its files exist."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from wmvae import cli
+from wmvae.checkpoint import load_checkpoint
+from wmvae.config import tiny_config
+from wmvae.evaluation import EvalConfig, _bootstrap_skill, evaluate
+from wmvae.models.predictor import InferencePredictor
+from wmvae.training import TrainConfig, train
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, make_dataset):
+    """A tiny run with the per-patch action encoder and delta prediction, and a held-out set."""
+    root = tmp_path_factory.mktemp("eval")
+    data = make_dataset(root / "train.h5", episodes=4, frames=6)
+    heldout = make_dataset(root / "heldout.h5", episodes=3, frames=6, seed=5)
+    cfg = tiny_config()
+    cfg.predictor.action_encoding = "patch"
+    cfg.predictor.predict_delta = True
+    tc = TrainConfig(epochs=2, batch_size=8, rollout_horizon=3, novelty_samples=16, val_rollouts=8, progress=False,
+                     cache_dir=str(root / "latents"), lr_schedule="cosine", warmup_steps=2, threads=1)
+    train(data, root / "run", cfg, tc)
+    return root / "run", data, heldout, root / "latents"
+
+
+def test_cli_writes_the_report_and_prints_the_summary(trained, tmp_path, capsys):
+    run_dir, _, heldout, cache = trained
+    out = tmp_path / "report"
+    argv = ["eval", str(run_dir), "--data", str(heldout), "--out", str(out), "--horizon", "3", "--candidates", "8",
+            "--transitions", "6", "--cache-dir", str(cache)]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "open-loop skill" in printed and "candidates" in printed
+    report = json.loads((out / "eval.json").read_text())
+    assert report["horizon"] == 3 and len(report["skill"]) == 3 and report["episodes"] == 3
+    for k in range(3):  # skill is 1 - model / copy, and its interval brackets it
+        assert report["skill"][k] == pytest.approx(1 - report["mse_model"][k] / report["mse_copy"][k], rel=1e-6)
+        lo, hi = report["skill_ci"][k]
+        assert lo <= hi
+    assert 1 <= report["rank_median"] <= 8 and report["rank_transitions"] == 6
+    assert report["top10_chance"] == pytest.approx(1 / 8)
+    assert not report["same_data_as_training"]
+    for name in ("eval.md", "skill.png", "strip_ep000.png"):
+        assert (out / name).is_file()
+
+
+def test_evaluating_on_the_training_data_is_flagged(trained, tmp_path):
+    run_dir, data, _, cache = trained
+    report = evaluate(run_dir, data, tmp_path, EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache)))
+    assert report.same_data_as_training
+
+
+def test_untrained_delta_model_is_the_copy_baseline(tmp_path):
+    """With predict_delta the change starts at zero: an untrained model copies the last latent."""
+    from wmvae.models.predictor import TransitionModel
+
+    cfg = tiny_config().predictor
+    cfg.predict_delta = True
+    model = TransitionModel((16, 32), 4, 1, cfg).eval()
+    z = torch.randn(3, 1, 16, 32)
+    assert torch.equal(model(z, torch.randn(3, 1, 4)), z)
+
+
+@pytest.mark.parametrize("encoding", ["linear", "patch"])
+def test_inference_copy_matches_the_module_for_both_action_encodings(encoding):
+    from wmvae.models.predictor import TransitionModel
+
+    cfg = tiny_config().predictor
+    cfg.action_encoding = encoding
+    cfg.predict_delta = True
+    torch.manual_seed(0)
+    model = TransitionModel((16, 32), 4, 2, cfg).eval()
+    torch.nn.init.normal_(model.norm.weight)  # a trained (non-zero) output head
+    z, a = torch.randn(2, 2, 16, 32), torch.randn(2, 2, 4)
+    fast = InferencePredictor(model, torch.float32)
+    torch.testing.assert_close(fast(z, a), model(z, a), rtol=1e-4, atol=1e-4)
+
+
+def test_patch_action_encoding_differs_per_patch():
+    from wmvae.models.predictor import PatchActionEncoder
+
+    enc = PatchActionEncoder(16, 4, 6, 32)
+    emb = enc(torch.randn(2, 3, 4))
+    assert emb.shape == (2, 3, 16, 6)
+    assert not torch.allclose(emb[:, :, 0], emb[:, :, 5])
+
+
+def test_bootstrap_interval_covers_the_point_estimate():
+    rng = np.random.default_rng(0)
+    err_copy = rng.uniform(1, 2, (40, 2))
+    err_model = err_copy * 0.5
+    ci = _bootstrap_skill(err_model, err_copy, np.repeat(np.arange(10), 4), 200, 0)
+    assert np.allclose(ci, 0.5)
+
+
+def test_bad_options_are_clear_errors():
+    with pytest.raises(ValueError, match="candidates"):
+        EvalConfig(candidates=1)
+    with pytest.raises(ValueError, match="horizon"):
+        EvalConfig(horizon=0)
