@@ -4,13 +4,38 @@ Every (scene, w) cell runs over the same seeded start/goal pairs (episode ``e`` 
 has the same start and goal for every w), with ``--clients`` episodes in flight at once;
 their plans share the server's batches. Finished episodes are appended to
 ``OUT/results.jsonl`` as they end, and an episode whose key (scene, w, index, seed,
-settings) is already there is not rerun, so an interrupted benchmark resumes.
+settings, goal source) is already there is not rerun, so an interrupted benchmark resumes.
+
+Goals (``--goals``):
+
+- ``teleport`` (default, DINO-WM's protocol): a seeded reset and the scene's
+  ``sample_goal``, a teleported state that may be unreachable by pushing.
+- ``episode``: reachable goals from a held-out data set (``--goal-data HELDOUT.h5``, a
+  ``wmvae collect`` file, ideally collected with another ``--seed`` than the training
+  data; repeat the option for one file per scene). Benchmark episode ``e`` starts at
+  frame 0 of held-out episode ``e`` (the scene rebuilt from the file's recorded scene
+  config and reset with the episode's recorded seed; the reset must reproduce the
+  recorded particles) and aims at its frame ``--goal-steps K`` (default 3). Results are
+  keyed by the goal mode, the file's content sha256 and K, so modes never mix.
+
+Baselines (``--baselines``, the default; ``--no-baselines`` skips them) run in this
+process on the simulator alone, on the same start/goal pairs: ``no action`` (final CD =
+start CD), ``random policy`` (the data-collection policy of :mod:`sim_runner.policy` for as
+many environment actions as the MPC budget, seeded from the episode, not from w) and,
+with episode goals, ``recorded actions`` (the held-out episode's actions 0..K-1, an
+oracle). The data set stores actions as float32, and in the contact-rich scenes that
+rounding grows over a few pushes: the oracle's final CD is exactly 0 for some episodes and
+a few mm for others, a floor of what replaying a perfect plan can reach. Baselines are
+resumable like the MPC episodes and appear as extra rows of the tables.
+
+Every record carries ``cd_ratio`` = final CD / start CD; the tables show its mean and 95%
+t-interval next to the Chamfer distance's.
 
 Outputs in OUT/: ``results.jsonl``, ``table.md`` (Tables I and III: mean Chamfer
-distance, std and 95% t-interval per scene and w, the best per scene in bold),
-``cd_vs_w.png`` (Fig. 5), ``summary.json`` (the numbers, the served models' encoder
-weights and the timing split), and per episode ``episodes/SCENE/wW/epNNN.{json,png}``
-(Fig. 6 strips).
+distance, std and 95% t-interval per scene and w, the best per scene in bold, the mean
+final/start ratio, the baselines), ``cd_vs_w.png`` (Fig. 5), ``summary.json`` (the
+numbers, the goal source, the served models' encoder weights and the timing split), and
+per MPC episode ``episodes/SCENE/wW/epNNN.{json,png}`` (Fig. 6 strips).
 """
 
 from __future__ import annotations
@@ -33,7 +58,21 @@ import numpy as np
 import client
 from client import ClientError, PlannerClient, RetryPolicy
 from client.results import ModelInfo
-from sim_runner.episode import CD_UNITS_PER_METRE, EpisodeResult, EpisodeSpec, PlannerSettings, run_episode
+from sim_runner.episode import (
+    CD_UNITS_PER_METRE,
+    GOAL_MODES,
+    NO_ACTION,
+    RANDOM_POLICY,
+    RECORDED_ACTIONS,
+    BaselineSpec,
+    EpisodeResult,
+    EpisodeSpec,
+    GoalSource,
+    PlannerSettings,
+    cd_ratio,
+    run_baseline,
+    run_episode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -63,20 +102,94 @@ class BenchConfig:
     retries: int = 5
     wait_s: float = 0.0
     """Wait this long for a starting server to become ready (0: it must answer now)."""
+    goals: str = "teleport"
+    """Where starts and goals come from: ``teleport`` or ``episode`` (see the module docstring)."""
+    goal_data: tuple[Path, ...] = ()
+    """Episode goals: the held-out data sets, one per scene."""
+    goal_steps: int = 3
+    """Episode goals: K, the goal is frame K of the held-out episode."""
+    baselines: bool = True
+    """Also run the planner-free baselines on the same start/goal pairs."""
+    _goal_sources: dict[str, GoalSource] = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def goal_sources(self) -> dict[str, GoalSource]:
+        """Every scene's goal source; episode goals validate (and hash) their data sets once."""
+        if not self._goal_sources:
+            self._goal_sources = resolve_goal_sources(self)
+        return self._goal_sources
 
     def specs(self) -> list[EpisodeSpec]:
         """Every episode, ordered episode-major so that a partial run covers every cell."""
+        sources = self.goal_sources()
         return [
-            EpisodeSpec(scene, float(w), e, self.seed, self.settings, scene_kwargs=self.scene_kwargs)
+            EpisodeSpec(scene, float(w), e, self.seed, self.settings, scene_kwargs=self.scene_kwargs, goal=sources[scene])
             for e in range(self.episodes)
             for scene in self.scenes
             for w in self.weights
         ]
 
+    @property
+    def baseline_methods(self) -> tuple[str, ...]:
+        if not self.baselines:
+            return ()
+        return (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS) if self.goals == "episode" else (NO_ACTION, RANDOM_POLICY)
+
+    def baseline_specs(self, env_actions: dict[str, int]) -> list[BaselineSpec]:
+        """The baselines of every scene and episode; ``env_actions``: each scene's MPC budget in
+        environment actions (budget x the served model's frameskip)."""
+        sources = self.goal_sources()
+        out = []
+        for e in range(self.episodes):
+            for scene in self.scenes:
+                spec = EpisodeSpec(scene, 0.0, e, self.seed, self.settings, scene_kwargs=self.scene_kwargs, goal=sources[scene])
+                out += [BaselineSpec.for_episode(spec, m, env_actions.get(scene, self.settings.budget)) for m in self.baseline_methods]
+        return out
+
+
+def resolve_goal_sources(cfg: BenchConfig) -> dict[str, GoalSource]:
+    """Each scene's goal source; ValueError naming the bad value when the goal options do not fit."""
+    if cfg.goals not in GOAL_MODES:
+        raise ValueError(f"--goals must be one of {', '.join(GOAL_MODES)}, got {cfg.goals!r}")
+    if cfg.goals == "teleport":
+        if cfg.goal_data:
+            raise ValueError(f"--goal-data {cfg.goal_data[0]} is only read with --goals episode (teleported goals come from the scene)")
+        return {scene: GoalSource() for scene in cfg.scenes}
+    if not cfg.goal_data:
+        raise ValueError(
+            "--goals episode needs --goal-data HELDOUT.h5: a data set collected by `wmvae collect` "
+            "(ideally with another --seed than the training data), one per scene"
+        )
+    if cfg.goal_steps < 1:
+        raise ValueError(f"--goal-steps must be >= 1, got {cfg.goal_steps}")
+    from sim_runner.goals import check_goal_data, unmoved_episodes
+    from wmvae.data import open_dataset
+
+    sources: dict[str, GoalSource] = {}
+    for path in cfg.goal_data:
+        with open_dataset(path) as ds:
+            check_goal_data(ds, tuple(cfg.scenes), cfg.episodes, cfg.goal_steps, dict(cfg.scene_kwargs))
+            if ds.scene in sources:
+                raise ValueError(f"--goal-data {sources[ds.scene].data} and {path} both hold {ds.scene!r} episodes: give one file per scene")
+            unmoved = unmoved_episodes(ds, cfg.episodes, cfg.goal_steps)
+            if unmoved:
+                log.warning(
+                    "%s: in episode(s) %s the first %d recorded actions barely moved the object: goal = start, "
+                    "so their final/start ratio is undefined", path, ", ".join(map(str, unmoved)), cfg.goal_steps,
+                )
+            log.info("hashing the goal data %s", path)
+            sources[ds.scene] = GoalSource("episode", str(path), ds.content_sha256(), int(cfg.goal_steps))
+    missing = [scene for scene in cfg.scenes if scene not in sources]
+    if missing:
+        raise ValueError(
+            f"--scenes includes {', '.join(missing)}, but no --goal-data file holds {'its' if len(missing) == 1 else 'their'} "
+            "episodes: give one held-out data set per scene"
+        )
+    return sources
+
 
 @dataclass
 class CellStats:
-    """Chamfer distance statistics of one (scene, w) cell, metres."""
+    """Chamfer distance statistics of one (scene, w) cell, metres; ``ratio_*``: final / start CD."""
 
     scene: str
     w: float
@@ -86,6 +199,30 @@ class CellStats:
     ci_low: float
     ci_high: float
     initial_mean: float
+    ratio_n: int = 0
+    ratio_mean: float = math.nan
+    ratio_std: float = math.nan
+    ratio_ci_low: float = math.nan
+    ratio_ci_high: float = math.nan
+
+
+@dataclass
+class BaselineStats:
+    """The statistics of one baseline on one scene (as :class:`CellStats`, a method instead of w)."""
+
+    method: str
+    scene: str
+    n: int
+    mean: float
+    std: float
+    ci_low: float
+    ci_high: float
+    initial_mean: float
+    ratio_n: int = 0
+    ratio_mean: float = math.nan
+    ratio_std: float = math.nan
+    ratio_ci_low: float = math.nan
+    ratio_ci_high: float = math.nan
 
 
 @dataclass
@@ -100,14 +237,18 @@ class BenchReport:
     wall_s: float
     files: dict[str, str]
     encoders: dict[str, str]
+    baselines: list[BaselineStats] = field(default_factory=list)
+    baselines_ran: int = 0
+    baselines_skipped: int = 0
+    baselines_failed: int = 0
 
 
 # ---------------------------------------------------------------------- statistics
-def cell_stats(scene: str, w: float, final: list[float], initial: list[float]) -> CellStats:
-    """Mean, sample std and the 95% confidence interval of the mean (Student t, n - 1 dof)."""
+def mean_ci(values: Iterable[float]) -> tuple[int, float, float, float, float]:
+    """(n, mean, sample std, 95% CI low, high) of the finite ``values`` (Student t, n - 1 dof)."""
     from scipy import stats
 
-    x = np.asarray(final, dtype=np.float64)
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
     n = len(x)
     mean = float(x.mean()) if n else math.nan
     std = float(x.std(ddof=1)) if n > 1 else math.nan
@@ -116,7 +257,36 @@ def cell_stats(scene: str, w: float, final: list[float], initial: list[float]) -
         lo, hi = mean - half, mean + half
     else:
         lo = hi = math.nan
-    return CellStats(scene, float(w), n, mean, std, lo, hi, float(np.mean(initial)) if initial else math.nan)
+    return n, mean, std, lo, hi
+
+
+def _stats_fields(final: list[float], initial: list[float], ratios: list[float] | None) -> dict[str, Any]:
+    if ratios is None:
+        ratios = [cd_ratio(f, i) for f, i in zip(final, initial)]
+    n, mean, std, lo, hi = mean_ci(final)
+    rn, rmean, rstd, rlo, rhi = mean_ci(ratios)
+    return dict(
+        n=n, mean=mean, std=std, ci_low=lo, ci_high=hi, initial_mean=float(np.mean(initial)) if initial else math.nan,
+        ratio_n=rn, ratio_mean=rmean, ratio_std=rstd, ratio_ci_low=rlo, ratio_ci_high=rhi,
+    )
+
+
+def cell_stats(scene: str, w: float, final: list[float], initial: list[float], ratios: list[float] | None = None) -> CellStats:
+    """Mean, sample std and the 95% confidence interval of the mean (Student t, n - 1 dof), of the
+    final CDs and of the final / start ratios (computed from ``final`` and ``initial`` when not given)."""
+    return CellStats(scene, float(w), **_stats_fields(final, initial, ratios))
+
+
+def baseline_stats(method: str, scene: str, final: list[float], initial: list[float], ratios: list[float] | None = None) -> BaselineStats:
+    return BaselineStats(method, scene, **_stats_fields(final, initial, ratios))
+
+
+def record_ratio(record: dict) -> float:
+    """A record's final / start CD (recomputed for records written before the field existed)."""
+    value = record.get("cd_ratio")
+    if value is None:
+        return cd_ratio(record["final_cd"], record["initial_cd"])
+    return float(value)
 
 
 def _mm(v: float, digits: int = 2) -> str:
@@ -134,18 +304,77 @@ def encoder_note(encoders: dict[str, str]) -> str:
     return f"encoder {parts}"
 
 
-def markdown_table(cells: list[CellStats], scenes: Iterable[str], weights: Iterable[float], encoders: dict[str, str], settings: PlannerSettings) -> str:
-    """Tables III and I of the paper from the benchmark's cells (Chamfer distance in mm)."""
+BASELINE_LABELS = {
+    NO_ACTION: "start (no action)",
+    RANDOM_POLICY: "random policy (baseline)",
+    RECORDED_ACTIONS: "recorded actions (oracle)",
+}
+
+
+def _cd_cell(c: CellStats | BaselineStats, bold: bool = False) -> str:
+    """'mean ± std (CI; n=N)' in mm."""
+    if c.n == 0:
+        return "n/a"
+    mean = _mm(c.mean)
+    if bold:
+        mean = f"**{mean}**"
+    ci = f"{_mm(c.ci_low)}–{_mm(c.ci_high)}" if c.n > 1 else "n/a"
+    return f"{mean} ± {_mm(c.std)} ({ci}; n={c.n})"
+
+
+def _ratio_cell(c: CellStats | BaselineStats | None) -> str:
+    """'mean (CI)' of final / start CD."""
+    if c is None or c.ratio_n == 0 or not math.isfinite(c.ratio_mean):
+        return "n/a"
+    ci = f"{c.ratio_ci_low:.2f}–{c.ratio_ci_high:.2f}" if c.ratio_n > 1 and math.isfinite(c.ratio_ci_low) else "n/a"
+    return f"{c.ratio_mean:.2f} ({ci})"
+
+
+def _short_cell(c: CellStats | BaselineStats | None, bold: bool = False, note: str = "") -> str:
+    """'mean (CI)' in mm, for the method table."""
+    if c is None or c.n == 0 or not math.isfinite(c.mean):
+        return "n/a"
+    mean = f"**{_mm(c.mean)}**" if bold else _mm(c.mean)
+    ci = f"{_mm(c.ci_low)}–{_mm(c.ci_high)}" if c.n > 1 else "n/a"
+    return f"{mean} ({ci}{'; ' + note if note else ''})"
+
+
+def goals_note(goals: dict[str, GoalSource]) -> str:
+    """One line on where the table's starts and goals come from."""
+    episode = {scene: g for scene, g in goals.items() if g.is_episode}
+    if not episode:
+        return "Goals: teleported (the scene's sample_goal, DINO-WM's protocol; not necessarily reachable)."
+    steps = sorted({g.steps for g in episode.values()})
+    files = "; ".join(f"{scene}: {Path(g.data).name} (sha256 {g.data_sha256[:12]})" for scene, g in episode.items())
+    return (
+        f"Goals: reachable, frame K = {', '.join(map(str, steps))} of held-out episodes, each started from its recorded "
+        f"frame 0 ({files})."
+    )
+
+
+def markdown_table(
+    cells: list[CellStats],
+    scenes: Iterable[str],
+    weights: Iterable[float],
+    encoders: dict[str, str],
+    settings: PlannerSettings,
+    *,
+    baselines: Iterable[BaselineStats] = (),
+    goals: str = "",
+) -> str:
+    """Tables III and I of the paper from the benchmark's cells (Chamfer distance in mm), with
+    the baselines' rows and every row's final / start ratio."""
     scenes = list(scenes)
     weights = list(weights)
     by = {(c.scene, c.w): c for c in cells}
+    base = {(b.scene, b.method): b for b in baselines if b.n}
     best: dict[str, float] = {}
     for scene in scenes:
         finite = [(by[(scene, w)].mean, w) for w in weights if (scene, w) in by and math.isfinite(by[(scene, w)].mean)]
         if finite:
             best[scene] = min(finite)[1]
-    head = "| " + " | ".join(["Weight w"] + [f"**{s.capitalize()}** CD (mm)" for s in scenes]) + " |"
-    rule = "|" + "---|" * (len(scenes) + 1)
+    cols = [col for s in scenes for col in (f"**{s.capitalize()}** CD (mm)", f"{s.capitalize()} final/start")]
+    rule = "|" + "---|" * (len(cols) + 1)
     lines = [
         "# Chamfer distance to the goal after MPC (lower is better)",
         "",
@@ -153,50 +382,75 @@ def markdown_table(cells: list[CellStats], scenes: Iterable[str], weights: Itera
         "",
         f"CEM: horizon {settings.horizon}, {settings.samples} samples, top-{settings.topk}, {settings.iterations} iterations; "
         f"MPC: {settings.actions_per_plan} action(s) per plan, {settings.budget} actions per episode. "
-        "Cells: mean ± std (95% CI of the mean, Student t; n episodes); best mean per scene in bold.",
-        "",
-        "## CD across novelty weights (cf. the paper's Table III)",
-        "",
-        head,
-        rule,
+        "CD cells: mean ± std (95% CI of the mean, Student t; n episodes); best mean per scene in bold. "
+        "final/start: mean of each episode's final CD / start CD (95% CI).",
     ]
-    initial = []
+    if goals:
+        lines += ["", goals]
+    present = {method for _, method in base}
+    if present:
+        what = {
+            NO_ACTION: "no action (the start CD)",
+            RANDOM_POLICY: "the random data-collection policy for as many environment actions as the MPC budget",
+            RECORDED_ACTIONS: (
+                "the held-out episode's recorded actions up to the goal frame (oracle; the data set stores actions "
+                "as float32, and in contact-rich scenes the rounding grows over a few pushes, so its CD is small "
+                "rather than 0)"
+            ),
+        }
+        parts = "; ".join(what[m] for m in (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS) if m in present)
+        lines += ["", f"Baselines, on the same start/goal pairs without the planner: {parts}."]
+    lines += ["", "## CD across novelty weights (cf. the paper's Table III)", "", "| " + " | ".join(["Weight w"] + cols) + " |", rule]
+    start = []
     for scene in scenes:
-        c = next((by[(scene, w)] for w in weights if (scene, w) in by), None)
-        initial.append(_mm(c.initial_mean) if c else "n/a")
-    lines.append("| start (no action) | " + " | ".join(initial) + " |")
+        b = base.get((scene, NO_ACTION))
+        if b is not None:
+            start += [_cd_cell(b), _ratio_cell(b)]
+            continue
+        # Without the no-action baseline: the MPC episodes' start CD (the ratio is 1 by definition).
+        c = next((by[(scene, w)] for w in weights if (scene, w) in by and by[(scene, w)].n), None)
+        start += [_mm(c.initial_mean) if c else "n/a", "1.00" if c else "n/a"]
+    lines.append("| start (no action) | " + " | ".join(start) + " |")
     for w in weights:
         row = [f"{w:g}"]
         for scene in scenes:
             c = by.get((scene, w))
             if c is None or c.n == 0:
-                row.append("n/a")
+                row += ["n/a", "n/a"]
                 continue
-            mean = _mm(c.mean)
-            if best.get(scene) == w:
-                mean = f"**{mean}**"
-            ci = f"{_mm(c.ci_low)}–{_mm(c.ci_high)}" if c.n > 1 else "n/a"
-            row.append(f"{mean} ± {_mm(c.std)} ({ci}; n={c.n})")
+            row += [_cd_cell(c, bold=best.get(scene) == w), _ratio_cell(c)]
         lines.append("| " + " | ".join(row) + " |")
+    for method in (RANDOM_POLICY, RECORDED_ACTIONS):
+        if any((scene, method) in base for scene in scenes):
+            row = [BASELINE_LABELS[method]]
+            for scene in scenes:
+                b = base.get((scene, method))
+                row += [_cd_cell(b) if b else "n/a", _ratio_cell(b)]
+            lines.append("| " + " | ".join(row) + " |")
+
     lines += ["", "## DINO-WM (w = 0) against WM-VAE (best w > 0) (cf. the paper's Table I)", ""]
-    lines += ["| " + " | ".join(["Method"] + [f"**{s.capitalize()}** CD (mm)" for s in scenes]) + " |", rule]
-    base = ["DINO-WM (w = 0)"]
+    lines += ["| " + " | ".join(["Method"] + cols) + " |", rule]
+    dino = ["DINO-WM (w = 0)"]
     ours = ["WM-VAE (best w > 0)"]
     for scene in scenes:
         c0 = by.get((scene, 0.0))
+        c0 = c0 if c0 and c0.n and math.isfinite(c0.mean) else None
         positive = [by[(scene, w)] for w in weights if w > 0 and (scene, w) in by and by[(scene, w)].n and math.isfinite(by[(scene, w)].mean)]
         cb = min(positive, key=lambda c: c.mean) if positive else None
-        m0 = c0.mean if c0 and c0.n else math.nan
-        mb = cb.mean if cb else math.nan
-        s0, sb = _mm(m0), _mm(mb)
-        if math.isfinite(m0) and math.isfinite(mb):
-            if m0 <= mb:
-                s0 = f"**{s0}**"
-            else:
-                sb = f"**{sb}**"
-        base.append(s0)
-        ours.append(f"{sb} (w = {cb.w:g})" if cb else sb)
-    lines += ["| " + " | ".join(base) + " |", "| " + " | ".join(ours) + " |", ""]
+        bold0 = boldb = False
+        if c0 and cb:
+            bold0, boldb = c0.mean <= cb.mean, c0.mean > cb.mean
+        dino += [_short_cell(c0, bold0), _ratio_cell(c0)]
+        ours += [_short_cell(cb, boldb, note=f"w = {cb.w:g}" if cb else ""), _ratio_cell(cb)]
+    lines += ["| " + " | ".join(dino) + " |", "| " + " | ".join(ours) + " |"]
+    for method in (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS):
+        if any((scene, method) in base for scene in scenes):
+            row = [BASELINE_LABELS[method]]
+            for scene in scenes:
+                b = base.get((scene, method))
+                row += [_short_cell(b), _ratio_cell(b)]
+            lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -249,6 +503,11 @@ def _isolated_episode(url: str, client_kwargs: dict, spec: EpisodeSpec, out: str
         return run_episode(planner, spec, out_dir=Path(out), figures=figures, gif=gif, encoder_label=label).to_dict()
 
 
+def _isolated_baseline(spec: BaselineSpec) -> dict:
+    """Run one baseline in this (fresh) process (see :func:`_isolated_episode`)."""
+    return run_baseline(spec).to_dict()
+
+
 def _needs_fresh_process(scene: str) -> bool:
     from sim_runner.scenes import SCENES
 
@@ -276,9 +535,52 @@ def check_models(planner: PlannerClient, scenes: Iterable[str]) -> dict[str, Mod
     return found
 
 
+def env_actions_per_episode(settings: PlannerSettings, models: dict[str, ModelInfo]) -> dict[str, int]:
+    """Each scene's MPC budget in environment actions: budget model steps x the model's frameskip."""
+    out = {}
+    for scene, info in models.items():
+        frameskip = info.extra.get("frameskip")
+        if not frameskip and info.extra.get("step_action_dim") and info.action_dim:
+            frameskip = int(info.extra["step_action_dim"]) // int(info.action_dim)
+        out[scene] = settings.budget * max(1, int(frameskip or 1))
+    return out
+
+
+def run_baselines(cfg: BenchConfig, specs: list[BaselineSpec], writer: ResultsWriter) -> tuple[int, int]:
+    """Run the baseline episodes ``specs`` and append their records; returns (ran, failed).
+
+    A ValueError (a start that does not match its recording, a bad data set) is raised at
+    once: every other episode would fail the same way.
+    """
+    ran = failed = 0
+    for i, spec in enumerate(specs):
+        try:
+            if _needs_fresh_process(spec.scene):
+                ctx = multiprocessing.get_context("spawn")
+                with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                    record = pool.submit(_isolated_baseline, spec).result()
+            else:
+                record = run_baseline(spec).to_dict()
+        except ValueError:
+            raise
+        except Exception as exc:  # a simulator failure of one episode: record it, go on
+            failed += 1
+            log.error("%s %s baseline, episode %d failed: %s", spec.scene, spec.method, spec.episode, exc)
+            continue
+        writer.append(record)
+        ran += 1
+        log.info(
+            "[baseline %d/%d] %s %s ep %d: CD %.2f -> %.2f mm", i + 1, len(specs), spec.scene, spec.method, spec.episode,
+            record["initial_cd"] * CD_UNITS_PER_METRE, record["final_cd"] * CD_UNITS_PER_METRE,
+        )
+    return ran, failed
+
+
 def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> BenchReport:
     """Run (or resume) the benchmark of ``cfg`` and write its table, plot and summary."""
     t_start = time.perf_counter()
+    # Goal data are checked before the server is contacted: a bad file needs no server to be told.
+    cfg.goal_sources()
     cfg.out.mkdir(parents=True, exist_ok=True)
     retry = RetryPolicy(max_attempts=max(1, cfg.retries))
     client_kwargs = {"timeout_s": cfg.timeout_s, "retry": retry}
@@ -302,12 +604,21 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
 
         results_path = cfg.out / RESULTS_FILE
         done = load_results(results_path)
+        writer = ResultsWriter(results_path)
+        env_actions = env_actions_per_episode(cfg.settings, models)
+        # Baselines first: seconds of simulation, and a start that does not match its
+        # recording shows up before any planning time is spent.
+        baseline_specs = cfg.baseline_specs(env_actions)
+        baseline_todo = [b for b in baseline_specs if b.key not in done]
+        t_base = time.perf_counter()
+        baselines_ran, baselines_failed = run_baselines(cfg, baseline_todo, writer)
+        baseline_wall = time.perf_counter() - t_base
+
         specs = cfg.specs()
         todo = [s for s in specs if s.key not in done]
         skipped = len(specs) - len(todo)
         if skipped:
             log.info("resuming: %d of %d episodes already in %s", skipped, len(specs), results_path)
-        writer = ResultsWriter(results_path)
         failed = 0
         lock = threading.Lock()
         progress = {"n": 0}
@@ -358,7 +669,12 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
         if errors and isinstance(errors[0], (client.ServerUnavailable, ValueError)):
             raise errors[0]
 
-        report = write_report(cfg, encoders, {k: v for k, v in models.items()}, run_wall_s=run_wall, ran=len(todo) - failed, failed=failed, skipped=skipped)
+        report = write_report(
+            cfg, encoders, {k: v for k, v in models.items()}, run_wall_s=run_wall, ran=len(todo) - failed, failed=failed, skipped=skipped,
+            baseline_runs={
+                "ran": baselines_ran, "skipped": len(baseline_specs) - len(baseline_todo), "failed": baselines_failed, "wall_s": baseline_wall,
+            },
+        )
         report.wall_s = time.perf_counter() - t_start
         return report
     finally:
@@ -367,7 +683,15 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
 
 
 def write_report(
-    cfg: BenchConfig, encoders: dict[str, str], models: dict[str, ModelInfo], *, run_wall_s: float, ran: int, failed: int, skipped: int
+    cfg: BenchConfig,
+    encoders: dict[str, str],
+    models: dict[str, ModelInfo],
+    *,
+    run_wall_s: float,
+    ran: int,
+    failed: int,
+    skipped: int,
+    baseline_runs: dict[str, Any] | None = None,
 ) -> BenchReport:
     """Aggregate the results of ``cfg``'s episodes into table.md, cd_vs_w.png and summary.json."""
     from sim_runner.figures import plot_cd_against_weight
@@ -379,8 +703,19 @@ def write_report(
     for scene in cfg.scenes:
         for w in cfg.weights:
             rows = [r for r in mine if r["scene"] == scene and abs(r["novelty_weight"] - w) < 1e-9]
-            cells.append(cell_stats(scene, w, [r["final_cd"] for r in rows], [r["initial_cd"] for r in rows]))
-    table = markdown_table(cells, cfg.scenes, cfg.weights, encoders, cfg.settings)
+            cells.append(cell_stats(scene, w, [r["final_cd"] for r in rows], [r["initial_cd"] for r in rows], [record_ratio(r) for r in rows]))
+    baselines = []
+    if cfg.baselines:
+        env_actions = env_actions_per_episode(cfg.settings, models)
+        wanted_baselines = cfg.baseline_specs(env_actions)
+        for scene in cfg.scenes:
+            for method in cfg.baseline_methods:
+                rows = [records[b.key] for b in wanted_baselines if b.scene == scene and b.method == method and b.key in records]
+                baselines.append(
+                    baseline_stats(method, scene, [r["final_cd"] for r in rows], [r["initial_cd"] for r in rows], [record_ratio(r) for r in rows])
+                )
+    sources = cfg.goal_sources()
+    table = markdown_table(cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources))
     timing = timing_summary(mine, run_wall_s=run_wall_s, clients=cfg.clients, ran=ran)
     table += "\n" + timing_markdown(timing) + "\n"
     (cfg.out / TABLE_FILE).write_text(table)
@@ -410,18 +745,29 @@ def write_report(
         "scene_kwargs": dict(cfg.scene_kwargs),
         "encoders": encoders,
         "models": {scene: _model_dict(info) for scene, info in models.items()},
+        "goals": {
+            "mode": cfg.goals,
+            "steps": cfg.goal_steps if cfg.goals == "episode" else None,
+            "sources": {scene: g.to_dict() for scene, g in sources.items()},
+        },
         "cells": [asdict(c) for c in cells],
+        "baselines": [asdict(b) for b in baselines],
         "timing": timing,
         "ran": ran,
         "failed": failed,
         "skipped": skipped,
+        "baseline_runs": baseline_runs or {},
     }
     (cfg.out / SUMMARY_FILE).write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
     files = {"results": str(cfg.out / RESULTS_FILE), "table": str(cfg.out / TABLE_FILE), "summary": str(cfg.out / SUMMARY_FILE)}
     if plot.exists():
         files["plot"] = str(plot)
     files.update(scene_plots)
-    return BenchReport(cfg.out, cells, ran, skipped, failed, run_wall_s, files, encoders)
+    b = baseline_runs or {}
+    return BenchReport(
+        cfg.out, cells, ran, skipped, failed, run_wall_s, files, encoders, baselines,
+        int(b.get("ran", 0)), int(b.get("skipped", 0)), int(b.get("failed", 0)),
+    )
 
 
 def _model_dict(info: ModelInfo) -> dict:
@@ -555,6 +901,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds one request may take (default 600)")
     parser.add_argument("--retries", type=int, default=5, help="attempts per request on 429 / 503 / connection failures (default 5)")
     parser.add_argument("--wait", type=float, default=0.0, help="seconds to wait for a starting server to become ready (default 0: fail at once)")
+    parser.add_argument(
+        "--goals", choices=GOAL_MODES, default="teleport",
+        help="where starts and goals come from: teleport (the scene's sample_goal, DINO-WM's protocol; default) or "
+        "episode (frame 0 and frame K of held-out episodes: reachable goals; needs --goal-data)",
+    )
+    parser.add_argument(
+        "--goal-data", type=Path, action="append", default=[], metavar="HELDOUT.h5",
+        help="with --goals episode: a data set collected by `wmvae collect` (ideally with another --seed than the "
+        "training data); repeat for one file per scene",
+    )
+    parser.add_argument("--goal-steps", type=int, default=3, metavar="K", help="with --goals episode: the goal is frame K of the episode (default 3)")
+    parser.add_argument(
+        "--baselines", action=argparse.BooleanOptionalAction, default=True,
+        help="also run the planner-free baselines (no action, random policy, recorded actions with episode goals) "
+        "on the same start/goal pairs (default on)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
@@ -574,6 +936,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         server=args.server, out=args.out, scenes=tuple(args.scenes), weights=tuple(args.weights), episodes=args.episodes,
         seed=args.seed, clients=args.clients, settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
         gif=args.gif, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
+        goals=args.goals, goal_data=tuple(args.goal_data), goal_steps=args.goal_steps, baselines=args.baselines,
     )
 
 
@@ -581,6 +944,8 @@ def print_report(report: BenchReport, stream: Any = None) -> None:
     stream = stream or sys.stdout
     print((report.out / TABLE_FILE).read_text(), file=stream)
     print(f"{report.ran} episodes run, {report.skipped} reused, {report.failed} failed.", file=stream)
+    if report.baselines:
+        print(f"{report.baselines_ran} baseline episodes run, {report.baselines_skipped} reused, {report.baselines_failed} failed.", file=stream)
     for name, path in report.files.items():
         print(f"  {name:<8} {path}", file=stream)
     strips = report.out / "episodes"
@@ -605,4 +970,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"wmvae bench: error: {exc}", file=sys.stderr)
         return 2
     print_report(report)
-    return 1 if report.failed else 0
+    return 1 if report.failed or report.baselines_failed else 0

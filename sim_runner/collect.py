@@ -84,7 +84,9 @@ def run_episode(scene: Scene, index: int, seed: int, frames: int, policy: Policy
     actions = np.empty((frames - 1, 4), dtype=np.float32)
     images[0], particles[0] = obs, info["particles"]
     for t in range(frames - 1):
-        obs, _, _, _, info = scene.step(act())
+        # Execute the action as it is stored (float32): a granular heap amplifies even float
+        # rounding, so replaying the stored actions must run exactly the same pushes.
+        obs, _, _, _, info = scene.step(np.asarray(act(), dtype=np.float32))
         images[t + 1], particles[t + 1], actions[t] = obs, info["particles"], info["action"]
     return Episode(index, images, actions, particles)
 

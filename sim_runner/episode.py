@@ -9,6 +9,15 @@ Everything that decides the start and the goal derives from (bench seed, scene, 
 index), never from w, so that every novelty weight is measured on the same start/goal
 pairs. The CEM's sampling seed of each plan is derived the same way.
 
+Where the start and goal come from is the spec's :class:`GoalSource`: ``teleport`` (the
+default, DINO-WM's protocol: a random reset and the scene's ``sample_goal``, a teleported
+and possibly unreachable state) or ``episode`` (frame 0 and frame K of episode ``e`` of a
+held-out data set: the start is re-simulated from the episode's reset seed and checked
+against the recording; the goal is reachable, since K recorded actions reached it).
+
+:func:`run_baseline` measures the same start/goal pairs without a planner: no action,
+the random data-collection policy, or (episode goals) a replay of the recorded actions.
+
 An episode's wall time is split into simulation (reset, goal, every step), planning (the
 server's own time, from its timings) and transport (the client's round trip minus the
 server's time: serialisation, HTTP/gRPC, PNG coding); figures are timed apart.
@@ -70,6 +79,51 @@ class PlannerSettings:
         return -(-self.budget // self.actions_per_plan)
 
 
+GOAL_MODES = ("teleport", "episode")
+
+
+@dataclass(frozen=True)
+class GoalSource:
+    """Where the start and goal of an episode come from (see the module docstring)."""
+
+    mode: str = "teleport"
+    data: str = ""
+    """Episode goals: the held-out data set's path (as given; recorded, not keyed)."""
+    data_sha256: str = ""
+    """Episode goals: the data set's content sha256 (keys the results instead of the path)."""
+    steps: int = 0
+    """Episode goals: K, the goal is frame K of the episode (K recorded actions after the start)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in GOAL_MODES:
+            raise ValueError(f"goal mode must be one of {', '.join(GOAL_MODES)}, got {self.mode!r}")
+        if self.mode == "episode":
+            if not self.data:
+                raise ValueError("episode goals need a data set (--goal-data HELDOUT.h5)")
+            if int(self.steps) < 1:
+                raise ValueError(f"--goal-steps must be >= 1, got {self.steps}")
+
+    @property
+    def is_episode(self) -> bool:
+        return self.mode == "episode"
+
+    def key_payload(self) -> dict[str, Any]:
+        """What of the source decides the results: the data's content (or, lacking a hash, its path) and K."""
+        if not self.is_episode:
+            return {"mode": self.mode}
+        return {"mode": self.mode, "data": self.data_sha256 or self.data, "steps": int(self.steps)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mode": self.mode, "data": self.data, "data_sha256": self.data_sha256, "steps": int(self.steps)}
+
+
+def start_goal_seeds(seed: int, episode: int, scene: str) -> tuple[int, int, int]:
+    """(reset seed, goal seed, first CEM seed) of episode ``episode`` of a benchmark seeded ``seed``."""
+    salt = zlib.crc32(scene.encode())
+    state = np.random.SeedSequence([int(seed), int(episode), salt]).generate_state(3)
+    return int(state[0]), int(state[1]), int(state[2] % (2**31))
+
+
 @dataclass(frozen=True)
 class EpisodeSpec:
     """Which episode to run: the key of a benchmark result."""
@@ -85,17 +139,19 @@ class EpisodeSpec:
     """Server model name ('' = the scene's name)."""
     scene_kwargs: tuple[tuple[str, Any], ...] = ()
     """Scene config overrides (e.g. image_size), as sorted pairs so that the spec hashes."""
+    goal: GoalSource = field(default_factory=GoalSource)
+    """Where start and goal come from; episode goals use the data set's scene config."""
 
     @property
     def seeds(self) -> tuple[int, int, int]:
-        """(reset seed, goal seed, first CEM seed): independent of w by construction."""
-        salt = zlib.crc32(self.scene.encode())
-        state = np.random.SeedSequence([int(self.seed), int(self.episode), salt]).generate_state(3)
-        return int(state[0]), int(state[1]), int(state[2] % (2**31))
+        """(reset seed, goal seed, first CEM seed): independent of w by construction.
+
+        Episode goals use only the CEM seed: start and goal come from the data set."""
+        return start_goal_seeds(self.seed, self.episode, self.scene)
 
     @property
     def key(self) -> str:
-        """A stable identifier of (scene, w, episode, seed, settings, scene config, model)."""
+        """A stable identifier of (scene, w, episode, seed, settings, scene config, model, goal source)."""
         payload = {
             "scene": self.scene,
             "w": round(float(self.novelty_weight), 9),
@@ -105,6 +161,10 @@ class EpisodeSpec:
             "scene_kwargs": [list(kv) for kv in self.scene_kwargs],
             "model": self.model or self.scene,
         }
+        if self.goal.is_episode:
+            # Teleport keys leave the goal out, so results files written before goal modes
+            # existed still resume.
+            payload["goal"] = self.goal.key_payload()
         digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
         return f"{self.scene}-w{self.novelty_weight:g}-e{self.episode}-s{self.seed}-{digest}"
 
@@ -117,6 +177,7 @@ class EpisodeSpec:
             "settings": asdict(self.settings),
             "model": self.model,
             "scene_kwargs": dict(self.scene_kwargs),
+            "goal": self.goal.to_dict(),
         }
 
 
@@ -176,7 +237,8 @@ class EpisodeResult:
     key: str
     spec: EpisodeSpec
     reset_seed: int
-    goal_seed: int
+    goal_seed: int | None
+    """None for episode goals (the goal is a recorded frame)."""
     initial_cd: float
     """Chamfer distance (metres) between the start and goal particles."""
     final_cd: float
@@ -195,15 +257,24 @@ class EpisodeResult:
     clipped_actions: int = 0
     files: dict[str, str] = field(default_factory=dict)
     finished_at: float = 0.0
+    start_deviation: float | None = None
+    """Episode goals: max |reset particle - recorded frame-0 particle|, metres."""
+
+    @property
+    def cd_ratio(self) -> float:
+        return cd_ratio(self.final_cd, self.initial_cd)
 
     def to_dict(self) -> dict[str, Any]:
         d = {
             "key": self.key,
+            "kind": "mpc",
             **self.spec.to_dict(),
             "reset_seed": self.reset_seed,
             "goal_seed": self.goal_seed,
+            "start_deviation": self.start_deviation,
             "initial_cd": self.initial_cd,
             "final_cd": self.final_cd,
+            "cd_ratio": self.cd_ratio,
             "cd_per_step": self.cd_per_step,
             "predicted_novelty": self.predicted_novelty,
             "actions": self.actions,
@@ -239,11 +310,57 @@ def _plan_record(step: int, executed: int, seed: int, plan: PlanResult) -> PlanR
     )
 
 
-def make_scene(spec: EpisodeSpec):
-    """The simulator scene of ``spec`` (imported here: pybullet is only needed to simulate)."""
+def cd_ratio(final_cd: float, initial_cd: float) -> float:
+    """final / start Chamfer distance (NaN when the start already is the goal)."""
+    return float(final_cd) / float(initial_cd) if initial_cd > 0 else float("nan")
+
+
+def make_scene(spec: "EpisodeSpec | BaselineSpec"):
+    """The simulator scene of ``spec`` (imported here: pybullet is only needed to simulate).
+
+    Episode goals build it from the data set's recorded scene config (the overrides in
+    ``scene_kwargs`` on top), so that a reset reproduces the recorded start.
+    """
     from sim_runner.scenes import make_scene as _make
 
+    if spec.goal.is_episode:
+        from sim_runner.goals import recorded_scene_config
+        from wmvae.data import open_dataset
+
+        with open_dataset(spec.goal.data) as ds:
+            config = recorded_scene_config(ds)
+        return _make(spec.scene, config=config, **dict(spec.scene_kwargs))
     return _make(spec.scene, **dict(spec.scene_kwargs))
+
+
+@dataclass
+class StartAndGoal:
+    """An episode's first observation, its particles and its goal."""
+
+    observation: np.ndarray
+    particles: np.ndarray
+    goal: Any
+    """A scene ``Goal`` (image, particles)."""
+    reset_seed: int
+    goal_seed: int | None
+    start_deviation: float | None = None
+
+
+def start_and_goal(spec: "EpisodeSpec | BaselineSpec", scene: Any) -> StartAndGoal:
+    """Reset ``scene`` to the start of ``spec`` and make its goal (see :class:`GoalSource`)."""
+    if spec.goal.is_episode:
+        from sim_runner.goals import episode_start, goal_from_episode
+        from wmvae.data import open_dataset
+
+        with open_dataset(spec.goal.data) as ds:
+            obs, info, deviation = episode_start(scene, ds, spec.episode)
+            goal = goal_from_episode(ds, spec.episode, spec.goal.steps)
+            reset_seed = int(ds.seeds[spec.episode])
+        return StartAndGoal(obs, np.asarray(info["particles"]), goal, reset_seed, None, deviation)
+    reset_seed, goal_seed, _ = start_goal_seeds(spec.seed, spec.episode, spec.scene)
+    obs, info = scene.reset(reset_seed)
+    goal = scene.sample_goal(goal_seed)
+    return StartAndGoal(obs, np.asarray(info["particles"]), goal, reset_seed, goal_seed)
 
 
 def run_episode(
@@ -266,18 +383,18 @@ def run_episode(
 
     s = spec.settings
     model = spec.model or spec.scene
-    reset_seed, goal_seed, plan_seed0 = spec.seeds
+    plan_seed0 = spec.seeds[2]
     timings = EpisodeTimings()
     t_start = time.perf_counter()
     own_scene = scene is None
     scene = make_scene(spec) if own_scene else scene
     try:
         t0 = time.perf_counter()
-        obs, info = scene.reset(reset_seed)
-        goal = scene.sample_goal(goal_seed)
+        start = start_and_goal(spec, scene)
+        obs, goal = start.observation, start.goal
         timings.setup_s = time.perf_counter() - t0
         goal_particles = np.asarray(goal.particles)
-        initial_cd = chamfer_distance(info["particles"], goal_particles)
+        initial_cd = chamfer_distance(start.particles, goal_particles)
 
         frames = [obs]  # observation before the first action, then after every action
         plan_starts: list[tuple[int, np.ndarray]] = []  # (frame index, executed actions) per plan
@@ -319,8 +436,9 @@ def run_episode(
         result = EpisodeResult(
             key=spec.key,
             spec=spec,
-            reset_seed=reset_seed,
-            goal_seed=goal_seed,
+            reset_seed=start.reset_seed,
+            goal_seed=start.goal_seed,
+            start_deviation=start.start_deviation,
             initial_cd=float(initial_cd),
             final_cd=float(cds[-1]),
             cd_per_step=[float(v) for v in cds],
@@ -400,3 +518,163 @@ def _save(
     if gif:
         episode_gif(frames, predicted, goal_image, stem.with_suffix(".gif"))
         result.files["gif"] = str(rel.with_suffix(".gif"))
+
+
+# ---------------------------------------------------------------------- baselines
+NO_ACTION = "no action"
+RANDOM_POLICY = "random policy"
+RECORDED_ACTIONS = "recorded actions"
+BASELINE_METHODS = (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS)
+"""The planner-free reference rows; ``recorded actions`` needs episode goals (it is their oracle)."""
+_POLICY_SALT = 0x5EED_BA5E  # keeps the random baseline's stream apart from the start/goal/CEM seeds
+
+
+@dataclass(frozen=True)
+class BaselineSpec:
+    """A planner-free episode on the start/goal pair of (scene, episode, seed, goal source)."""
+
+    method: str
+    scene: str
+    episode: int
+    seed: int
+    env_actions: int
+    """Environment actions executed: the MPC budget for the random policy, K for the
+    recorded actions, 0 for no action."""
+    scene_kwargs: tuple[tuple[str, Any], ...] = ()
+    goal: GoalSource = field(default_factory=GoalSource)
+
+    def __post_init__(self) -> None:
+        if self.method not in BASELINE_METHODS:
+            raise ValueError(f"baseline method must be one of {', '.join(BASELINE_METHODS)}, got {self.method!r}")
+        if self.method == RECORDED_ACTIONS and not self.goal.is_episode:
+            raise ValueError("the recorded-actions baseline needs episode goals (--goals episode)")
+        if int(self.env_actions) < 0:
+            raise ValueError(f"env_actions must be >= 0, got {self.env_actions}")
+
+    @classmethod
+    def for_episode(cls, spec: EpisodeSpec, method: str, mpc_env_actions: int) -> "BaselineSpec":
+        """The baseline ``method`` on ``spec``'s start/goal pair (its w, settings and model play no part)."""
+        n = {NO_ACTION: 0, RANDOM_POLICY: int(mpc_env_actions), RECORDED_ACTIONS: int(spec.goal.steps)}.get(method, 0)
+        return cls(method, spec.scene, spec.episode, spec.seed, n, spec.scene_kwargs, spec.goal)
+
+    @property
+    def policy_seed(self) -> int:
+        """The random policy's seed: from (seed, scene, episode) alone, the same for every w."""
+        salt = zlib.crc32(self.scene.encode())
+        return int(np.random.SeedSequence([int(self.seed), int(self.episode), salt, _POLICY_SALT]).generate_state(1)[0])
+
+    @property
+    def key(self) -> str:
+        payload = {
+            "kind": "baseline",
+            "method": self.method,
+            "scene": self.scene,
+            "episode": int(self.episode),
+            "seed": int(self.seed),
+            "env_actions": int(self.env_actions),
+            "scene_kwargs": [list(kv) for kv in self.scene_kwargs],
+            "goal": self.goal.key_payload(),
+        }
+        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        return f"{self.scene}-{self.method.replace(' ', '-')}-e{self.episode}-s{self.seed}-{digest}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "scene": self.scene,
+            "episode": int(self.episode),
+            "seed": int(self.seed),
+            "env_actions": int(self.env_actions),
+            "scene_kwargs": dict(self.scene_kwargs),
+            "goal": self.goal.to_dict(),
+        }
+
+
+@dataclass
+class BaselineResult:
+    """One planner-free episode; :meth:`to_dict` is its JSON record."""
+
+    spec: BaselineSpec
+    reset_seed: int
+    goal_seed: int | None
+    initial_cd: float
+    final_cd: float
+    cd_per_step: list[float]
+    actions: list[list[float]]
+    clipped_actions: int = 0
+    start_deviation: float | None = None
+    wall_s: float = 0.0
+    finished_at: float = 0.0
+
+    @property
+    def cd_ratio(self) -> float:
+        return cd_ratio(self.final_cd, self.initial_cd)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "key": self.spec.key,
+            "kind": "baseline",
+            **self.spec.to_dict(),
+            "reset_seed": self.reset_seed,
+            "goal_seed": self.goal_seed,
+            "start_deviation": self.start_deviation,
+            "initial_cd": self.initial_cd,
+            "final_cd": self.final_cd,
+            "cd_ratio": self.cd_ratio,
+            "cd_per_step": self.cd_per_step,
+            "actions": self.actions,
+            "clipped_actions": self.clipped_actions,
+            "timings": {"wall_s": self.wall_s},
+            "finished_at": self.finished_at,
+        }
+
+
+def run_baseline(spec: BaselineSpec, *, scene: Any = None) -> BaselineResult:
+    """Run the planner-free episode ``spec`` in the simulator (no server involved).
+
+    ``scene`` may be an already built scene of ``spec.scene`` (it is reset, not closed).
+    """
+    from sim_runner.metrics import chamfer_distance
+    from sim_runner.policy import RandomPolicy
+
+    t_start = time.perf_counter()
+    own_scene = scene is None
+    scene = make_scene(spec) if own_scene else scene
+    try:
+        start = start_and_goal(spec, scene)
+        goal_particles = np.asarray(start.goal.particles)
+        initial_cd = chamfer_distance(start.particles, goal_particles)
+        if spec.method == RECORDED_ACTIONS:
+            from wmvae.data import open_dataset
+
+            with open_dataset(spec.goal.data) as ds:
+                planned: Any = np.array(ds.actions[spec.episode, : spec.env_actions])
+        elif spec.method == RANDOM_POLICY:
+            policy = RandomPolicy(scene, np.random.default_rng(spec.policy_seed))
+            planned = (policy() for _ in range(spec.env_actions))  # drawn lazily: each action sees the state it acts on
+        else:
+            planned = []
+        cds: list[float] = []
+        executed: list[list[float]] = []
+        clipped = 0
+        for action in planned:
+            _, _, _, _, info = scene.step(action)
+            clipped += int(bool(info.get("clipped", False)))
+            executed.append(np.asarray(info.get("action", action), dtype=np.float64).tolist())
+            cds.append(float(chamfer_distance(info["particles"], goal_particles)))
+        return BaselineResult(
+            spec=spec,
+            reset_seed=start.reset_seed,
+            goal_seed=start.goal_seed,
+            initial_cd=float(initial_cd),
+            final_cd=cds[-1] if cds else float(initial_cd),
+            cd_per_step=cds,
+            actions=executed,
+            clipped_actions=clipped,
+            start_deviation=start.start_deviation,
+            wall_s=time.perf_counter() - t_start,
+            finished_at=time.time(),
+        )
+    finally:
+        if own_scene:
+            scene.close()

@@ -22,20 +22,25 @@ def test_bench_writes_table_jsonl_and_plot_and_resumes(live_server, tmp_path: Pa
     args = ["bench", "--server", live_server["grpc"], "--scenes", "granular", "--weights", "0,0.25", "--episodes", "1",
             "--seed", "1", "--out", str(out), "--clients", "2", "--no-figures", *TINY, *SCENE]
     assert main(args) == 0
-    assert len((out / "results.jsonl").read_text().splitlines()) == 2
+    kinds = [json.loads(line)["kind"] for line in (out / "results.jsonl").read_text().splitlines()]
+    assert sorted(kinds) == ["baseline", "baseline", "mpc", "mpc"]  # no action and random policy, once per episode
     table = (out / "table.md").read_text()
     assert "RANDOM-INIT" in table and "Table III" in table and "Table I" in table
+    assert "random policy (baseline)" in table and "final/start" in table and "recorded actions" not in table
     assert (out / "cd_vs_w.png").stat().st_size > 5000
-    assert "2 episodes run, 0 reused" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "2 episodes run, 0 reused" in printed and "2 baseline episodes run, 0 reused" in printed
 
     # A rerun finds every episode in results.jsonl; a second episode runs only the new ones.
     assert main(args) == 0
     assert "0 episodes run, 2 reused" in capsys.readouterr().out
     more = [a if a != "1" or args[i - 1] != "--episodes" else "2" for i, a in enumerate(args)]
     assert main(more) == 0
-    assert "2 episodes run, 2 reused" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "2 episodes run, 2 reused" in printed and "2 baseline episodes run, 2 reused" in printed
     records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert len(records) == 4
+    records = [r for r in records if r["kind"] == "mpc"]
+    assert len(records) == 4 and all(r["cd_ratio"] == pytest.approx(r["final_cd"] / r["initial_cd"]) for r in records)
     # Every weight saw the same start/goal pairs.
     by_episode: dict[int, set] = {}
     for r in records:
@@ -47,6 +52,25 @@ def test_bench_writes_table_jsonl_and_plot_and_resumes(live_server, tmp_path: Pa
     assert summary["models"]["granular"]["random_init_encoder"] is True
     cell = summary["cells"][0]
     assert cell["n"] == 2 and math.isfinite(cell["ci_low"]) and cell["ci_low"] <= cell["mean"] <= cell["ci_high"]
+
+
+def test_bench_on_reachable_goals_from_held_out_episodes(live_server, tmp_path: Path, capsys):
+    from sim_runner.collect import CollectConfig, collect
+
+    # The held-out data carry the scene config, so the bench takes no scene options here.
+    data = tmp_path / "heldout.h5"
+    fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
+    collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
+    out = tmp_path / "bench"
+    args = ["bench", "--server", live_server["http"], "--scenes", "granular", "--weights", "0", "--episodes", "1", "--out", str(out),
+            "--no-figures", "--goals", "episode", "--goal-data", str(data), "--goal-steps", "2", *TINY]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "1 episodes run, 0 reused" in printed and "3 baseline episodes run, 0 reused" in printed
+    assert "recorded actions (oracle)" in printed and "held-out episodes" in printed
+    assert main(args + ["--no-baselines"]) == 0
+    printed = capsys.readouterr().out
+    assert "0 episodes run, 1 reused" in printed and "baseline episodes" not in printed and "(oracle)" not in printed
 
 
 def test_unreachable_server_is_a_clear_error(tmp_path: Path, capsys):
