@@ -940,9 +940,38 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     )
 
 
+def verdict_lines(report: BenchReport) -> list[str]:
+    """One plain sentence per (scene, w): does MPC end nearer the goal than doing nothing?
+
+    "Beats" means the 95 % interval of the mean final / start ratio lies below 1 (no action's
+    ratio) and the mean final CD lies below the random policy's interval.
+    """
+    base = {(b.scene, b.method): b for b in report.baselines if b.n}
+    lines = []
+    for c in report.cells:
+        if not c.n:
+            continue
+        random_row = base.get((c.scene, RANDOM_POLICY))
+        below_nothing = c.ratio_n > 1 and c.ratio_ci_high < 1.0
+        below_random = random_row is None or c.mean < random_row.ci_low
+        if below_nothing and below_random:
+            word = "beats doing nothing" + ("" if random_row is None else " and the random policy")
+        elif c.ratio_mean < 1.0:
+            word = "ends nearer the goal than doing nothing on average, but not significantly"
+        else:
+            word = "does NOT beat doing nothing"
+        lines.append(
+            f"{c.scene}, w={c.w:g}: MPC {word} (final/start {c.ratio_mean:.2f} [{c.ratio_ci_low:.2f}, {c.ratio_ci_high:.2f}], "
+            f"n={c.n}" + ("" if random_row is None else f"; random policy {random_row.ratio_mean:.2f}") + ")"
+        )
+    return lines
+
+
 def print_report(report: BenchReport, stream: Any = None) -> None:
     stream = stream or sys.stdout
     print((report.out / TABLE_FILE).read_text(), file=stream)
+    for line in verdict_lines(report):
+        print(line, file=stream)
     print(f"{report.ran} episodes run, {report.skipped} reused, {report.failed} failed.", file=stream)
     if report.baselines:
         print(f"{report.baselines_ran} baseline episodes run, {report.baselines_skipped} reused, {report.baselines_failed} failed.", file=stream)

@@ -1,11 +1,18 @@
 """``wmvae demo``: the main job end to end on one machine, offline.
 
-    collect  a small data set per scene      DEMO/data/SCENE-....h5    (reused when present)
+    collect  a small data set per scene, and held-out episodes (another seed)
+                                             DEMO/data/SCENE-....h5    (reused when present)
     train    the cpu preset on it            DEMO/runs/SCENE-...       (reused when finished)
+    eval     the world model on the held-out episodes (skill, action ranks)
+                                             DEMO/runs/SCENE-.../eval-...
     serve    the checkpoints, as a subprocess on free loopback ports (always stopped after)
-    bench    MPC episodes for w = 0 and w > 0 DEMO/bench/             (resumable)
+    bench    MPC episodes for w = 0 and w > 0, and the baselines (no action, random policy,
+             the recorded actions), on reachable goals: frame K of the held-out episodes
+                                             DEMO/bench/               (resumable)
 
-and prints the benchmark's table and the paths of its figures. The encoder is the official
+and prints the evaluation's summary, the benchmark's table, whether the planner beats doing
+nothing, and the paths of its figures. ``--goals teleport`` benchmarks on the paper's
+teleported goals instead. The encoder is the official
 DINOv2 ViT-S/14 when its weights are on this machine (the torch hub cache, or
 ``--encoder-weights PATH``); otherwise a seeded random-init encoder, which every table
 and plot then names. Nothing is downloaded.
@@ -57,7 +64,13 @@ class DemoConfig:
     training fits the demo's budget; None keeps the preset's."""
     encoder_weights: str = "auto"
     """'auto': official weights if found on this machine, else 'random'; or 'random', or a path."""
-    bench_episodes: int = 3
+    bench_episodes: int = 8
+    """Start/goal pairs per (scene, w); with episode goals at most ``heldout_episodes``."""
+    heldout_episodes: int = 8
+    """Held-out episodes per scene (collected with seed + 1): the evaluation's data and the goals."""
+    goals: str = "episode"
+    """'episode': reachable goals, frame ``goal_steps`` of a held-out episode; 'teleport': the paper's."""
+    goal_steps: int = 3
     weights: tuple[float, ...] = (0.0, 0.25)
     clients: int = 2
     transport: str = "http"
@@ -130,6 +143,21 @@ def collect_data(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
         "--seed", str(cfg.seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
     )
     return path, _run_stage(f"collect {scene}", cmd)
+
+
+def collect_heldout(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
+    """Held-out episodes of the scene (seed + 1): the evaluation's data and the benchmark's goals."""
+    seed = cfg.seed + 1
+    path = cfg.out / "data" / f"{scene}-heldout-e{cfg.heldout_episodes}-f{cfg.frames}-px{cfg.image_size}-s{seed}.h5"
+    if path.is_file():
+        log.info("collect: reusing %s", path)
+        return path, 0.0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cmd = _cli(
+        "collect", "--scene", scene, "--episodes", str(cfg.heldout_episodes), "--frames", str(cfg.frames), "--out", str(path),
+        "--seed", str(seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
+    )
+    return path, _run_stage(f"collect held-out {scene}", cmd)
 
 
 def train_model(cfg: DemoConfig, scene: str, data: Path, weights: str) -> tuple[Path, float]:
@@ -227,10 +255,16 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
     seconds: dict[str, float] = {}
     data: dict[str, Path] = {}
     runs: dict[str, Path] = {}
+    heldout: dict[str, Path] = {}
     for scene in cfg.scenes:
         data[scene], seconds[f"collect_{scene}"] = collect_data(cfg, scene)
+        heldout[scene], seconds[f"collect_heldout_{scene}"] = collect_heldout(cfg, scene)
     for scene in cfg.scenes:
         runs[scene], seconds[f"train_{scene}"] = train_model(cfg, scene, data[scene], weights)
+    for scene in cfg.scenes:
+        # The world model's health check before planning: prints its summary.
+        seconds[f"eval_{scene}"] = _run_stage(f"eval {scene}", _cli("eval", str(runs[scene]), "--data", str(heldout[scene])))
+    episodes = min(cfg.bench_episodes, cfg.heldout_episodes) if cfg.goals == "episode" else cfg.bench_episodes
     bench_dir = cfg.out / "bench"
     t1 = time.perf_counter()
     with serving(list(runs.values()), transport=cfg.transport, timeout_s=cfg.server_start_timeout_s, log_path=cfg.out / "server.log") as urls:
@@ -238,8 +272,10 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
         seconds["serve_start"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         bench = BenchConfig(
-            server=url, out=bench_dir, scenes=cfg.scenes, weights=cfg.weights, episodes=cfg.bench_episodes, seed=cfg.seed,
+            server=url, out=bench_dir, scenes=cfg.scenes, weights=cfg.weights, episodes=episodes, seed=cfg.seed,
             clients=cfg.clients, settings=cfg.settings, scene_kwargs=(("image_size", cfg.image_size),), figures=cfg.figures,
+            goals=cfg.goals, goal_data=tuple(heldout[s] for s in cfg.scenes) if cfg.goals == "episode" else (),
+            goal_steps=min(cfg.goal_steps, cfg.frames - 1),
         )
         report = run_bench(bench)
         seconds["bench"] = time.perf_counter() - t2
@@ -247,7 +283,7 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
     print_report(report)
     print("stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
     for scene in cfg.scenes:
-        print(f"  data     {data[scene]}\n  run      {runs[scene]}")
+        print(f"  data     {data[scene]}\n  held-out {heldout[scene]}\n  run      {runs[scene]}")
     return DemoReport(data, runs, bench_dir, weights, seconds)
 
 
@@ -263,6 +299,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs of every training stage (default {d.epochs}; 0: the preset's)")
     parser.add_argument("--encoder-weights", default=d.encoder_weights, help="auto (official if on this machine, else random), official, random, or a file")
     parser.add_argument("--bench-episodes", type=int, default=d.bench_episodes, help=f"start/goal pairs per (scene, w) (default {d.bench_episodes})")
+    parser.add_argument("--heldout-episodes", type=int, default=d.heldout_episodes, help=f"held-out episodes per scene: evaluation data and goals (default {d.heldout_episodes})")
+    parser.add_argument("--goals", choices=("episode", "teleport"), default=d.goals, help="episode: reachable goals from the held-out episodes (default); teleport: the paper's")
+    parser.add_argument("--goal-steps", type=int, default=d.goal_steps, help=f"episode goals: the goal is frame K of a held-out episode (default {d.goal_steps})")
     parser.add_argument("--weights", default=",".join(f"{w:g}" for w in d.weights), help="comma-separated novelty weights (default 0,0.25)")
     parser.add_argument("--clients", type=int, default=d.clients, help=f"episodes in flight at once (default {d.clients})")
     parser.add_argument("--transport", choices=("http", "grpc"), default=d.transport, help="how the benchmark talks to the server (default http)")
@@ -285,6 +324,10 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         raise ValueError("--scenes and --weights need at least one entry each")
     if any(w < 0 for w in weights):
         raise ValueError(f"--weights must be >= 0, got {args.weights}")
+    if args.heldout_episodes < 1:
+        raise ValueError(f"--heldout-episodes must be >= 1, got {args.heldout_episodes}")
+    if args.goal_steps < 1:
+        raise ValueError(f"--goal-steps must be >= 1, got {args.goal_steps}")
     settings = PlannerSettings(
         horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
         actions_per_plan=args.actions_per_plan, budget=args.budget,
@@ -292,6 +335,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
     cfg = DemoConfig(
         out=args.out, scenes=scenes, episodes=args.episodes, frames=args.frames, image_size=args.image_size, preset=args.preset,
         epochs=args.epochs or None, encoder_weights=args.encoder_weights, bench_episodes=args.bench_episodes, weights=weights,
+        heldout_episodes=args.heldout_episodes, goals=args.goals, goal_steps=args.goal_steps,
         clients=args.clients, transport=args.transport, settings=settings, workers=args.workers, seed=args.seed,
         figures=not args.no_figures,
     )
@@ -299,7 +343,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         # The tiny preset's encoder reads 56 px images; one short plan per episode.
         cfg.preset, cfg.episodes, cfg.frames, cfg.image_size = "tiny", 4, 3, 56
         cfg.epochs = 1
-        cfg.bench_episodes = 1
+        cfg.bench_episodes = cfg.heldout_episodes = 2
         cfg.settings = PlannerSettings(horizon=2, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=1)
     return cfg
 

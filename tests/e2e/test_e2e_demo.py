@@ -1,4 +1,4 @@
-"""The demo's server lifecycle, and (opt-in, ~1.5 min) the whole demo job on --quick sizes."""
+"""The demo's server lifecycle, and (opt-in, ~2 min) the whole demo job on --quick sizes."""
 
 from __future__ import annotations
 
@@ -35,12 +35,14 @@ def test_server_is_stopped_when_the_job_fails(live_server, tmp_path: Path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("WMVAE_E2E_DEMO"), reason="set WMVAE_E2E_DEMO=1 to run the whole demo job (~1.5 min)")
-def test_demo_quick_end_to_end_and_rerun_reuses(tmp_path: Path, capsys):
+@pytest.mark.skipif(not os.environ.get("WMVAE_E2E_DEMO"), reason="set WMVAE_E2E_DEMO=1 to run the whole demo job (~2 min)")
+def test_demo_quick_end_to_end_and_rerun_reuses(tmp_path: Path, capfd):
     args = ["demo", "--quick", "--out", str(tmp_path / "demo")]
     assert main(args) == 0
-    out = capsys.readouterr().out
+    out = capfd.readouterr().out
     assert "RANDOM-INIT" in out and "cd_vs_w.png" in out
+    assert "open-loop skill" in out  # the evaluation's summary
+    assert "no action" in out and "doing nothing" in out  # the baselines' rows and the verdict
     assert main(args) == 0
-    out = capsys.readouterr().out
-    assert "collect_granular 0, train_granular 0" in out and "0 episodes run, 2 reused" in out
+    out = capfd.readouterr().out
+    assert "collect_granular 0, collect_heldout_granular 0, train_granular 0" in out and "0 episodes run, 4 reused" in out
