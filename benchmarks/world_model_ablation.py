@@ -1,7 +1,7 @@
 """Which world-model changes make it plan: train named variants, evaluate each on held-out data.
 
     python benchmarks/world_model_ablation.py --data DATA.h5 --heldout HELDOUT.h5 --out OUT \\
-        [--arms paper,delta,delta_l0,...] [--epochs 20] [--parallel 2]
+        [--arms paper,delta,delta_l0,...] [--epochs 20] [--parallel 2] [--eval-only]
 
 Every arm is the ``cpu`` preset with the overrides in ARMS, trained by ``wmvae train`` into
 OUT/ARM (resumable: a rerun continues or reuses finished runs) and checked by ``wmvae eval``
@@ -34,6 +34,11 @@ ARMS: dict[str, tuple[str, list[str]]] = {
         "+ cosine learning-rate schedule",
         ["--predictor.predict-delta", "true", "--encoder.layers", "0", "--predictor.action-encoding", "patch", "--lr-schedule", "cosine"],
     ),
+    "delta_patch": ("delta + per-patch action encoding (full-depth encoder)", ["--predictor.predict-delta", "true", "--predictor.action-encoding", "patch"]),
+    "delta_patch_cos2x": (
+        "+ cosine schedule, twice the steps",
+        ["--predictor.predict-delta", "true", "--predictor.action-encoding", "patch", "--lr-schedule", "cosine", "--epochs", "30"],
+    ),
     "patch": ("paper + per-patch action encoding only", ["--predictor.action-encoding", "patch"]),
     "l0": ("paper + encoder layers 0 only", ["--encoder.layers", "0"]),
 }
@@ -53,16 +58,21 @@ def run_arm(name: str, args: argparse.Namespace) -> dict:
         "--progress", "false", "--encoder.weights", args.encoder_weights, *extra,
     )
     evaluate = _wmvae("eval", str(run_dir), "--data", args.heldout, "--out", str(run_dir / "eval"), "--precision", "float32")
+    report_file = run_dir / "eval" / "eval.json"
+    fresh = report_file.is_file() and report_file.stat().st_mtime > (run_dir / "transition.safetensors").stat().st_mtime
+    todo = ([] if fresh else [evaluate]) if args.eval_only else [train, evaluate]
     with open(log, "a") as f:
-        for cmd in (train, evaluate):
+        for cmd in todo:
             f.write("$ " + " ".join(cmd[2:]) + "\n")
             f.flush()
             if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode != 0:
                 return {"arm": name, "description": desc, "error": f"failed: {' '.join(cmd[2:])} (see {log})"}
     report = json.loads((run_dir / "eval" / "eval.json").read_text())
-    summary = json.loads((run_dir / "train_summary.json").read_text())
-    transition = summary["final_metrics"].get("transition", {})
-    seconds = sum(inv.get("stage_seconds", {}).get("transition", 0.0) for inv in summary.get("invocations", []))
+    # From the per-epoch log rather than train_summary.json, so a run stopped early still counts.
+    epochs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in epochs if r.get("stage") == "transition"]
+    seconds = sum(r.get("train_seconds", 0.0) for r in epochs)
+    transition = epochs[-1] if epochs else {}
     return {
         "arm": name,
         "description": desc,
@@ -106,6 +116,7 @@ def main() -> int:
     p.add_argument("--parallel", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--encoder-weights", default="random")
+    p.add_argument("--eval-only", action="store_true", help="evaluate the arms' checkpoints as they are (e.g. a run stopped early); an evaluation newer than its checkpoint is reused")
     args = p.parse_args()
     names = [a for a in args.arms.split(",") if a]
     unknown = [a for a in names if a not in ARMS]

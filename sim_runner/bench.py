@@ -23,9 +23,9 @@ process on the simulator alone, on the same start/goal pairs: ``no action`` (fin
 start CD), ``random policy`` (the data-collection policy of :mod:`sim_runner.policy` for as
 many environment actions as the MPC budget, seeded from the episode, not from w) and,
 with episode goals, ``recorded actions`` (the held-out episode's actions 0..K-1, an
-oracle). The data set stores actions as float32, and in the contact-rich scenes that
-rounding grows over a few pushes: the oracle's final CD is exactly 0 for some episodes and
-a few mm for others, a floor of what replaying a perfect plan can reach. Baselines are
+oracle). ``wmvae collect`` executes the float32 actions it stores, so rigid scenes replay
+them exactly (final CD 0); a granular heap amplifies even float rounding, so data sets
+collected before that change replay with a few mm of drift. Baselines are
 resumable like the MPC episodes and appear as extra rows of the tables.
 
 Every record carries ``cd_ratio`` = final CD / start CD; the tables show its mean and 95%
@@ -393,9 +393,8 @@ def markdown_table(
             NO_ACTION: "no action (the start CD)",
             RANDOM_POLICY: "the random data-collection policy for as many environment actions as the MPC budget",
             RECORDED_ACTIONS: (
-                "the held-out episode's recorded actions up to the goal frame (oracle; the data set stores actions "
-                "as float32, and in contact-rich scenes the rounding grows over a few pushes, so its CD is small "
-                "rather than 0)"
+                "the held-out episode's recorded actions up to the goal frame (oracle: replayed exactly, the CD "
+                "it leaves is the simulator's own replay error)"
             ),
         }
         parts = "; ".join(what[m] for m in (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS) if m in present)

@@ -40,6 +40,7 @@ from typing import Iterator
 
 from sim_runner.bench import PAPER_WEIGHTS, BenchConfig, print_report, quiet_http_logs, run_bench
 from sim_runner.episode import PlannerSettings
+from wmvae.presets import PRESETS
 
 log = logging.getLogger(__name__)
 
@@ -295,7 +296,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=d.episodes, help=f"collected episodes per scene (default {d.episodes})")
     parser.add_argument("--frames", type=int, default=d.frames, help=f"frames per collected episode (default {d.frames})")
     parser.add_argument("--image-size", type=int, default=d.image_size, help=f"rendered image size of data and benchmark (default {d.image_size})")
-    parser.add_argument("--preset", default=d.preset, choices=("tiny", "cpu", "paper"), help=f"model preset (default {d.preset})")
+    parser.add_argument("--preset", default=d.preset, choices=PRESETS, help=f"model preset (default {d.preset})")
     parser.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs of every training stage (default {d.epochs}; 0: the preset's)")
     parser.add_argument("--encoder-weights", default=d.encoder_weights, help="auto (official if on this machine, else random), official, random, or a file")
     parser.add_argument("--bench-episodes", type=int, default=d.bench_episodes, help=f"start/goal pairs per (scene, w) (default {d.bench_episodes})")

@@ -1,6 +1,14 @@
-"""Named world-model sizes: ``tiny`` (tests, seconds), ``cpu`` (2-core laptop, minutes) and
-``paper`` (DINO-WM's sizes, a GPU). Training schedules for each live in
-:mod:`wmvae.training.config`."""
+"""Named world models: ``tiny`` (tests, seconds), ``cpu`` (2-core laptop, minutes),
+``cpu-dinowm`` (the cpu sizes with DINO-WM's architecture) and ``paper`` (DINO-WM exactly, a
+GPU). Training schedules for each live in :mod:`wmvae.training.config`.
+
+``cpu`` differs from DINO-WM in one measured way (docs/world-model.md): the predictor
+outputs the change of the latent (``predict_delta``). With DINO-WM's next-latent output a
+model trained on the paper's Granular data predicts worse than copying the last latent and
+ranks the recorded action 19.5th of 64; with the change it beats copying and ranks it 2nd.
+The per-patch action encoding (``action_encoding='patch'``) ranks actions still better but
+made MPC worse, so it is an option, not the preset.
+"""
 
 from __future__ import annotations
 
@@ -14,13 +22,17 @@ def world_model_preset(name: str, *, scene: str = "granular", encoder_weights: s
         if encoder_weights != "official":
             cfg.encoder.weights = encoder_weights
         return cfg
-    if name == "cpu":
+    if name in ("cpu", "cpu-dinowm"):
         # 112 px -> 8 x 8 = 64 patches of ViT-S: 4x fewer tokens than DINO-WM, a predictor
         # about a fifth of its size, so that planning and training fit a 2-core CPU.
+        dinowm = name == "cpu-dinowm"
         return WorldModelConfig(
             scene=scene,
             encoder=EncoderConfig(name="dinov2_vits14", weights=encoder_weights, image_size=112),
-            predictor=PredictorConfig(depth=4, heads=8, dim_head=32, mlp_dim=768),
+            predictor=PredictorConfig(
+                depth=4, heads=8, dim_head=32, mlp_dim=768,
+                predict_delta=not dinowm,
+            ),
             vae=VAEConfig(hidden_channels=[128, 64], latent_channels=16),
             decoder=DecoderConfig(channels=64, residual_blocks=2, residual_channels=32, upsamples=4),
         )
@@ -36,4 +48,4 @@ def world_model_preset(name: str, *, scene: str = "granular", encoder_weights: s
     raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
 
 
-PRESETS = ("tiny", "cpu", "paper")
+PRESETS = ("tiny", "cpu", "cpu-dinowm", "paper")

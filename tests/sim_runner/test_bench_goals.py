@@ -56,10 +56,8 @@ def heldout(tmp_path_factory) -> Path:
 def heldout_rope(tmp_path_factory) -> Path:
     """2 held-out rope episodes x 3 frames.
 
-    The data set stores actions as float32; replaying the rounded pushes drifts by up to a
-    few mm in most episodes (contacts amplify the rounding). Seed 14's episodes replay to
-    within a micrometre, which isolates what the test checks: that the oracle replays
-    the right actions from the right start towards the right frame.
+    Collection executes the float32 actions it stores, so replaying them is exact: the
+    oracle must land on the recorded frame.
     """
     out = tmp_path_factory.mktemp("heldout_rope") / "rope.h5"
     cfg = CollectConfig(scene="rope", episodes=2, frames=3, out=str(out), seed=14, workers=1, image_size=48, scene_params={"settle_steps": 40})

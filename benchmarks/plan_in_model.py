@@ -1,0 +1,110 @@
+"""Planning in the model on reachable goals: is the model exploited, or is the search too weak?
+
+    python benchmarks/plan_in_model.py RUN_DIR --data HELDOUT.h5 [--episodes 20] [--steps 3]
+        [--samples 64 --topk 8 --iterations 5] [--weights 0,0.25] [--json OUT.json]
+
+For each held-out episode, the start is frame 0 and the goal frame K (``--steps``), which the
+recorded actions reach. In the model, the goal cost L_g = MSE(z_K, z_goal) is computed for
+the recorded actions, for no action (the start latent itself), and for CEM's plan of horizon K
+(one open-loop plan, novelty weight w). The plan is then executed in the simulator from the
+same start (the scene is reset with the episode's recorded seed) and its final Chamfer distance
+to the goal is compared with the start's. Read the result as the issue does:
+
+- CEM's plan costs less in the model than the recorded actions, yet ends further in the
+  simulator: the model is wrong where the planner goes (the failure novelty is for);
+- it costs more: the search is too weak;
+- the recorded actions do not score well either: the cost itself is the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import torch
+
+from sim_runner.goals import episode_start, recorded_scene_config
+from sim_runner.metrics import chamfer_distance
+from sim_runner.scenes import make_scene
+from wmvae.checkpoint import load_checkpoint
+from wmvae.data import open_dataset
+from wmvae.planning import CEMPlanner, PlanProblem
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir")
+    p.add_argument("--data", required=True)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--topk", type=int, default=8)
+    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--weights", default="0")
+    p.add_argument("--init-std", type=float, default=1.0, help="initial CEM std in normalised units (Algorithm 1: 1)")
+    p.add_argument("--precision", default="auto")
+    p.add_argument("--json", default="")
+    args = p.parse_args()
+    model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
+    model.set_inference_dtype(args.precision)
+    planner = CEMPlanner(model)
+    weights = [float(w) for w in args.weights.split(",")]
+    rows = []
+    with open_dataset(args.data) as ds:
+        k = args.steps
+        if not 1 <= k <= ds.num_frames - 1:
+            raise SystemExit(f"--steps {k} must be in [1, {ds.num_frames - 1}] for {args.data}")
+        n = min(args.episodes, ds.num_episodes)
+        scene_cfg = recorded_scene_config(ds)
+        with make_scene(ds.scene, config=scene_cfg) as scene:
+            for e in range(n):
+                frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
+                z0, zg = model.encode(frames)
+                recorded = torch.as_tensor(np.asarray(ds.actions[e, :k]), dtype=torch.float32)
+                rec_norm = model.normalize_actions(recorded)[None]
+                with torch.no_grad():
+                    cost_rec = float((model.rollout(z0[None, None], rec_norm)[0, -1].float() - zg).pow(2).mean())
+                cost_none = float((z0 - zg).pow(2).mean())
+                goal_particles = np.asarray(ds.particles[e, k])
+                start_cd = chamfer_distance(np.asarray(ds.particles[e, 0]), goal_particles)
+                row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none}
+                for w in weights:
+                    problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
+                                          novelty_weight=w, seed=1000 + e, init_std=args.init_std)
+                    plan = planner.plan([problem])[0]
+                    episode_start(scene, ds, e)
+                    for action in plan.actions.reshape(-1, 4):
+                        _, _, _, _, info = scene.step(action)
+                    row[f"w{w:g}"] = {
+                        "cost_plan": plan.goal_cost,
+                        "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
+                    }
+                rows.append(row)
+                cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm" for w in weights)
+                print(f"ep {e}: start CD {row['start_cd_mm']:.1f} mm; model cost recorded {cost_rec:.4f}, no action {cost_none:.4f}; {cells}", flush=True)
+    summary = {
+        "episodes": len(rows),
+        "median_cost_recorded": float(np.median([r["cost_recorded"] for r in rows])),
+        "median_cost_no_action": float(np.median([r["cost_no_action"] for r in rows])),
+        "recorded_beats_no_action": float(np.mean([r["cost_recorded"] < r["cost_no_action"] for r in rows])),
+        "mean_start_cd_mm": float(np.mean([r["start_cd_mm"] for r in rows])),
+    }
+    for w in weights:
+        key = f"w{w:g}"
+        summary[key] = {
+            "median_cost_plan": float(np.median([r[key]["cost_plan"] for r in rows])),
+            "plan_cheaper_than_recorded": float(np.mean([r[key]["cost_plan"] < r["cost_recorded"] for r in rows])),
+            "mean_final_cd_mm": float(np.mean([r[key]["final_cd_mm"] for r in rows])),
+            "mean_ratio": float(np.mean([r[key]["final_cd_mm"] / r["start_cd_mm"] for r in rows if r["start_cd_mm"] > 0])),
+        }
+    print(json.dumps(summary, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": vars(args), "summary": summary, "rows": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
