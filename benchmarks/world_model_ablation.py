@@ -3,7 +3,7 @@
     python benchmarks/world_model_ablation.py --data DATA.h5 --heldout HELDOUT.h5 --out OUT \\
         [--arms paper,delta,delta_l0,...] [--epochs 20] [--parallel 2] [--eval-only]
 
-Every arm is the ``cpu`` preset with the overrides in ARMS, trained by ``wmvae train`` into
+Every arm is the ``cpu-dinowm`` preset (the cpu sizes, DINO-WM's choices, constant learning rate) with the overrides in ARMS, trained by ``wmvae train`` into
 OUT/ARM (resumable: a rerun continues or reuses finished runs) and checked by ``wmvae eval``
 on the held-out episodes. Only the transition model matters here, so the VAE and the decoder
 get one epoch each. ``--parallel`` trains that many arms at once, one torch thread each.
@@ -39,6 +39,10 @@ ARMS: dict[str, tuple[str, list[str]]] = {
         "+ cosine schedule, twice the steps",
         ["--predictor.predict-delta", "true", "--predictor.action-encoding", "patch", "--lr-schedule", "cosine", "--epochs", "30"],
     ),
+    "delta_cos_lr2e-3": (
+        "delta, cosine schedule, 4x the learning rate (2e-3)",
+        ["--predictor.predict-delta", "true", "--lr-schedule", "cosine", "--lr", "2e-3"],
+    ),
     "patch": ("paper + per-patch action encoding only", ["--predictor.action-encoding", "patch"]),
     "l0": ("paper + encoder layers 0 only", ["--encoder.layers", "0"]),
 }
@@ -53,7 +57,7 @@ def run_arm(name: str, args: argparse.Namespace) -> dict:
     run_dir = Path(args.out) / name
     log = Path(args.out) / f"{name}.log"
     train = _wmvae(
-        "train", "--data", args.data, "--out", str(run_dir), "--preset", "cpu", "--epochs", str(args.epochs),
+        "train", "--data", args.data, "--out", str(run_dir), "--preset", "cpu-dinowm", "--epochs", str(args.epochs),
         "--vae-epochs", "1", "--decoder-epochs", str(args.decoder_epochs), "--threads", str(args.threads),
         "--progress", "false", "--encoder.weights", args.encoder_weights, *extra,
     )

@@ -128,11 +128,12 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # transition step is ~1.6x faster, the VAE's ~2x, and the losses after the same steps match
     # float32's to 0.1 % (transition, decoder) and 2 % (VAE). Fewer rollout windows keep
     # validation under a tenth of an epoch.
-    # The transition model: 20 epochs (1,080 steps at 100 x 20) with a cosine schedule. On the
-    # paper's Granular data its held-out loss stops improving by then (docs/world-model.md).
+    # The transition model: 20 epochs (1,080 steps at 100 x 20), a cosine schedule from 4x
+    # DINO-WM's rate. On the paper's Granular data the held-out loss flattens by then at 5e-4,
+    # and 2e-3 ends lower (docs/world-model.md).
     "cpu": dict(
         epochs=20, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64,
-        lr_schedule="cosine", warmup_steps=100,
+        lr_schedule="cosine", warmup_steps=100, lr=2e-3,
     ),
     # The cpu sizes with DINO-WM's architecture and schedule (constant rate), for comparison.
     "cpu-dinowm": dict(epochs=20, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64),
