@@ -270,3 +270,16 @@ def test_bad_goal_options_are_clear_errors(heldout, tmp_path, capsys, args, mess
     err = capsys.readouterr().err
     assert message.format(**fill) in err and "Traceback" not in err
     assert not (tmp_path / "b" / "results.jsonl").exists()
+
+
+def test_verdict_says_plainly_whether_mpc_beats_doing_nothing():
+    from sim_runner.bench import BenchReport, baseline_stats, cell_stats, verdict_lines
+
+    initial = [0.010, 0.012, 0.014, 0.016]
+    good = cell_stats("granular", 0.0, [0.004, 0.005, 0.006, 0.007], initial)
+    bad = cell_stats("granular", 0.25, [0.011, 0.013, 0.015, 0.017], initial)
+    rand = baseline_stats(RANDOM_POLICY, "granular", [0.02, 0.022, 0.024, 0.026], initial)
+    report = BenchReport(Path("."), [good, bad], 8, 0, 0, 1.0, {}, {}, baselines=[rand])
+    first, second = verdict_lines(report)
+    assert "w=0:" in first and "beats doing nothing and the random policy" in first
+    assert "w=0.25:" in second and "does NOT beat doing nothing" in second
