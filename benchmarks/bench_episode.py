@@ -55,6 +55,7 @@ def measure(url: str, clients: int, args: argparse.Namespace, settings: PlannerS
         cfg = BenchConfig(
             server=url, out=out, scenes=(args.scene,), weights=(args.weight,), episodes=args.episodes, seed=args.seed,
             clients=clients, settings=settings, scene_kwargs=scene_kwargs, figures=False,
+            baselines=False,  # throughput of MPC episodes only, as before the baselines existed
         )
         t0 = time.perf_counter()
         report = run_bench(cfg)
