@@ -132,33 +132,28 @@ def _run_stage(name: str, cmd: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def collect_data(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
-    """The scene's data set, collected unless a complete one of the same size is there."""
-    path = cfg.out / "data" / f"{scene}-e{cfg.episodes}-f{cfg.frames}-px{cfg.image_size}-s{cfg.seed}.h5"
+def _collect(cfg: DemoConfig, scene: str, *, episodes: int, seed: int, tag: str) -> tuple[Path, float]:
+    """``episodes`` episodes of ``scene`` collected with ``seed``, unless a complete file of them is there."""
+    path = cfg.out / "data" / f"{scene}{tag}-e{episodes}-f{cfg.frames}-px{cfg.image_size}-s{seed}.h5"
     if path.is_file():
         log.info("collect: reusing %s", path)
         return path, 0.0
     path.parent.mkdir(parents=True, exist_ok=True)
     cmd = _cli(
-        "collect", "--scene", scene, "--episodes", str(cfg.episodes), "--frames", str(cfg.frames), "--out", str(path),
-        "--seed", str(cfg.seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
+        "collect", "--scene", scene, "--episodes", str(episodes), "--frames", str(cfg.frames), "--out", str(path),
+        "--seed", str(seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
     )
-    return path, _run_stage(f"collect {scene}", cmd)
+    return path, _run_stage(f"collect{tag.replace('-', ' ')} {scene}", cmd)
+
+
+def collect_data(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
+    """The scene's training data set."""
+    return _collect(cfg, scene, episodes=cfg.episodes, seed=cfg.seed, tag="")
 
 
 def collect_heldout(cfg: DemoConfig, scene: str) -> tuple[Path, float]:
     """Held-out episodes of the scene (seed + 1): the evaluation's data and the benchmark's goals."""
-    seed = cfg.seed + 1
-    path = cfg.out / "data" / f"{scene}-heldout-e{cfg.heldout_episodes}-f{cfg.frames}-px{cfg.image_size}-s{seed}.h5"
-    if path.is_file():
-        log.info("collect: reusing %s", path)
-        return path, 0.0
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = _cli(
-        "collect", "--scene", scene, "--episodes", str(cfg.heldout_episodes), "--frames", str(cfg.frames), "--out", str(path),
-        "--seed", str(seed), "--workers", str(cfg.workers), "--image-size", str(cfg.image_size),
-    )
-    return path, _run_stage(f"collect held-out {scene}", cmd)
+    return _collect(cfg, scene, episodes=cfg.heldout_episodes, seed=cfg.seed + 1, tag="-heldout")
 
 
 def train_model(cfg: DemoConfig, scene: str, data: Path, weights: str) -> tuple[Path, float]:
