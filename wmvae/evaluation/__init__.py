@@ -132,10 +132,9 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
     """Evaluate the checkpoint in ``run_dir`` on the episodes of ``data_path``; write the report into ``out``."""
     cfg = cfg or EvalConfig()
     run_dir = Path(run_dir)
-    model = load_checkpoint(run_dir, parts=("transition",))
+    # The decoder only draws the strips: a run without one (stopped early) is still evaluated.
     decoder_ok = (run_dir / "decoder.safetensors").is_file()
-    if decoder_ok:
-        model = load_checkpoint(run_dir, parts=("transition", "decoder"))
+    model = load_checkpoint(run_dir, parts=("transition", "decoder") if decoder_ok else ("transition",))
     model.set_inference_dtype(cfg.precision)
     mcfg = model.config
     h, f = mcfg.history, mcfg.frameskip
