@@ -224,8 +224,12 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
 
 
 def _targets(r: EvalReport) -> dict[str, dict[str, Any]]:
-    measured = {"skill_1": r.skill[0], "skill_5": r.skill[min(4, len(r.skill) - 1)], "top10_share": r.top10_share}
-    return {k: {"target": v, "measured": measured[k], "met": bool(measured[k] >= v)} for k, v in TARGETS.items()}
+    """Each target against what was measured; the 5-step one only where the episodes allow 5 steps."""
+    measured = {"skill_1": r.skill[0], "skill_5": r.skill[4] if len(r.skill) >= 5 else None, "top10_share": r.top10_share}
+    return {
+        k: {"target": v, "measured": measured[k], "met": measured[k] is not None and bool(measured[k] >= v)}
+        for k, v in TARGETS.items()
+    }
 
 
 def summary_lines(r: EvalReport) -> list[str]:
@@ -241,7 +245,11 @@ def summary_lines(r: EvalReport) -> list[str]:
         f"  recorded action among {r.rank_candidates} candidates ({r.rank_transitions} transitions): median rank "
         f"{r.rank_median:g}, top 10 % in {100 * r.top10_share:.0f} % (chance {100 * r.top10_chance:.0f} %)"
     )
-    met = ", ".join(f"{k} {v['measured']:.3f} {'>=' if v['met'] else '<'} {v['target']}" for k, v in r.targets.items())
+    met = ", ".join(
+        f"{k} {v['measured']:.3f} {'>=' if v['met'] else '<'} {v['target']}" if v["measured"] is not None
+        else f"{k} n/a (episodes allow {r.horizon} steps)"
+        for k, v in r.targets.items()
+    )
     lines.append(f"  targets: {met}")
     if r.encoder_random_init:
         lines.append("  NOTE: RANDOM-INIT encoder, not a pretrained DINOv2")
