@@ -37,8 +37,8 @@ class EncoderConfig:
     seed: int = doc("seed of the random-init encoder when weights='random'", 0)
     layers: int = doc(
         "read the patch tokens after this many transformer blocks (-1: all of them, the official "
-        "encoder; 0: the patch embedding alone). Fewer suit a random-init encoder, whose deep "
-        "tokens mix all patches",
+        "encoder; 0: the patch embedding alone). A probe and an ablation on Granular found no gain "
+        "from fewer with the random-init encoder (docs/world-model.md)",
         -1,
     )
 

@@ -89,9 +89,8 @@ class DinoV2Encoder(nn.Module):
     def set_readout_layers(self, layers: int) -> "DinoV2Encoder":
         """Read the patch tokens after the first ``layers`` blocks (0: the patch embedding alone).
 
-        ``layers`` = the architecture's depth (or 0 passed as ``None`` by configs) is the official
-        model. Fewer layers keep more of each patch's own content: a random-init ViT mixes the
-        patches in every block, so its deep tokens say little about where things are.
+        ``layers`` = the architecture's depth is the official model (configs say -1 for it).
+        Shallower readouts are for studying what the latents hold (benchmarks/encoder_probe.py).
         """
         if not 0 <= layers <= self.arch.depth:
             raise ValueError(f"readout layers must be in [0, {self.arch.depth}] for {self.name}, got {layers}")
