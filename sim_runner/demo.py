@@ -271,7 +271,7 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
             server=url, out=bench_dir, scenes=cfg.scenes, weights=cfg.weights, episodes=episodes, seed=cfg.seed,
             clients=cfg.clients, settings=cfg.settings, scene_kwargs=(("image_size", cfg.image_size),), figures=cfg.figures,
             goals=cfg.goals, goal_data=tuple(heldout[s] for s in cfg.scenes) if cfg.goals == "episode" else (),
-            goal_steps=min(cfg.goal_steps, cfg.frames - 1),
+            goal_steps=cfg.goal_steps,
         )
         report = run_bench(bench)
         seconds["bench"] = time.perf_counter() - t2
@@ -340,7 +340,10 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         cfg.preset, cfg.episodes, cfg.frames, cfg.image_size = "tiny", 4, 3, 56
         cfg.epochs = 1
         cfg.bench_episodes = cfg.heldout_episodes = 2
+        cfg.goal_steps = min(cfg.goal_steps, cfg.frames - 1)
         cfg.settings = PlannerSettings(horizon=2, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=1)
+    if cfg.goals == "episode" and not 1 <= cfg.goal_steps <= cfg.frames - 1:
+        raise ValueError(f"--goal-steps {cfg.goal_steps} must be in [1, {cfg.frames - 1}] for episodes of --frames {cfg.frames}")
     return cfg
 
 
