@@ -12,6 +12,11 @@ same command after an interruption resumes: finished episodes are kept. A comman
 differs in what the data would be (scene, episodes, frames, image size, scene parameters,
 policy, seed) is refused rather than mixed in. Cloth episodes each get a fresh worker
 process, the only place a cloth replay is exact.
+
+An episode whose physics blows up (:class:`~sim_runner.scenes.SimulationDiverged`: soft
+bodies occasionally explode) is redrawn with a redraw seed derived from the collection seed,
+the index and the attempt, up to ``MAX_REDRAWS`` times; the file's ``seeds`` attribute holds
+the seed each episode was actually reset with, so replays and reachable goals stay exact.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from sim_runner.policy import PolicyConfig, RandomPolicy
-from sim_runner.scenes import SCENES, Scene, make_scene
+from sim_runner.scenes import SCENES, Scene, SimulationDiverged, make_scene
 from wmvae.data import DatasetError, DatasetSpec, DatasetWriter
 
 
@@ -67,11 +72,29 @@ class Episode:
     images: np.ndarray  # uint8 (T, H, W, 3)
     actions: np.ndarray  # float32 (T-1, 4), the executed (clipped) actions
     particles: np.ndarray  # float32 (T, P, 3)
+    seed: int  # the reset seed
 
 
-def episode_seed(seed: int, index: int) -> int:
-    """The reset seed of episode ``index`` of a collection seeded with ``seed``."""
-    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+@dataclass
+class Diverged:
+    """An attempt at episode ``index`` whose physics blew up (to be redrawn)."""
+
+    index: int
+    attempt: int
+    reason: str
+
+
+# How often a diverged episode is redrawn before the collection gives up on it.
+MAX_REDRAWS = 5
+
+
+def episode_seed(seed: int, index: int, attempt: int = 0) -> int:
+    """The reset seed of episode ``index`` of a collection seeded with ``seed``.
+
+    ``attempt`` > 0 gives the seed of the attempt-th redraw of a diverged episode.
+    """
+    entropy = [int(seed), int(index)] + ([int(attempt)] if attempt else [])
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 def run_episode(scene: Scene, index: int, seed: int, frames: int, policy: PolicyConfig) -> Episode:
@@ -88,7 +111,7 @@ def run_episode(scene: Scene, index: int, seed: int, frames: int, policy: Policy
         # rounding, so replaying the stored actions must run exactly the same pushes.
         obs, _, _, _, info = scene.step(np.asarray(act(), dtype=np.float32))
         images[t + 1], particles[t + 1], actions[t] = obs, info["particles"], info["action"]
-    return Episode(index, images, actions, particles)
+    return Episode(index, images, actions, particles, seed)
 
 
 # ---------------------------------------------------------------- worker processes
@@ -102,10 +125,14 @@ def _init_worker(scene: str, scene_params: dict, task: dict) -> None:
     _task = task
 
 
-def _work(item: tuple[int, int]) -> Episode:
-    index, seed = item
+def _work(item: tuple[int, int]) -> Episode | Diverged:
+    index, attempt = item
     assert _scene is not None
-    return run_episode(_scene, index, seed, _task["frames"], PolicyConfig(**_task["policy"]))
+    seed = episode_seed(_task["seed"], index, attempt)
+    try:
+        return run_episode(_scene, index, seed, _task["frames"], PolicyConfig(**_task["policy"]))
+    except SimulationDiverged as exc:
+        return Diverged(index, attempt, str(exc))
 
 
 # ---------------------------------------------------------------- collection
@@ -146,9 +173,9 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
     pending = writer.pending
     if len(pending) < cfg.episodes:
         print(f"resuming {writer.partial}: {cfg.episodes - len(pending)} of {cfg.episodes} episodes already written", file=sys.stderr)
-    task = {"frames": cfg.frames, "policy": asdict(policy)}
+    task = {"frames": cfg.frames, "policy": asdict(policy), "seed": cfg.seed}
     ctx = multiprocessing.get_context("spawn")
-    items = [(i, spec.seeds[i]) for i in pending]
+    items = [(i, 0) for i in pending]  # (episode index, attempt)
     pool = ctx.Pool(
         min(cfg.workers, len(items)) or 1,
         initializer=_init_worker,
@@ -158,12 +185,23 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
     written = 0
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
     try:
-        for ep in pool.imap_unordered(_work, items, chunksize=1):
-            writer.write_episode(ep.index, ep.images, ep.actions, ep.particles)
-            written += 1
-            bar.update(1)
-            if stop_after is not None and written >= stop_after and writer.pending:
-                return None
+        # Rounds: the episodes that diverged in one round are redrawn in the next, each in a
+        # task of its own (so a cloth redraw too runs first in a fresh process).
+        while items:
+            redraw = []
+            for ep in pool.imap_unordered(_work, items, chunksize=1):
+                if isinstance(ep, Diverged):
+                    if ep.attempt >= MAX_REDRAWS:
+                        raise RuntimeError(f"episode {ep.index} diverged in {ep.attempt + 1} draws; last: {ep.reason}")
+                    print(f"warning: episode {ep.index}: {ep.reason}; redrawing it", file=sys.stderr)
+                    redraw.append((ep.index, ep.attempt + 1))
+                    continue
+                writer.write_episode(ep.index, ep.images, ep.actions, ep.particles, seed=ep.seed)
+                written += 1
+                bar.update(1)
+                if stop_after is not None and written >= stop_after and writer.pending:
+                    return None
+            items = redraw
         pool.close()
         return writer.finalize()
     finally:

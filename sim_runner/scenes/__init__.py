@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from sim_runner.scenes.cloth import ClothConfig, ClothScene
-from sim_runner.scenes.base import CameraConfig, Goal, RigidScene, Scene, SceneConfig, Workspace, check_action
+from sim_runner.scenes.base import CameraConfig, Goal, RigidScene, Scene, SceneConfig, SimulationDiverged, Workspace, check_action
 from sim_runner.scenes.granular import GranularConfig, GranularScene
 from sim_runner.scenes.rope import RopeConfig, RopeScene
 
@@ -42,6 +42,7 @@ __all__ = [
     "RopeScene",
     "Scene",
     "SceneConfig",
+    "SimulationDiverged",
     "Workspace",
     "check_action",
     "make_scene",

@@ -36,6 +36,32 @@ import pybullet
 from sim_runner.metrics import chamfer_distance
 
 ACTION_DIM = 4
+# A particle this far below the table top has fallen through it; one this high has been flung.
+SUNK_BELOW_M = 0.02
+FLUNG_ABOVE_M = 0.5
+
+
+class SimulationDiverged(RuntimeError):
+    """The physics blew up: a particle left the table (fell through it, flew off) or is NaN.
+
+    Soft bodies in PyBullet occasionally explode; a frame taken after that is not a state of
+    the scene, and its Chamfer distances run to metres, so callers redo or drop the episode.
+    """
+
+
+def divergence(particles: np.ndarray, table_half_extent: float) -> str | None:
+    """Why ``particles`` (P, 3) metres are not a state of the scene, or None when they are."""
+    p = np.asarray(particles, dtype=np.float64)
+    if not np.all(np.isfinite(p)):
+        return "a particle position is not finite"
+    off = np.abs(p[:, :2]).max()
+    if off > table_half_extent:
+        return f"a particle is {off:.2f} m from the centre, off the table (half extent {table_half_extent} m)"
+    if p[:, 2].min() < -SUNK_BELOW_M:
+        return f"a particle fell through the table (z = {p[:, 2].min():.3f} m)"
+    if p[:, 2].max() > FLUNG_ABOVE_M:
+        return f"a particle was flung to z = {p[:, 2].max():.2f} m"
+    return None
 
 
 class Goal(NamedTuple):
@@ -237,6 +263,9 @@ class Scene:
         extra = self._execute(a)
         self._settle()
         particles = self.particles
+        why = divergence(particles, self.config.table_half_extent)
+        if why is not None:
+            raise SimulationDiverged(f"{self.name} (seed {self._seed}) diverged after action {np.round(a, 4).tolist()}: {why}")
         reward = 0.0 if self._goal is None else -chamfer_distance(particles, self._goal)
         info = {"particles": particles, "clipped": clipped, "action": a.astype(np.float32), **extra}
         return self.render(), reward, False, False, info

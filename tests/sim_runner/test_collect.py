@@ -88,6 +88,35 @@ def test_resume_after_interruption(tmp_path, reference):
     assert r.returncode == 2 and "already exists with other settings" in r.stderr
 
 
+def test_diverged_episodes_are_redrawn_and_their_seeds_recorded(tmp_path, capfd):
+    """A table of half extent 0.2 m makes some pushes sweep particles off it: with seed 1,
+    episode 0 diverges in its first draw and is redrawn once, episode 1 does not diverge."""
+    from sim_runner.collect import run_episode
+    from sim_runner.policy import PolicyConfig
+
+    small_table = {**PARAMS, "table_half_extent": 0.2}
+    out = tmp_path / "d.h5"
+    assert collect(config(out, seed=1, scene_params=small_table), progress=False) == out
+    err = capfd.readouterr().err
+    assert "episode 0: granular" in err and "off the table" in err and "redrawing it" in err
+    with open_dataset(out) as ds, make_scene("granular", image_size=48, **small_table) as scene:
+        np.testing.assert_array_equal(ds.seeds, [episode_seed(1, 0, attempt=1), episode_seed(1, 1)])
+        assert np.abs(ds.particles[..., :2]).max() <= 0.2
+        ep = run_episode(scene, 0, int(ds.seeds[0]), 3, PolicyConfig())  # the recorded seed replays the data
+        np.testing.assert_array_equal(ep.particles, ds.particles[0])
+
+
+def test_divergence_names_what_left_the_scene():
+    from sim_runner.scenes.base import divergence
+
+    ok = np.zeros((4, 3))
+    assert divergence(ok, 0.6) is None
+    assert "not finite" in divergence(np.where(np.eye(4, 3) > 0, np.nan, 0.0), 0.6)
+    assert "off the table" in divergence(ok + [0.7, 0, 0], 0.6)
+    assert "fell through" in divergence(ok + [0, 0, -0.5], 0.6)
+    assert "flung" in divergence(ok + [0, 0, 2.0], 0.6)
+
+
 def test_cli_rejects_bad_arguments(tmp_path):
     base = ["--scene", "granular", "--episodes", "1", "--out", str(tmp_path / "x.h5")]
     r = cli(*base, "--frames", "1")

@@ -14,8 +14,8 @@ name           type / shape                       meaning
 ============== ================================== ==========================================
 
 File attributes: ``schema_version`` (int), ``scene`` (str), ``params`` (JSON: the scene's
-config and the collection settings), ``seeds`` (int64 (E,): the reset seed of every
-episode), ``action_low`` / ``action_high`` (float32 (4,): the scene's action bounds, scene
+config and the collection settings), ``seeds`` (int64 (E,): the seed every
+episode was reset with; a redrawn episode's differs from the one ``spec`` planned), ``action_low`` / ``action_high`` (float32 (4,): the scene's action bounds, scene
 units), ``spec`` (JSON: what the file was created for; a resumed writer must match it) and
 ``complete`` (bool: every episode is written and the file was finalised).
 
@@ -194,8 +194,14 @@ class DatasetWriter:
         """Indices of the episodes still to write."""
         return [int(i) for i in np.flatnonzero(~self.done)]
 
-    def write_episode(self, index: int, images: np.ndarray, actions: np.ndarray, particles: np.ndarray) -> None:
-        """Store episode ``index``: images uint8 (T, H, W, 3), actions (T-1, 4), particles (T, P, 3)."""
+    def write_episode(
+        self, index: int, images: np.ndarray, actions: np.ndarray, particles: np.ndarray, seed: int | None = None
+    ) -> None:
+        """Store episode ``index``: images uint8 (T, H, W, 3), actions (T-1, 4), particles (T, P, 3).
+
+        ``seed``: the seed the episode was actually reset with, when it is not the planned
+        one of the spec (a redrawn episode); it replaces that entry of the ``seeds`` attribute.
+        """
         if self._file is None:
             raise RuntimeError("writer is closed or finished")
         s = self.spec
@@ -214,6 +220,10 @@ class DatasetWriter:
         f["images"][index] = np.asarray(images, dtype=np.uint8)
         f["actions"][index] = np.asarray(actions, dtype=np.float32)
         f["particles"][index] = np.asarray(particles, dtype=np.float32)
+        if seed is not None and int(seed) != int(f.attrs["seeds"][index]):
+            seeds = np.asarray(f.attrs["seeds"], dtype=np.int64)
+            seeds[index] = int(seed)
+            f.attrs["seeds"] = seeds
         f.flush()  # the data is on disk before its done flag is
         f["done"][index] = 1
         f.flush()
