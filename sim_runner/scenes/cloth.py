@@ -52,7 +52,10 @@ class ClothConfig(SceneConfig):
     damping_stiffness: float = 0.1
     friction: float = 2.0
     collision_margin: float = 0.004
-    self_collision: bool = True
+    # Off by default: with self-collision on, 21 of 100 random 4-action episodes blew up (nodes
+    # fell through the table or flew off); with it off, none of 124 (a folded cloth may then
+    # pass through itself, as PyBullet's self-collision lets it do anyway at times).
+    self_collision: bool = False
     spawn_height: float = 0.01  # the flat cloth is created this high and dropped onto the table
     layout_shift: float = 0.03  # the cloth's centre is U(-s, s) from the origin at reset
     layout_rotation: float = 45.0  # and its heading U(-r, r) degrees
