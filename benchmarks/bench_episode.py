@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sim_runner.bench import BenchConfig, quiet_http_logs, run_bench  # noqa: E402
+from wmvae.config import PRECISIONS  # noqa: E402
 from sim_runner.demo import serving  # noqa: E402
 from sim_runner.episode import PlannerSettings  # noqa: E402
 
@@ -85,7 +86,7 @@ def main() -> int:
     parser.add_argument("--budget", type=int, default=4)
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--server-threads", type=int, default=0, help="torch threads of the started server (0: its default)")
-    parser.add_argument("--server-precision", default="auto", choices=["auto", "float32", "bfloat16"],
+    parser.add_argument("--server-precision", default="auto", choices=PRECISIONS,
                         help="--precision of the started server")
     parser.add_argument("--out", type=Path, default=Path("bench_out/episode"))
     args = parser.parse_args()

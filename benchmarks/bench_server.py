@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from wmvae.config import PRECISIONS
+
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 600.0
 
@@ -286,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--novelty-weight", type=float, default=0.5, help="w of eq. 4 (0 skips the VAE during planning)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads of each server")
-    parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"], help="the servers' --precision")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS, help="the servers' --precision")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--images", action="store_true", help="send PNG images (encoded by the server) instead of latents")
     parser.add_argument("--json", type=Path, help="also write the results here")

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
+from wmvae.config import PRECISIONS
 
 log = logging.getLogger("server")
 
@@ -39,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds in-flight requests may take to finish on SIGTERM / Ctrl-C")
     parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="inference dtype of rollout and novelty (auto, the default: bfloat16 where the hardware "
                              "has it, AMX / AVX512-BF16 / CUDA, else float32; float32: the trained modules exactly)")
     parser.add_argument("--inference-chunk", type=int, default=256,

@@ -38,11 +38,10 @@ import numpy as np
 
 from client import PlannerClient
 from client.results import PlanResult
+from wmvae.data import ACTION_DIM
 
 log = logging.getLogger(__name__)
 
-ACTION_DIM = 4
-"""Numbers in one environment action: (x_start, y_start, x_end, y_end)."""
 CD_UNITS_PER_METRE = 1000.0
 """Tables and plots report the Chamfer distance in millimetres (scenes speak metres)."""
 

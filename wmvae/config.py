@@ -13,6 +13,8 @@ from typing import Any
 
 CONFIG_FORMAT_VERSION = 1
 ACTION_ENCODINGS = ("linear", "patch")
+# Matmul precisions of training and inference; "auto" is bfloat16 where the hardware has it.
+PRECISIONS = ("auto", "float32", "bfloat16")
 
 
 def doc(help_text: str, default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:

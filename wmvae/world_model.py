@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from wmvae import encoders
-from wmvae.config import WorldModelConfig
+from wmvae.config import PRECISIONS, WorldModelConfig
 from wmvae.models.decoder import ImageDecoder, to_uint8_images
 from wmvae.models.predictor import InferencePredictor, TransitionModel
 from wmvae.models.vae import NoveltyVAE
@@ -44,7 +44,6 @@ def encoder_from_config(config: WorldModelConfig, device: torch.device | str | N
 
 
 Precision = Literal["auto", "float32", "bfloat16"]
-PRECISIONS = ("auto", "float32", "bfloat16")
 
 
 def _cpu_flags() -> set[str]:
@@ -74,15 +73,23 @@ def fast_bf16_available(device: torch.device | str) -> bool:
     return bool(probe()) if probe is not None else False
 
 
-def resolve_precision(precision: "Precision | torch.dtype", device: torch.device | str) -> torch.dtype:
-    """'auto' -> bfloat16 where :func:`fast_bf16_available`, else float32; names and dtypes pass through."""
+def resolve_precision(
+    precision: "Precision | torch.dtype", device: torch.device | str, require_native: bool = False
+) -> torch.dtype:
+    """'auto' -> bfloat16 where :func:`fast_bf16_available`, else float32; names and dtypes pass through.
+
+    ``require_native``: refuse an explicit bfloat16 where it would be emulated (training, where
+    an emulated bf16 step is many times slower than float32).
+    """
     if isinstance(precision, torch.dtype):
         return precision
     if precision == "auto":
         return torch.bfloat16 if fast_bf16_available(device) else torch.float32
-    if precision in ("float32", "bfloat16"):
-        return getattr(torch, precision)
-    raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} or a torch dtype, got {precision!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} or a torch dtype, got {precision!r}")
+    if require_native and precision == "bfloat16" and not fast_bf16_available(device):
+        raise ValueError(f"precision=bfloat16 needs native bf16 on {device} (AMX / avx512_bf16 on a CPU); use float32")
+    return getattr(torch, precision)
 
 
 class WorldModel(nn.Module):

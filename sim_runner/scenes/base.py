@@ -34,8 +34,8 @@ import numpy as np
 import pybullet
 
 from sim_runner.metrics import chamfer_distance
+from wmvae.data import ACTION_DIM
 
-ACTION_DIM = 4
 # A particle this far below the table top has fallen through it; one this high has been flung.
 SUNK_BELOW_M = 0.02
 FLUNG_ABOVE_M = 0.5

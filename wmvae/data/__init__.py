@@ -1,6 +1,7 @@
 """The HDF5 data-set schema: :class:`DatasetWriter` for collection, :func:`open_dataset` for training."""
 
 from wmvae.data.dataset import (
+    ACTION_DIM,
     SCHEMA_VERSION,
     Dataset,
     DatasetError,
@@ -11,6 +12,7 @@ from wmvae.data.dataset import (
 )
 
 __all__ = [
+    "ACTION_DIM",
     "SCHEMA_VERSION",
     "Dataset",
     "DatasetError",

@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from wmvae.data.dataset import DatasetError, open_dataset
+from wmvae.data.dataset import ACTION_DIM, DatasetError, open_dataset
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,8 +41,8 @@ def _info(args: argparse.Namespace) -> int:
                 "particles": ds.num_particles,
                 "action_low": ds.action_low.tolist(),
                 "action_high": ds.action_high.tolist(),
-                "actions_min": acts.reshape(-1, 4).min(axis=0).tolist() if acts.size else [],
-                "actions_max": acts.reshape(-1, 4).max(axis=0).tolist() if acts.size else [],
+                "actions_min": acts.reshape(-1, ACTION_DIM).min(axis=0).tolist() if acts.size else [],
+                "actions_max": acts.reshape(-1, ACTION_DIM).max(axis=0).tolist() if acts.size else [],
                 "seeds": [int(ds.seeds[0]), int(ds.seeds[-1])],
                 "params": ds.params,
             }

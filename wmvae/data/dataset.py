@@ -41,6 +41,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 ACTION_DIM = 4
+"""Numbers in one environment action: (x_start, y_start, x_end, y_end), scene units (metres)."""
 PARTIAL_SUFFIX = ".partial"
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 
+from wmvae.config import PRECISIONS
 from wmvae.evaluation import EvalConfig, evaluate, summary_lines
 
 
@@ -23,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--candidates", type=int, default=d.candidates, help=f"actions ranked per transition (default {d.candidates})")
     parser.add_argument("--transitions", type=int, default=d.transitions, help=f"transitions ranked at most (default {d.transitions})")
     parser.add_argument("--strips", type=int, default=d.strips, help=f"episodes drawn as decoded strips (default {d.strips})")
-    parser.add_argument("--precision", choices=("float32", "bfloat16", "auto"), default=d.precision, help="predictor precision (default float32)")
+    parser.add_argument("--precision", choices=PRECISIONS, default=d.precision, help="predictor precision (default float32)")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the candidate actions and the bootstrap")
     parser.add_argument("--cache-dir", default="", help="latent cache directory (default: as wmvae train)")
 

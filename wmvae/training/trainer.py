@@ -57,7 +57,7 @@ from wmvae.training.windows import (
     step_actions,
     window_starts,
 )
-from wmvae.world_model import WorldModel, fast_bf16_available
+from wmvae.world_model import WorldModel, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -125,16 +125,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'float32' or 'bfloat16' for ``precision`` on ``device`` (auto: bf16 where native)."""
-    native = fast_bf16_available(device)
-    if precision == "auto":
-        return "bfloat16" if native else "float32"
-    if precision == "bfloat16" and not native:
-        raise ValueError(f"precision=bfloat16 needs native bf16 on {device} (AMX / avx512_bf16 on a CPU); use float32")
-    return precision
 
 
 def _warn_if_oversubscribed() -> None:
@@ -364,7 +354,7 @@ def train(
         torch.set_num_threads(tc.threads)
     _warn_if_oversubscribed()
     device = resolve_device(tc.device)
-    precision = resolve_precision(tc.precision, device)
+    precision = str(resolve_precision(tc.precision, device, require_native=True)).removeprefix("torch.")
     with open_training_data(data_path) as data:
         # A deep copy with the data's scene and action size; from_dict re-validates it.
         config = WorldModelConfig.from_dict({**config.to_dict(), "scene": data.scene, "action_dim": int(data.actions.shape[-1])})
