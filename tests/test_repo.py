@@ -29,3 +29,15 @@ def test_core_package_imports_neither_fastapi_nor_grpc():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_core_package_imports_no_other_project_package():
+    """wmvae/ is the bottom layer: no import of sim_runner, server or client, lazy ones included."""
+    import ast
+
+    bad = []
+    for path in sorted((ROOT / "wmvae").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n.split(".")[0] in ("sim_runner", "server", "client")]
+    assert not bad, bad

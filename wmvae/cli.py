@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.cli", "serve /plan, /rollout and /novelty over HTTP and gRPC"),
     "bench": ("sim_runner.bench", "run MPC episodes against a server for every (scene, w): the paper's tables"),
     "demo": ("sim_runner.demo", "the main job end to end, offline: collect, train, serve, benchmark"),
-    "quickstart": ("wmvae.quickstart", "build an untrained world model, encode an image, roll out random actions"),
+    "quickstart": ("sim_runner.quickstart", "build an untrained world model, encode an image, roll out random actions"),
 }
 
 

@@ -1,5 +1,6 @@
 """The learning-rate schedule, the encoder's readout depth and the presets' predictor choices."""
 
+import dataclasses
 import math
 
 import pytest
@@ -49,3 +50,10 @@ def test_presets_keep_dinowm_available():
     assert not world_model_preset("paper").predictor.predict_delta
     assert world_model_preset("cpu").predictor.action_encoding == "linear"
     assert train_preset("cpu").lr_schedule == "cosine" and train_preset("cpu-dinowm").lr_schedule == "constant"
+
+
+def test_a_recorded_train_config_drops_retired_fields_and_refuses_set_ones():
+    recorded = {**dataclasses.asdict(TrainConfig(epochs=3)), "novelty_other_scene": "", "novelty_scene_frames": 32}
+    assert TrainConfig.from_dict(recorded).epochs == 3
+    with pytest.raises(ValueError, match="--novelty-other-data"):
+        TrainConfig.from_dict({**recorded, "novelty_other_scene": "rope"})

@@ -54,7 +54,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[str, WorldModelConfig, 
     if args.preset is None and info is not None:
         preset = info.get("preset", "")
         config = WorldModelConfig.from_dict(info["world_model"])
-        train_cfg = TrainConfig(**info["train"])
+        train_cfg = TrainConfig.from_dict(info["train"])
     else:
         preset = args.preset or DEFAULT_PRESET
         config = world_model_preset(preset, scene="granular")

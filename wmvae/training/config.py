@@ -71,20 +71,28 @@ class TrainConfig:
     novelty_ood_high: float = doc("largest |normalised action| per dimension of the out-of-distribution probe", 10.0)
     novelty_samples: int = doc("at most this many latents per group in the novelty report", 256)
     novelty_other_data: str = doc(
-        "HDF5 data set of another scene for the novelty report's other-scene group (empty: see "
-        "novelty_other_scene)",
+        "HDF5 data set of another scene for the novelty report's other-scene group, e.g. made with "
+        "'wmvae collect --scene rope --episodes 8 --frames 2' (empty: synthetic images derived from "
+        "the validation frames: colour-inverted, patch-shuffled and noise)",
         "",
     )
-    novelty_other_scene: str = doc(
-        "sim_runner scene (e.g. rope) whose reset frames form the other-scene group when no "
-        "novelty_other_data is given (needs pybullet; empty: synthetic images derived from the "
-        "validation frames: colour-inverted, patch-shuffled and noise)",
-        "",
-    )
-    novelty_scene_frames: int = doc("frames rendered (one reset each) for novelty_other_scene", 32)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        """The config recorded in a run directory; fields that were since retired are dropped
+        (and refused where they were set, with what replaces them)."""
+        values = dict(values)
+        if values.pop("novelty_other_scene", ""):
+            raise ValueError(
+                "this run was trained with novelty_other_scene, which training no longer renders itself: collect "
+                "frames of that scene ('wmvae collect --scene NAME --episodes 8 --frames 2 --out F.h5') and pass "
+                "--novelty-other-data F.h5"
+            )
+        values.pop("novelty_scene_frames", None)
+        return cls(**values)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts", "novelty_scene_frames"):
+        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr_schedule not in LR_SCHEDULES:

@@ -9,9 +9,8 @@ the training data and high elsewhere, so that adding ``w * sum L_r`` to the plan
     predicted_ood   one-step predictions from the same frames under out-of-distribution actions:
                     each normalised action dimension +-U(low, high) (default 5 to 10 training
                     standard deviations), far outside the training action range
-    other_scene     encoded frames of another scene: a given data set (``--novelty-other-data``),
-                    frames rendered by a sim_runner scene (``--novelty-other-scene rope``), or
-                    else synthetic images made from the validation frames (a third each:
+    other_scene     encoded frames of another scene: a given data set (``--novelty-other-data``,
+                    e.g. a few episodes of ``wmvae collect --scene rope``), or else synthetic images made from the validation frames (a third each:
                     colour-inverted, shuffled on the encoder's patch grid, and uniform noise)
 
 and reports AUROC(validation vs predicted_ood) and AUROC(validation vs other_scene): the

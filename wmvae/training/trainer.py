@@ -641,13 +641,6 @@ def _novelty_report(
             imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
             other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
         kinds = None
-    elif tc.novelty_other_scene:
-        imgs = _render_scene(tc.novelty_other_scene, min(k, tc.novelty_scene_frames), tc.seed)
-        other_info = {
-            "other_scene_source": f"sim_runner scene {tc.novelty_other_scene!r}: {len(imgs)} frames after reset",
-            "other_scene_name": tc.novelty_other_scene,
-        }
-        kinds = None
     else:
         # No second scene given: images no training frame looks like, made from validation frames.
         e_of = split.val[val_sel // frames]
@@ -696,16 +689,6 @@ def _novelty_report(
     if kinds is not None:
         info["other_scene_kinds"] = kinds
     return novelty_mod.write_report(run.run_dir, groups, info)
-
-
-def _render_scene(name: str, frames: int, seed: int) -> np.ndarray:
-    """uint8 (frames, H, W, 3): the first observation of ``frames`` resets of sim_runner scene ``name``."""
-    try:
-        from sim_runner.scenes import make_scene
-    except ImportError as exc:
-        raise ValueError(f"novelty_other_scene={name!r} needs sim_runner and pybullet: {exc}") from exc
-    with make_scene(name) as scene:
-        return np.stack([scene.reset(seed=seed * 1000 + i)[0] for i in range(frames)])
 
 
 def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device: torch.device) -> None:

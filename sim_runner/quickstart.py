@@ -12,6 +12,7 @@ import time
 
 import torch
 
+from sim_runner.scenes import make_scene
 from wmvae.presets import PRESETS, world_model_preset
 from wmvae.world_model import WorldModel
 
@@ -25,8 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim_runner.scenes import make_scene
-
     if args.steps < 1 or args.samples < 1:
         raise ValueError(f"--steps and --samples must be >= 1, got {args.steps} and {args.samples}")
     torch.manual_seed(args.seed)
