@@ -73,10 +73,6 @@ class PlannerSettings:
         if self.actions_per_plan > self.horizon:
             raise ValueError(f"actions_per_plan ({self.actions_per_plan}) must be <= horizon ({self.horizon})")
 
-    @property
-    def plans_per_episode(self) -> int:
-        return -(-self.budget // self.actions_per_plan)
-
 
 GOAL_MODES = ("teleport", "episode")
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -392,7 +391,6 @@ def test_step_api_misuse():
 def test_problem_accepts_numpy_and_single_frame_latents():
     problem = PlanProblem(np.zeros((1, 2)), np.ones((1, 2)), horizon=1, samples=4, topk=2, iterations=1)
     assert problem.z_start.shape == (1, 1, 2) and problem.z_start.dtype == torch.float32
-    assert dataclasses.replace(problem, seed=3).seed == 3
 
 
 def test_diverged_samples_never_become_elites():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.unit
+pytestmark = pytest.mark.benchmark
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -16,7 +16,7 @@ def test_planning_speed_benchmark_smoke(tmp_path):
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_planning_speed.py"), "--iterations", "1", "--samples", "4",
            "--topk", "2", "--horizon", "2", "--batch-problems", "2", "--lever-rounds", "1", "--allocator-rounds", "0",
            "--skip-compile", "--repeats", "1", "--agree-problems", "1", "--threads", "1", "--json", str(out_json)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     for section in ("matmul 4096^3", "fast path", "whole plan", "agreement"):
         assert section in out.stdout

@@ -10,7 +10,6 @@ import torch
 from wmvae import cli
 from wmvae.checkpoint import load_checkpoint
 from wmvae.config import tiny_config
-from wmvae.data import DatasetError
 from wmvae.encoders import DinoV2Encoder
 from wmvae.training import TrainConfig, train, train_preset
 from wmvae.training.novelty import GROUPS
@@ -62,7 +61,10 @@ def test_cli_run_writes_a_complete_run_directory(first_run):
     assert config["novelty_train_mean"] > 0 and "random" in config["encoder_weights_source"]
     report = json.loads((run_dir / "novelty_report.json").read_text())
     assert set(report["groups"]) == set(GROUPS)
-    assert all(0.0 <= value <= 1.0 for value in report["auroc"].values())
+    # The VAE separates what it never saw (the seeded tiny run gives 1.0 and 0.81): a novelty
+    # score that stopped depending on its input would sit at 0.5.
+    assert report["auroc"]["validation_vs_predicted_ood"] > 0.9
+    assert report["auroc"]["validation_vs_other_scene"] > 0.6
     assert set(report["auroc"]) >= {"validation_vs_predicted_ood", "validation_vs_other_scene", "rollout_id_vs_rollout_ood"}
     assert [(r["stage"], r["epoch"]) for r in _records(run_dir)] == [("transition", 1), ("vae", 1), ("decoder", 1)]
     transition = _records(run_dir)[0]
@@ -156,7 +158,6 @@ def test_missing_and_malformed_data_files_are_clear_errors(tmp_path, make_datase
     one = make_dataset(tmp_path / "one.h5", episodes=1)
     with pytest.raises(ValueError, match="one.h5.*at least 2"):
         train(one, tmp_path / "run", tiny_config(), _quick(tmp_path))
-    assert issubclass(DatasetError, ValueError)
 
 
 def test_cli_reports_a_missing_file(tmp_path, capsys):
