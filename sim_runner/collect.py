@@ -97,7 +97,7 @@ def episode_seed(seed: int, index: int, attempt: int = 0) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
-def run_episode(scene: Scene, index: int, seed: int, frames: int, policy: PolicyConfig) -> Episode:
+def record_episode(scene: Scene, index: int, seed: int, frames: int, policy: PolicyConfig) -> Episode:
     """Reset ``scene`` with ``seed`` and run ``frames - 1`` random actions."""
     obs, info = scene.reset(seed)
     rng = np.random.default_rng([seed, 1])  # the policy's stream, apart from the layout's
@@ -130,7 +130,7 @@ def _work(item: tuple[int, int]) -> Episode | Diverged:
     assert _scene is not None
     seed = episode_seed(_task["seed"], index, attempt)
     try:
-        return run_episode(_scene, index, seed, _task["frames"], PolicyConfig(**_task["policy"]))
+        return record_episode(_scene, index, seed, _task["frames"], PolicyConfig(**_task["policy"]))
     except SimulationDiverged as exc:
         return Diverged(index, attempt, str(exc))
 

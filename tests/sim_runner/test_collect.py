@@ -56,11 +56,11 @@ def test_tiny_collection(reference):
 
 def test_episodes_match_a_direct_run(reference):
     """The data of episode i is what the scene produces from its seed: nothing depends on W."""
-    from sim_runner.collect import run_episode
+    from sim_runner.collect import record_episode
     from sim_runner.policy import PolicyConfig
 
     with make_scene("granular", image_size=48, **PARAMS) as scene, open_dataset(reference) as ds:
-        ep = run_episode(scene, 1, int(ds.seeds[1]), 3, PolicyConfig())
+        ep = record_episode(scene, 1, int(ds.seeds[1]), 3, PolicyConfig())
         np.testing.assert_array_equal(ep.particles, ds.particles[1])
         np.testing.assert_array_equal(ep.actions, ds.actions[1])
         np.testing.assert_array_equal(ep.images, ds.episode_images(1))
@@ -91,7 +91,7 @@ def test_resume_after_interruption(tmp_path, reference):
 def test_diverged_episodes_are_redrawn_and_their_seeds_recorded(tmp_path, capfd):
     """A table of half extent 0.2 m makes some pushes sweep particles off it: with seed 1,
     episode 0 diverges in its first draw and is redrawn once, episode 1 does not diverge."""
-    from sim_runner.collect import run_episode
+    from sim_runner.collect import record_episode
     from sim_runner.policy import PolicyConfig
 
     small_table = {**PARAMS, "table_half_extent": 0.2}
@@ -102,7 +102,7 @@ def test_diverged_episodes_are_redrawn_and_their_seeds_recorded(tmp_path, capfd)
     with open_dataset(out) as ds, make_scene("granular", image_size=48, **small_table) as scene:
         np.testing.assert_array_equal(ds.seeds, [episode_seed(1, 0, attempt=1), episode_seed(1, 1)])
         assert np.abs(ds.particles[..., :2]).max() <= 0.2
-        ep = run_episode(scene, 0, int(ds.seeds[0]), 3, PolicyConfig())  # the recorded seed replays the data
+        ep = record_episode(scene, 0, int(ds.seeds[0]), 3, PolicyConfig())  # the recorded seed replays the data
         np.testing.assert_array_equal(ep.particles, ds.particles[0])
 
 
