@@ -13,8 +13,8 @@ from wmvae.config import tiny_config
 from wmvae.encoders import DinoV2Encoder
 from wmvae.training import TrainConfig, train, train_preset
 from wmvae.training.novelty import GROUPS
-from wmvae.training.trainer import decoder_loss, transition_loss
-from wmvae.training.windows import gather_windows, window_starts
+from wmvae.training.trainer import decoder_loss, rollout_loss, transition_loss
+from wmvae.training.windows import gather_rollouts, gather_windows, window_starts
 from wmvae.world_model import WorldModel
 
 pytestmark = pytest.mark.unit
@@ -122,8 +122,10 @@ def test_a_few_steps_lower_the_losses(tiny_h5):
     targets_u8 = torch.as_tensor(images.reshape(e * t, *images.shape[2:])).permute(0, 3, 1, 2).contiguous()
     flat = latents.reshape(e * t, *model.latent_shape)
     model.vae.set_input_stats(flat)
+    roll = gather_rollouts(latents, actions, window_starts(np.arange(e), t, 1, 1, extra_steps=1), 1, 1, 2)
     checks = [
         (model.transition, lambda: transition_loss(model.transition, z, a, target), 1e-3),
+        (model.transition, lambda: rollout_loss(model.transition, *roll), 1e-3),
         (model.vae, lambda: model.vae.loss(flat)["loss"], 1e-2),
         (model.decoder, lambda: decoder_loss(model.decoder, flat, targets_u8), 3e-3),
     ]
@@ -145,6 +147,29 @@ def _quick(tmp_path) -> TrainConfig:
     cfg.progress = False
     cfg.cache_dir = str(tmp_path / "latents")
     return cfg
+
+
+def test_the_one_step_rollout_loss_is_teacher_forcing(tiny_h5):
+    torch.manual_seed(0)
+    model = WorldModel.build(tiny_config()).eval()  # no dropout: the two passes must match
+    assert model.config.history == 1
+    latents = torch.randn(2, 4, *model.latent_shape)
+    actions = torch.randn(2, 3, model.step_action_dim)
+    idx = window_starts(np.arange(2), 4, 1, 1)
+    torch.testing.assert_close(
+        rollout_loss(model.transition, *gather_rollouts(latents, actions, idx, 1, 1, 1)),
+        transition_loss(model.transition, *gather_windows(latents, actions, idx, 1, 1)),
+    )
+
+
+def test_a_multi_step_loss_trains_and_refuses_more_steps_than_the_episodes_hold(tmp_path, tiny_h5):
+    cfg = _quick(tmp_path)
+    cfg.epochs, cfg.vae_epochs, cfg.decoder_epochs, cfg.rollout_loss_steps = 1, 1, 1, 3
+    result = train(tiny_h5, tmp_path / "k3", tiny_config(), cfg)
+    assert np.isfinite(_records(result.run_dir)[0]["train_loss"])
+    cfg.rollout_loss_steps = 4  # 4-frame episodes hold 3 model steps after one history frame
+    with pytest.raises(ValueError, match="rollout_loss_steps=4"):
+        train(tiny_h5, tmp_path / "k4", tiny_config(), cfg)
 
 
 def test_missing_and_malformed_data_files_are_clear_errors(tmp_path, make_dataset):

@@ -51,6 +51,12 @@ class TrainConfig:
     grad_clip: float = doc("clip the gradient norm of every step to this (0: no clipping, as DINO-WM)", 0.0)
     val_fraction: float = doc("fraction of episodes held out for validation (at least one episode)", 0.1)
     rollout_horizon: int = doc("model steps of the open-loop validation rollout (cut to what the episodes allow)", 5)
+    rollout_loss_steps: int = doc(
+        "K: model steps of the transition loss. 1 is DINO-WM's one-step teacher forcing; K > 1 rolls the "
+        "predictor out open-loop for K steps from the true history (each step from its own previous "
+        "prediction, as the planner does) and averages the MSE over the K steps",
+        1,
+    )
     precision: str = doc(
         "matmul precision of training: float32, bfloat16 (autocast; on a CPU only with AMX/avx512_bf16), "
         "or auto (bfloat16 where the device runs it natively, else float32)",
@@ -92,7 +98,7 @@ class TrainConfig:
         return cls(**values)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "rollout_horizon", "encode_batch_size", "novelty_samples", "val_rollouts"):
+        for name in ("epochs", "batch_size", "rollout_horizon", "rollout_loss_steps", "encode_batch_size", "novelty_samples", "val_rollouts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr_schedule not in LR_SCHEDULES:

@@ -449,7 +449,13 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
     model, tc, cfg = run.model, run.tc, run.model.config
     h, f = cfg.history, cfg.frameskip
     frames = latents.shape[1]
-    train_idx = window_starts(split.train, frames, h, f)
+    loss_steps = tc.rollout_loss_steps
+    if loss_steps > max_rollout_steps(frames, h, f):
+        raise ValueError(
+            f"rollout_loss_steps={loss_steps} needs episodes of more than {frames} frames "
+            f"(at most {max_rollout_steps(frames, h, f)} model steps fit after {h} history frames)"
+        )
+    train_idx = window_starts(split.train, frames, h, f, extra_steps=loss_steps - 1)
     val_idx = window_starts(split.val, frames, h, f)
     horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
     roll_idx = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
@@ -457,8 +463,11 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
     transition = model.transition
 
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        z, a, target = gather_windows(latents, acts, train_idx[idx.numpy()], h, f)
-        return {"loss": transition_loss(transition, z, a, target)}
+        if loss_steps == 1:
+            z, a, target = gather_windows(latents, acts, train_idx[idx.numpy()], h, f)
+            return {"loss": transition_loss(transition, z, a, target)}
+        zh, past, a, target = gather_rollouts(latents, acts, train_idx[idx.numpy()], h, f, loss_steps)
+        return {"loss": rollout_loss(transition, zh, past, a, target)}
 
     def validate() -> dict[str, Any]:
         def one_step(s: slice) -> torch.Tensor:
@@ -543,6 +552,15 @@ def transition_loss(transition: torch.nn.Module, z: torch.Tensor, actions: torch
     not predicted); the target is detached, as the encoder is frozen.
     """
     return F.mse_loss(transition(z, actions).float(), target.detach().float())
+
+
+def rollout_loss(
+    transition: torch.nn.Module, z_history: torch.Tensor, past_actions: torch.Tensor, actions: torch.Tensor, target: torch.Tensor
+) -> torch.Tensor:
+    """Open-loop K-step loss: history (B, H, N, D), past actions (B, H-1, A), actions (B, K, A),
+    targets (B, K, N, D). Gradients flow through the fed-back predictions, so the model learns
+    to correct the drift of its own rollouts, which is what the planner scores."""
+    return F.mse_loss(transition.rollout(z_history, actions, past_actions).float(), target.detach().float())
 
 
 def decoder_loss(decoder: torch.nn.Module, z: torch.Tensor, images_u8: torch.Tensor) -> torch.Tensor:
