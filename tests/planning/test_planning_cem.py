@@ -204,6 +204,31 @@ def test_one_rollout_and_one_novelty_call_per_iteration_for_all_problems():
     assert model.novelty_calls == 4 + 2
 
 
+@pytest.mark.parametrize("chunk", [1, 7, 16, 40])
+def test_chunked_steps_give_the_same_plans_with_calls_of_at_most_chunk_rows(chunk):
+    """Rows are rolled out and costed a chunk at a time (chunks cross problem boundaries):
+    the plans, best latents included, are those of one call over every row."""
+    model = _slot_toy()
+    model.novelty_fn = nearest_neighbour_novelty(torch.randn(20, 6, generator=torch.Generator().manual_seed(0)))
+    problems = _mixed_problems(model)
+    whole = CEMPlanner(model).plan(problems)
+    model.rollout_rows.clear()
+    chunked = CEMPlanner(model, chunk=chunk).plan(problems)
+    assert max(model.rollout_rows) <= chunk
+    for a, b in zip(whole, chunked):
+        _assert_same_plan(a, b)
+        torch.testing.assert_close(a.predicted_latents, b.predicted_latents, rtol=0, atol=0)
+
+
+def test_the_chunk_defaults_to_the_models_inference_chunk():
+    model = _slot_toy()
+    model.inference_chunk = 5
+    CEMPlanner(model).plan([PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=12, topk=2, iterations=2)])
+    assert model.rollout_rows == [5, 5, 2] * 2
+    with pytest.raises(ValueError, match="chunk"):
+        CEMPlanner(model, chunk=0)
+
+
 def test_unweighted_problems_skip_the_novelty_call_and_fused_models_are_used():
     model = _slot_toy()
     planner = CEMPlanner(model)

@@ -12,7 +12,8 @@ One CEM iteration of a problem (Algorithm 1, after DINO-WM):
 
 Batching. :meth:`CEMPlanner.step` advances any number of :class:`PlanState` objects by one
 iteration with ONE batched ``rollout`` and ONE batched ``novelty`` call over the samples of
-all of them. Problems may differ in horizon, samples and top-k: they are stacked padded to
+all of them (one per chunk of ``chunk`` rows when set: each chunk's predicted latents are
+costed and dropped before the next chunk runs, see :mod:`wmvae.planning.chunk_costs`). Problems may differ in horizon, samples and top-k: they are stacked padded to
 the largest of each (shorter trajectories are padded with the prior mean 0 after their
 horizon; the world model is causal, so padding after step T never changes z_1..z_T; the
 padded steps are masked out of the novelty sum and each problem's goal cost is read at its
@@ -42,6 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wmvae.planning.chunk_costs import ChunkCosts
 from wmvae.planning.problem import (
     STOP_CANCELLED,
     STOP_ITERATIONS,
@@ -208,6 +210,10 @@ class CEMPlanner:
             of one call padded to the longest horizon.
         profile: synchronise CUDA around the world-model calls so that :attr:`stats` splits
             time exactly (costs a little throughput).
+        chunk: at most this many trajectories per world-model call; the predicted latents
+            of one chunk are costed and dropped before the next is rolled out, so a step's
+            memory grows with the chunk, not with the samples. None: the model's
+            ``inference_chunk`` where it has one, else all rows in one call.
 
     On CPU the constructor calls :func:`wmvae.runtime.retain_freed_memory` (process-wide;
     ``WMVAE_MALLOC_TUNING=0`` opts out): without it a CEM iteration spends 10 to 25 percent
@@ -221,11 +227,15 @@ class CEMPlanner:
         device: torch.device | str | None = None,
         group_by_horizon: bool = False,
         profile: bool = False,
+        chunk: int | None = None,
     ) -> None:
+        if chunk is not None and chunk < 1:
+            raise ValueError(f"chunk must be >= 1 or None, got {chunk}")
         self.model = model
         self.device = torch.device(device) if device is not None else torch.device(model.device)
         self.group_by_horizon = group_by_horizon
         self.profile = profile
+        self.chunk = chunk
         self.stats = PlannerStats()
         self._fused = callable(getattr(model, "rollout_with_novelty", None))
         self._cost_dtype = _cost_dtype(self.device)
@@ -344,6 +354,11 @@ class CEMPlanner:
             raise ValueError("action bounds must be ordered (low <= high) and not NaN")
         return out[0], out[1]
 
+    def _chunk_rows(self, rows: int) -> int:
+        """Rows per world-model call in a step of ``rows`` trajectories."""
+        chunk = self.chunk if self.chunk is not None else getattr(self.model, "inference_chunk", None)
+        return max(1, min(rows, int(chunk))) if chunk else max(1, rows)
+
     def _sync(self) -> None:
         if self.profile and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -399,45 +414,28 @@ class CEMPlanner:
             step_valid = torch.arange(t_max, device=dev)[None, :] < t_t[:, None]  # (P, T_max)
             cand = cand * step_valid[:, None, :, None]  # padded steps: the prior mean 0
 
-        # 2. One batched rollout and one batched novelty call over all real samples.
+        # 2.-3. Roll out all real samples in chunks of rows and cost them (eq. 4) chunk by
+        # chunk: only (B,) costs, (B, T) novelty and each problem's best latents outlive a
+        # chunk, never the (B, T, N, D) predictions of every sample.
         if same_s:
             flat = cand.reshape(p_count * s_max, t_max, a)
         else:
             sample_valid = torch.arange(s_max, device=dev)[None, :] < s_t[:, None]  # (P, S_max)
             flat = cand[sample_valid]  # (B, T_max, A), problem-major
-        row_problem = torch.repeat_interleave(torch.arange(p_count, device=dev), s_t)  # (B,)
-        z_start = torch.stack([s._z_start for s in states])  # (P, H, N, D)
-        if same_s:  # (B, H, N, D): each problem's history repeated for its samples
-            z_hist = z_start[:, None].expand(-1, s_max, *z_start.shape[1:]).reshape(-1, *z_start.shape[1:])
-        else:
-            z_hist = z_start[row_problem]
+        rows = flat.shape[0]
         weights = [s.problem.novelty_weight for s in states]
         need_novelty = any(w > 0 for w in weights)
-        z_pred, novelty = self._evaluate(z_hist, flat, need_novelty)
-        rows = z_pred.shape[0]
-
-        # 3. Cost (eq. 4): L_g = MSE(z_T, z_goal) at each problem's own last step ...
-        row_t = t_t[row_problem]
-        z_last = z_pred[:, -1] if same_t else z_pred[torch.arange(rows, device=dev), row_t - 1]  # (B, N, D)
-        z_goal = torch.stack([s._z_goal for s in states])  # (P, N, D)
-        if same_s:  # broadcast each goal over its samples rather than copying it B times
-            diff = z_last.view(p_count, s_max, *z_last.shape[1:]) - z_goal[:, None]
-        else:
-            diff = z_last - z_goal[row_problem]
-        goal_cost = diff.square().mean(dim=(-2, -1), dtype=cd).reshape(rows)  # (B,)
-        # ... + w * sum_t L_r(z_t) over every predicted latent z_1..z_T.
-        if novelty is not None:
-            nov = novelty.to(cd)
-            if not same_t:
-                nov = torch.where(torch.arange(t_max, device=dev)[None, :] < row_t[:, None], nov, 0.0)
-            w_row = torch.tensor([w / s._novelty_scale for w, s in zip(weights, states)], dtype=cd, device=dev)[row_problem]
-            # where(): a problem with w = 0 ignores the novelty even if it is inf or NaN.
-            novelty_cost = torch.where(w_row > 0, w_row * nov.sum(dim=1), 0.0)
-        else:
-            novelty_cost = torch.zeros_like(goal_cost)
-        total = goal_cost + novelty_cost
-        # A diverged rollout (NaN) must never become an elite.
-        total = torch.nan_to_num(total, nan=math.inf)
+        costs_of = ChunkCosts(
+            torch.stack([s._z_start for s in states]), torch.stack([s._z_goal for s in states]), s_list, t_t,
+            [w / s._novelty_scale for w, s in zip(weights, states)], need_novelty, cd,
+        )
+        chunk = self._chunk_rows(rows)
+        for r0 in range(0, rows, chunk):
+            r1 = min(rows, r0 + chunk)
+            z_chunk, nov_chunk = self._evaluate(costs_of.history(r0, r1), flat[r0:r1], need_novelty)
+            costs_of.add(r0, z_chunk, nov_chunk)
+            del z_chunk, nov_chunk  # before the next chunk's rollout allocates its own
+        goal_cost, novelty, novelty_cost, total = costs_of.goal, costs_of.novelty, costs_of.novelty_cost, costs_of.total
 
         # 4. Elites: stable sort (ties by sample index), per problem, padded samples at +inf.
         if same_s:
@@ -466,7 +464,7 @@ class CEMPlanner:
         offsets = torch.cumsum(s_t, 0) - s_t
         best_rows = offsets + best
         best_actions = cand[torch.arange(p_count, device=dev), best]  # (P, T_max, A)
-        best_latents = z_pred[best_rows]  # (P, T_max, N, D)
+        best_latents = costs_of.best_latents  # (P, T_max, N, D), the rows ``best`` points at
         best_novelty = novelty[best_rows] if novelty is not None else None  # (P, T_max)
         best_cost_l = costs.gather(1, best[:, None])[:, 0].tolist()
         best_goal_l = goal_cost[best_rows].tolist()
