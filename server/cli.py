@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
 
 log = logging.getLogger("server")
@@ -45,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inference-chunk", type=int, default=256,
                         help="most trajectories per world-model call inside a batch (bounds activation memory; "
                              "0: the whole batch in one call)")
+    parser.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
+                        help="memory the request work may use on top of the loaded models, e.g. 8GiB (default: half of "
+                             "the memory available once the models are loaded); plans that cannot fit it get "
+                             "422 / INVALID_ARGUMENT, and plans are admitted only while their estimates fit it")
     parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
@@ -106,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     limits = Limits(max_horizon=args.max_horizon, max_iterations=args.max_iterations)
     engine_settings = EngineSettings(
-        max_batch_samples=args.max_batch_samples, max_queue=args.max_queue, batching=not args.no_batching, limits=limits
+        max_batch_samples=args.max_batch_samples, max_queue=args.max_queue, batching=not args.no_batching, limits=limits,
+        memory_budget_bytes=getattr(args, "memory_budget", None),
     )
     settings = ServerSettings(
         host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
@@ -121,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
             getattr(args, "precision", "auto"), chunk=getattr(args, "inference_chunk", 0) or None
         ))
     engine = Engine(models, engine_settings).start()
+    log.info("memory budget %.2f GiB (%.2f GiB for plans after the decode reserve)",
+             engine.memory_budget / 2**30, engine.plan_memory_budget / 2**30)
     if args.no_warmup:
         engine.mark_ready()
     else:

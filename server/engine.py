@@ -43,6 +43,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
+from server import admission
+from server.budget import Estimate, MemoryEstimator, ModelShape, default_memory_budget
 from server.codec import Observation, check_count, check_matrix, decode_image, encode_png
 from server.errors import (
     Cancelled,
@@ -56,6 +58,7 @@ from server.errors import (
 from server.metrics import Metrics
 from server.settings import EngineSettings
 from wmvae.planning import CEMPlanner, Plan, PlanProblem, PlanState
+from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
 log = logging.getLogger(__name__)
@@ -68,6 +71,8 @@ DEFAULT_ITERATIONS = 30
 MAX_SEED = 2**63 - 1
 # How long an idle worker sleeps before it looks at its state again (it is woken on work).
 IDLE_WAIT_S = 0.5
+# Idle this long after work, the worker returns freed memory to the system.
+TRIM_AFTER_IDLE_S = 1.0
 
 
 # --- requests and answers (transport-free) -------------------------------------------------
@@ -208,9 +213,19 @@ class _PlanJob:
     deadline: float
     """perf_counter() after which the plan is ended with DEADLINE_EXCEEDED (inf: none)."""
     queued_at: float
+    estimate: Estimate = Estimate(0, 0)
+    """Memory the plan needs once admitted (:mod:`server.budget`)."""
     admitted_at: float = 0.0
     encode_s: float = 0.0
     state: PlanState | None = None
+
+    @property
+    def units(self) -> int:
+        """Cost of one CEM step of this plan (:func:`server.admission.plan_units`)."""
+        return admission.plan_units(self.samples, self.inp.horizon)
+
+    def iterations_left(self) -> int:
+        return self.inp.iterations - (self.state.iteration if self.state is not None else 0)
 
 
 @dataclass(eq=False)
@@ -258,6 +273,21 @@ class Engine:
         self._stop = False
         self._ready = False
         self._plan_seconds_ewma = 1.0
+        self.memory_budget = self.settings.memory_budget_bytes or default_memory_budget()
+        # Image decoding happens outside the engine, bounded by the decode pool: kept apart.
+        self.plan_memory_budget = self.memory_budget - self.settings.decode_reserve_bytes()
+        if self.plan_memory_budget <= 0:
+            raise ValueError(
+                f"the memory budget ({self.memory_budget} bytes) does not cover image decoding "
+                f"({self.settings.decode_reserve_bytes()} bytes): raise it or lower max_image_pixels"
+            )
+        self.estimators = {
+            name: MemoryEstimator(ModelShape.of(m), getattr(m, "inference_chunk", None), self.plan_memory_budget // 4)
+            for name, m in self.models.items()
+        }
+        self.step_rate = admission.StepRate()
+        self._work_since_trim = False
+        self.metrics.memory_budget.set(self.memory_budget)
         self._in_turn = 0  # requests taken off the queues by the running turn, not yet active or done
         self._thread: threading.Thread | None = None
 
@@ -352,19 +382,36 @@ class Engine:
         return name
 
     # --- submission (any thread) -------------------------------------------------------------
+    def precheck_plan(
+        self, model: str | None, samples: Any, horizon: Any, iterations: Any, deadline_s: Any, received_at: float
+    ) -> None:
+        """The refusals that need no decoding: draining, a full queue, a deadline it cannot meet.
+
+        Transports call it before they decode the request's images, so that a refusal costs
+        milliseconds; :meth:`submit_plan` checks again. Ill-typed values are left to the
+        validation of :meth:`submit_plan`.
+        """
+        name = self.resolve_model(model)
+        values = [_int_or_none(v, d) for v, d in ((samples, DEFAULT_SAMPLES), (horizon, DEFAULT_HORIZON), (iterations, DEFAULT_ITERATIONS))]
+        deadline = math.inf
+        if isinstance(deadline_s, (int, float)) and not isinstance(deadline_s, bool) and 0 < deadline_s < math.inf:
+            deadline = received_at + deadline_s
+        with self._cond:
+            self._check_accepting()
+            self._purge_queue_locked()
+            if None in values:
+                self._check_queue_locked()
+            else:
+                self._check_room_locked(name, admission.plan_units(values[0], values[1]), values[2], deadline, received_at)
+
     def submit_plan(self, inp: PlanInput) -> Ticket:
-        """Validate a plan request and queue it; raises InvalidArgument, QueueFull or Unavailable."""
+        """Validate a plan request and queue it; raises InvalidArgument, QueueFull, DeadlineExceeded or Unavailable."""
         name = self.resolve_model(inp.model)
         job = self._validate_plan(name, inp)
         with self._cond:
             self._check_accepting()
             self._purge_queue_locked()
-            if len(self._queue) >= self.settings.max_queue:
-                self.metrics.rejected.labels("queue_full").inc()
-                raise QueueFull(
-                    f"the plan queue is full ({self.settings.max_queue} waiting); retry later",
-                    retry_after_s=self._retry_after_s(),
-                )
+            self._check_room_locked(name, job.units, job.inp.iterations, job.deadline, inp.received_at)
             self._queue.append(job)
             self._gauges_locked()
             self._cond.notify_all()
@@ -376,6 +423,11 @@ class Engine:
         model = self.models[name]
         start = self._check_start(model, inp.start)
         actions = check_matrix(inp.actions, "actions", model.step_action_dim, self.settings.limits.max_rollout_steps)
+        steps = actions.shape[0]
+        self.estimators[name].check(
+            self.estimators[name].rollout(steps, inp.return_frames), self.plan_memory_budget, "actions, return_frames",
+            f"a rollout of {steps} steps",
+        )
         run = functools.partial(self._run_rollout, name, start, actions, inp)
         return self._submit_job("rollout", run, inp.received_at, inp.deadline_s)
 
@@ -394,8 +446,12 @@ class Engine:
                     f"1 <= B <= {limit}, or (N, D); got shape {list(inp.latents.shape)}"
                 )
             payload: np.ndarray | list[Observation] = z
+            estimate = self.estimators[name].novelty(z.shape[0], images=False)
         else:
             check_count("images", len(inp.images), limit)  # before any decoding
+            estimate = self.estimators[name].novelty(len(inp.images), images=True)
+        self.estimators[name].check(estimate, self.plan_memory_budget, "latents" if inp.latents is not None else "images", "the novelty request")
+        if inp.images:
             payload = [self._prepare_image(model, obs) for obs in inp.images]
         run = functools.partial(self._run_novelty, name, payload, inp)
         return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
@@ -415,6 +471,39 @@ class Engine:
             self._gauges_locked()
             self._cond.notify_all()
         return ticket
+
+    def _check_queue_locked(self) -> None:
+        if len(self._queue) >= self.settings.max_queue:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise QueueFull(
+                f"the plan queue is full ({self.settings.max_queue} waiting); retry later", retry_after_s=self._retry_after_s()
+            )
+
+    def _check_room_locked(self, name: str, units: int, iterations: int, deadline: float, received_at: float) -> None:
+        """Queue room, and a deadline the plan can meet behind the work due before it (server.admission)."""
+        self._check_queue_locked()
+        own = self.step_rate.seconds(name, units, iterations)
+        if not math.isfinite(deadline) or own is None:
+            return
+        now = time.perf_counter()
+        if now + own > deadline:
+            self.metrics.rejected.labels("deadline").inc()
+            raise DeadlineExceeded(
+                f"the plan would take about {own:.2f} s even alone, more than its deadline leaves "
+                f"({max(0.0, deadline - now):.2f} s): ask for fewer samples, steps or iterations, or a later deadline"
+            )
+        key = admission.edf_key(deadline, received_at, self.settings.limits.max_deadline_s)
+        ahead = sum(self.step_rate.seconds(j.model, j.units, j.iterations_left()) or 0.0 for a in self._active.values() for j in a)
+        ahead += sum(
+            self.step_rate.seconds(j.model, j.units, j.inp.iterations) or 0.0 for j in self._queue
+            if admission.edf_key(j.deadline, j.inp.received_at, self.settings.limits.max_deadline_s) <= key
+        )
+        if now + ahead + own > deadline:
+            self.metrics.rejected.labels("late").inc()
+            raise QueueFull(
+                f"the plan cannot finish by its deadline behind the work due before it (about {ahead:.2f} s); retry later",
+                retry_after_s=ahead,
+            )
 
     def _check_accepting(self) -> None:
         if not self._accepting:
@@ -450,9 +539,13 @@ class Engine:
             model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
             novelty_weight=float(w), seed=seed, warm_start=warm, deadline_s=inp.deadline_s, received_at=inp.received_at,
         )
+        estimate = self.estimators[name].plan(samples, horizon)
+        self.estimators[name].check(
+            estimate, self.plan_memory_budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps"
+        )
         return _PlanJob(
             ticket=Ticket(self, "plan"), model=name, inp=checked, samples=samples,
-            deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(),
+            deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 
     def _check_start(self, model: WorldModel, obs: Observation) -> Observation:
@@ -504,8 +597,13 @@ class Engine:
         torch.set_grad_enabled(False)  # thread-local: nothing the worker runs needs gradients
         while True:
             with self._cond:
+                idle_since = time.perf_counter()
                 while not (self._stop or self._queue or self._jobs or any(self._active.values())):
                     self._cond.wait(timeout=IDLE_WAIT_S)
+                    if self._work_since_trim and time.perf_counter() - idle_since >= TRIM_AFTER_IDLE_S:
+                        # A burst is over: hand the freed heap back (malloc keeps it otherwise).
+                        self._work_since_trim = False
+                        release_freed_memory()
                 if self._stop:
                     return
                 now = time.perf_counter()
@@ -529,6 +627,7 @@ class Engine:
                 self._cond.notify_all()  # wakes wait_idle()
 
     def _turn(self, admitted: list[_PlanJob], jobs: list[_Job]) -> None:
+        self._work_since_trim = True
         if admitted:
             self._start_plans(admitted)
         for job in jobs:
@@ -563,28 +662,52 @@ class Engine:
         self._queue = deque(j for j in self._queue if not j.ticket.future.done())
 
     def _admit_locked(self, now: float) -> list[_PlanJob]:
-        """Queued plans that fit the sample budget of their model, in arrival order."""
+        """Queued plans, earliest deadline first, while samples, memory and deadlines allow (server.admission)."""
         budget = self.settings.max_batch_samples
-        used = {name: sum(j.samples for j in active) for name, active in self._active.items()}
-        running = sum(len(a) for a in self._active.values())
+        active = [j for a in self._active.values() for j in a]
+        used = {name: sum(j.samples for j in a) for name, a in self._active.items()}
+        units = {name: sum(j.units for j in a) for name, a in self._active.items()}
+        batch = {name: [(j.iterations_left(), j.deadline) for j in a] for name, a in self._active.items()}
+        shared = max((j.estimate.shared for j in active), default=0)
+        own = sum(j.estimate.own for j in active)
         admitted: list[_PlanJob] = []
         blocked: set[str] = set()
-        keep: deque[_PlanJob] = deque()
-        for job in self._queue:
+        memory_full = False
+        max_deadline = self.settings.limits.max_deadline_s
+        for job in sorted(self._queue, key=lambda j: admission.edf_key(j.deadline, j.inp.received_at, max_deadline)):
+            if job.ticket.future.done():
+                continue
+            alone = self.step_rate.step_seconds(job.model, job.units)
+            if alone is not None and not admission.finishes_in_time(now, [(job.inp.iterations, job.deadline)], alone):
+                self.metrics.rejected.labels("deadline").inc()
+                _settle(job.ticket.future, error=DeadlineExceeded("the plan can no longer finish by its deadline"))
+                continue
             if not self.settings.batching:
-                fits = running + len(admitted) == 0
+                fits = len(active) + len(admitted) == 0
             else:
-                # A model whose head-of-line plan does not fit admits nothing after it, so
+                # A model whose first plan in line does not fit admits nothing after it, so
                 # that a large plan is not overtaken forever by small ones.
                 fits = job.model not in blocked and used[job.model] + job.samples <= budget
-            if fits:
-                used[job.model] += job.samples
-                job.admitted_at = now
-                admitted.append(job)
-            else:
+            fits = fits and not memory_full
+            if fits and max(shared, job.estimate.shared) + own + job.estimate.own > self.plan_memory_budget:
+                fits, memory_full = False, True
+            if fits and batch[job.model]:
+                # Joining must leave every plan of the batch, this one included, on time.
+                step_s = self.step_rate.step_seconds(job.model, units[job.model] + job.units)
+                joined = batch[job.model] + [(job.inp.iterations, job.deadline)]
+                fits = step_s is None or admission.finishes_in_time(now, joined, step_s)
+            if not fits:
                 blocked.add(job.model)
-                keep.append(job)
-        self._queue = keep
+                continue
+            used[job.model] += job.samples
+            units[job.model] += job.units
+            batch[job.model].append((job.inp.iterations, job.deadline))
+            shared, own = max(shared, job.estimate.shared), own + job.estimate.own
+            job.admitted_at = now
+            admitted.append(job)
+        taken = set(map(id, admitted))
+        self._queue = deque(j for j in self._queue if id(j) not in taken and not j.ticket.future.done())
+        self.metrics.memory_reserved.set(shared + own)
         return admitted
 
     def _start_plans(self, admitted: list[_PlanJob]) -> None:
@@ -647,9 +770,13 @@ class Engine:
 
     def _step(self, name: str, active: list[_PlanJob]) -> None:
         """One CEM iteration of every active plan of model ``name``, then settle the finished ones."""
+        planner = self.planners[name]
+        step_units = sum(j.units for j in active)
+        if isinstance(planner, CEMPlanner):  # rows per world-model call: within the memory budget
+            planner.chunk = self.estimators[name].chunk_rows(max(j.inp.horizon for j in active), sum(j.samples for j in active))
         t0 = time.perf_counter()
         try:
-            self.planners[name].step([j.state for j in active])
+            planner.step([j.state for j in active])
         except Exception as exc:
             log.exception("planner step failed for model %s", name)
             for job in active:
@@ -657,6 +784,7 @@ class Engine:
             self._active[name] = []
             return
         now = time.perf_counter()
+        self.step_rate.observe(name, step_units, now - t0)
         self.metrics.step_seconds.labels(name).observe(now - t0)
         self.metrics.step_samples.labels(name).observe(sum(j.samples for j in active))
         self.metrics.step_requests.labels(name).observe(len(active))
@@ -749,6 +877,15 @@ class Engine:
                 self._active[name] = []
             self._gauges_locked()
             self._cond.notify_all()
+
+
+def _int_or_none(value: Any, default: int) -> int | None:
+    """An int request value (``default`` when None), or None when it is not a plain int."""
+    if value is None:
+        return default
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        return None
+    return int(value)
 
 
 def _int_in(field_name: str, value: int | None, default: int, low: int, high: int) -> int:

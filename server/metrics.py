@@ -48,7 +48,16 @@ class Metrics:
             "wmvae_plan_iterations", "CEM iterations of each finished plan.", ["model"], buckets=ITERATION_BUCKETS, registry=r,
         )
         self.rejected = Counter(
-            "wmvae_engine_rejected", "Requests the engine refused or ended early, by reason.", ["reason"], registry=r,
+            "wmvae_engine_rejected",
+            "Requests refused or ended early, by reason: queue_full, late (refused: it could not finish by its "
+            "deadline behind the work ahead), deadline (its deadline passed or could not be met even alone), "
+            "cancelled (the client went away).",
+            ["reason"], registry=r,
+        )
+
+        self.memory_budget = Gauge("wmvae_memory_budget_bytes", "The server's memory budget for request work.", registry=r)
+        self.memory_reserved = Gauge(
+            "wmvae_memory_reserved_bytes", "Estimated working set of the admitted plans (server.budget).", registry=r,
         )
 
     def observe_request(self, operation: str, transport: str, code: str, seconds: float) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 MiB = 1024 * 1024
+DECODE_BYTES_PER_PIXEL = 8
+"""Peak bytes per pixel of decoding one image: the decoded frame (up to 4 channels) and a converted copy."""
 
 
 @dataclass(frozen=True)
@@ -50,11 +52,24 @@ class EngineSettings:
     """Iteration-level batching; False plans one request at a time (for comparisons)."""
     max_jobs_per_turn: int = 4
     """Rollout / novelty jobs run between two CEM iterations, so that neither kind starves."""
+    memory_budget_bytes: int | None = None
+    """Memory the server's request work may use on top of the loaded models: image decoding
+    (reserved up front for ``decode_threads`` images of ``max_image_pixels``) and the
+    estimated working sets of the admitted plans (:mod:`server.budget`). None: half the
+    memory available when the engine starts."""
+    decode_threads: int = 2
+    """Threads of the decode pool shared by both transports (base64, PNG / JPEG)."""
     limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
-        if self.max_batch_samples < 1 or self.max_queue < 1 or self.max_jobs_per_turn < 1:
-            raise ValueError("max_batch_samples, max_queue and max_jobs_per_turn must be >= 1")
+        if self.max_batch_samples < 1 or self.max_queue < 1 or self.max_jobs_per_turn < 1 or self.decode_threads < 1:
+            raise ValueError("max_batch_samples, max_queue, max_jobs_per_turn and decode_threads must be >= 1")
+        if self.memory_budget_bytes is not None and self.memory_budget_bytes < 1:
+            raise ValueError(f"memory_budget_bytes must be positive, got {self.memory_budget_bytes}")
+
+    def decode_reserve_bytes(self) -> int:
+        """Memory set aside for the decode pool: each thread decoding an image of the largest size."""
+        return self.decode_threads * DECODE_BYTES_PER_PIXEL * self.limits.max_image_pixels
 
 
 @dataclass(frozen=True)

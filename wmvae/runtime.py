@@ -66,3 +66,21 @@ def _mallopt_glibc() -> bool:
     if threshold_ok and trim_ok:
         log.info("glibc malloc: large freed blocks are kept for reuse (WMVAE_MALLOC_TUNING=0 to disable)")
     return threshold_ok and trim_ok
+
+
+def release_freed_memory() -> bool:
+    """Give the free memory of every malloc arena back to the system (glibc ``malloc_trim(0)``).
+
+    :func:`retain_freed_memory` keeps freed blocks for speed; a server calls this when it
+    goes idle after a burst, so that the burst's peak does not stay resident. Returns
+    whether anything was released (False off glibc).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return bool(trim(0))
