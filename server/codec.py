@@ -24,6 +24,7 @@ from server.settings import Limits
 
 IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TENSOR_DIMS = 4
+REDUCIBLE_MODES = ("L", "LA", "RGB", "RGBA", "I", "F")
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,15 @@ def b64encode(data: bytes) -> str:
     return base64.b64encode(data).decode("ascii")
 
 
-def decode_image(data: bytes, field: str, limits: Limits) -> np.ndarray:
-    """PNG or JPEG bytes -> uint8 (H, W, 3) RGB; raises InvalidArgument naming ``field``."""
+def decode_image(data: bytes, field: str, limits: Limits, target_side: int | None = None) -> np.ndarray:
+    """PNG or JPEG bytes -> uint8 (H, W, 3) RGB; raises InvalidArgument naming ``field``.
+
+    With ``target_side`` (the encoder's input size), an image much larger than it is
+    decoded at reduced size, still at least twice the target per side: JPEG by DCT scaling
+    while decoding (``draft``), PNG by an integer box reduction right after. A 4096 x 4096
+    image for a 112 px encoder then leaves the decoder as 256 x 256 instead of 48 MiB of
+    pixels, which the encoder's float32 preprocessing would quadruple.
+    """
     if not data:
         raise InvalidArgument(field, "is empty: expected the bytes of a PNG or JPEG image")
     try:
@@ -89,8 +97,7 @@ def decode_image(data: bytes, field: str, limits: Limits) -> np.ndarray:
             with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as img:
                 width, height = img.size  # from the header: nothing decoded yet
                 _check_image_size(width, height, field, limits)
-                img.load()
-                rgb = img.convert("RGB")
+                rgb = _decode_reduced(img, target_side)
     except InvalidArgument:
         raise
     except Image.UnidentifiedImageError:
@@ -100,6 +107,19 @@ def decode_image(data: bytes, field: str, limits: Limits) -> np.ndarray:
     except Exception as exc:  # PIL raises many types (OSError, SyntaxError, ValueError, ...) on junk
         raise InvalidArgument(field, f"is not a decodable PNG or JPEG image ({type(exc).__name__}: {exc})") from None
     return np.array(rgb, dtype=np.uint8)  # a writable copy (torch warns on read-only arrays)
+
+
+def _decode_reduced(img: Image.Image, target_side: int | None) -> Image.Image:
+    """Decode ``img`` as RGB, at reduced size when it is at least 4x ``target_side`` per side."""
+    if target_side and img.format == "JPEG":
+        img.draft("RGB", (2 * target_side, 2 * target_side))  # scale 1/2 .. 1/8, never below the request
+    img.load()
+    factor = min(img.size) // (2 * target_side) if target_side else 1
+    if factor >= 2:
+        if img.mode not in REDUCIBLE_MODES:
+            img = img.convert("RGBA" if "A" in img.getbands() or "transparency" in img.info else "RGB")
+        img = img.reduce(factor)
+    return img if img.mode == "RGB" else img.convert("RGB")
 
 
 def _check_image_size(width: int, height: int, field: str, limits: Limits) -> None:

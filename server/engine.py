@@ -417,6 +417,14 @@ class Engine:
             self._cond.notify_all()
         return job.ticket
 
+    def precheck_job(self, model: str | None) -> None:
+        """The refusals of a rollout / novelty request that need no decoding (draining, a full queue)."""
+        self.resolve_model(model)
+        with self._cond:
+            self._check_accepting()
+            self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
+            self._check_jobs_locked()
+
     def submit_rollout(self, inp: RolloutInput) -> Ticket:
         """Validate a rollout request and queue it for the worker."""
         name = self.resolve_model(inp.model)
@@ -462,15 +470,16 @@ class Engine:
         with self._cond:
             self._check_accepting()
             self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
-            if len(self._jobs) >= self.settings.max_queue:
-                self.metrics.rejected.labels("queue_full").inc()
-                raise QueueFull(
-                    f"the job queue is full ({self.settings.max_queue} waiting); retry later", retry_after_s=1.0
-                )
+            self._check_jobs_locked()
             self._jobs.append(job)
             self._gauges_locked()
             self._cond.notify_all()
         return ticket
+
+    def _check_jobs_locked(self) -> None:
+        if len(self._jobs) >= self.settings.max_queue:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise QueueFull(f"the job queue is full ({self.settings.max_queue} waiting); retry later", retry_after_s=1.0)
 
     def _check_queue_locked(self) -> None:
         if len(self._queue) >= self.settings.max_queue:
@@ -577,7 +586,7 @@ class Engine:
         if obs.image is not None:
             image = obs.image
         elif obs.image_bytes is not None:
-            image = decode_image(obs.image_bytes, obs.field, self.settings.limits)
+            image = decode_image(obs.image_bytes, obs.field, self.settings.limits, int(model.config.encoder.image_size))
         else:
             raise InvalidArgument(obs.field, "must be an image or a latent")
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:

@@ -154,6 +154,11 @@ class PlannerService(pb_grpc.PlannerServicer):
 
     async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
         async def work(received: float) -> pb.PlanResponse:
+            # Refusals that need no decoding come first: a full queue answers in milliseconds.
+            self.engine.precheck_plan(
+                request.model, _optional(request, "samples"), _optional(request, "horizon"), _optional(request, "iterations"),
+                _optional(request, "deadline_s"), received,
+            )
             ticket = await self._offload(lambda: self.engine.submit_plan(plan_input(request, received)))
             out = await await_ticket(ticket, deadline_at=_deadline_at(request, received))
             return plan_response(out, received)
@@ -162,6 +167,7 @@ class PlannerService(pb_grpc.PlannerServicer):
 
     async def Rollout(self, request: pb.RolloutRequest, context: grpc.aio.ServicerContext) -> pb.RolloutResponse:
         async def work(received: float) -> pb.RolloutResponse:
+            self.engine.precheck_job(request.model)
             ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, received)))
             return rollout_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
@@ -169,6 +175,7 @@ class PlannerService(pb_grpc.PlannerServicer):
 
     async def Novelty(self, request: pb.NoveltyRequest, context: grpc.aio.ServicerContext) -> pb.NoveltyResponse:
         async def work(received: float) -> pb.NoveltyResponse:
+            self.engine.precheck_job(request.model)
             ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, received)))
             return novelty_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 

@@ -15,12 +15,12 @@ import hmac
 import logging
 import math
 import time
+from concurrent.futures import Executor
 from typing import Any, Awaitable, Callable
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -46,8 +46,15 @@ RECEIVED_AT = "wmvae.received_at"
 """ASGI scope key: perf_counter() when the request arrived."""
 
 
-def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: Metrics | None = None) -> FastAPI:
-    """The HTTP API over ``engine``; ``metrics`` defaults to the engine's (one registry per server)."""
+def create_app(
+    engine: Engine, settings: ServerSettings | None = None, metrics: Metrics | None = None, executor: Executor | None = None
+) -> FastAPI:
+    """The HTTP API over ``engine``; ``metrics`` defaults to the engine's (one registry per server).
+
+    ``executor`` decodes request bodies (base64, images): the small pool the runtime shares
+    with gRPC, so that concurrent decodes, and their memory, stay bounded (the loop's
+    default executor when None).
+    """
     settings = settings or ServerSettings()
     metrics = metrics or engine.metrics
     app = FastAPI(
@@ -59,6 +66,9 @@ def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: 
     )
     authorized = Depends(_bearer_check(settings.token))
 
+    async def offload(fn: Callable[[], Any]) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(executor, fn)
+
     async def wait(ticket: Ticket, request: Request, deadline_s: float | None) -> Any:
         received = request.scope[RECEIVED_AT]
         deadline_at = received + deadline_s if deadline_s is not None else None
@@ -68,21 +78,25 @@ def create_app(engine: Engine, settings: ServerSettings | None = None, metrics: 
     async def plan(body: schemas.PlanRequest, request: Request) -> schemas.PlanResponse:
         """Plan actions from a start to a goal observation (CEM, eq. 4)."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_plan(body.to_input(received)))
+        # Refusals that need no decoding come first: a full queue answers in milliseconds.
+        engine.precheck_plan(body.model, body.samples, body.horizon, body.iterations, body.deadline_s, received)
+        ticket = await offload(lambda: engine.submit_plan(body.to_input(received)))
         return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.post("/v1/rollout", response_model=schemas.RolloutResponse, dependencies=[authorized])
     async def rollout(body: schemas.RolloutRequest, request: Request) -> schemas.RolloutResponse:
         """Predict the latents of an action sequence; novelty per step, latents and frames on request."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_rollout(body.to_input(received)))
+        engine.precheck_job(body.model)
+        ticket = await offload(lambda: engine.submit_rollout(body.to_input(received)))
         return schemas.RolloutResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, dependencies=[authorized])
     async def novelty(body: schemas.NoveltyRequest, request: Request) -> schemas.NoveltyResponse:
         """Novelty score of each latent or image."""
         received = request.scope[RECEIVED_AT]
-        ticket = await run_in_threadpool(lambda: engine.submit_novelty(body.to_input(received)))
+        engine.precheck_job(body.model)
+        ticket = await offload(lambda: engine.submit_novelty(body.to_input(received)))
         return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
 
     @app.get("/v1/models", response_model=schemas.ModelsResponse, dependencies=[authorized])

@@ -31,8 +31,6 @@ from server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
 
-DECODE_THREADS = 4
-
 
 class _Uvicorn(uvicorn.Server):
     """uvicorn without its own signal handling (the runtime drains the engine first)."""
@@ -60,7 +58,8 @@ class PlannerServer:
         self.access_log = access_log
         self.http_port: int | None = None
         self.grpc_port: int | None = None
-        self._executor = ThreadPoolExecutor(max_workers=DECODE_THREADS, thread_name_prefix="wmvae-decode")
+        # One small decode pool for both transports: its size bounds the images decoded at once.
+        self._executor = ThreadPoolExecutor(max_workers=engine.settings.decode_threads, thread_name_prefix="wmvae-decode")
         self._http: _Uvicorn | None = None
         self._http_task: asyncio.Task | None = None
         self._grpc: GrpcServer | None = None
@@ -79,7 +78,7 @@ class PlannerServer:
         await self._grpc.server.start()
         await self._grpc.set_serving(self.engine.ready)
         config = uvicorn.Config(
-            create_app(self.engine, self.settings), host=self.settings.host, port=self.settings.http_port,
+            create_app(self.engine, self.settings, executor=self._executor), host=self.settings.host, port=self.settings.http_port,
             log_config=None, access_log=self.access_log, lifespan="off", timeout_graceful_shutdown=5,
         )
         self._http = _Uvicorn(config)

@@ -72,3 +72,34 @@ def test_observation_needs_exactly_one_of_image_and_latent():
         decode_observation("start", png_bytes(0), latent)
     assert decode_observation("goal", None, latent).field == "goal_latent"
     assert decode_observation("goal", b"bytes", None).image_bytes == b"bytes"  # decoded later, by the engine
+
+
+def _smooth_image(side: int) -> np.ndarray:
+    """A smooth gradient: its downscaled versions agree whatever the filter."""
+    ramp = np.linspace(0, 255, side, dtype=np.float32)
+    return np.stack([ramp[None, :].repeat(side, 0), ramp[:, None].repeat(side, 1), np.full((side, side), 90.0)], -1).astype(np.uint8)
+
+
+@pytest.mark.parametrize("fmt", ["PNG", "JPEG"])
+def test_large_images_decode_at_reduced_size_but_at_least_twice_the_target(fmt):
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(_smooth_image(1024)).save(buf, format=fmt)
+    full = decode_image(buf.getvalue(), "goal_image", LIMITS)
+    reduced = decode_image(buf.getvalue(), "goal_image", LIMITS, target_side=56)
+    assert full.shape == (1024, 1024, 3)
+    assert 112 <= reduced.shape[0] <= 256 and reduced.shape[0] == reduced.shape[1]
+    # What the encoder sees after its own resize to 56 px is nearly the same.
+    import torch
+    import torch.nn.functional as F
+
+    def to56(image: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].float()
+        return F.interpolate(x, size=(56, 56), mode="bilinear", antialias=True, align_corners=False)
+
+    assert (to56(full) - to56(reduced)).abs().mean() < 2.0  # of 255
+    small = decode_image(png_bytes(3, size=64), "goal_image", LIMITS, target_side=56)
+    assert small.shape == (64, 64, 3)  # under 4x the target: decoded as it is
