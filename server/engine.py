@@ -186,9 +186,15 @@ class Ticket:
         self.operation = operation
         self._engine = engine
 
-    def cancel(self, error: ServiceError | None = None) -> None:
-        """End the request now with ``error`` (default: Cancelled); the engine drops it."""
+    def cancel(self, error: ServiceError | None = None, reason: str | None = None) -> None:
+        """End the request now with ``error`` (default: Cancelled); the engine drops it.
+
+        ``reason``: count it in ``wmvae_engine_rejected_total`` under this reason (``deadline``,
+        ``cancelled``) when this call is what ended it.
+        """
         if _settle(self.future, error=error or Cancelled("the request was cancelled")):
+            if reason:
+                self._engine.metrics.rejected.labels(reason).inc()
             self._engine._wake()
 
 

@@ -40,7 +40,17 @@ HTTP_STATUS: dict[Code, int] = {
 
 CODE_OF_HTTP_STATUS: dict[int, Code] = {status: code for code, status in HTTP_STATUS.items()}
 # Statuses that the HTTP framework itself produces.
-CODE_OF_HTTP_STATUS.update({400: Code.INVALID_ARGUMENT, 405: Code.NOT_FOUND, 413: Code.RESOURCE_EXHAUSTED})
+CODE_OF_HTTP_STATUS.update({400: Code.INVALID_ARGUMENT, 405: Code.NOT_FOUND, 413: Code.RESOURCE_EXHAUSTED, 415: Code.INVALID_ARGUMENT})
+MAX_MESSAGE_CHARS = 1000
+"""Error messages (and the request values they quote) are cut to this length: a 100 KB
+field value is not echoed back, and a gRPC status stays within the metadata limit."""
+
+
+def clip(text: str | None, limit: int = MAX_MESSAGE_CHARS) -> str | None:
+    """``text`` cut to ``limit`` characters, saying how much was cut."""
+    if text is None or len(text) <= limit:
+        return text
+    return f"{text[: limit - 40]}... ({len(text) - limit + 40} more characters)"
 
 
 class ServiceError(Exception):
@@ -56,9 +66,10 @@ class ServiceError(Exception):
     code: Code = Code.INTERNAL
 
     def __init__(self, message: str, *, field: str | None = None, retry_after_s: float | None = None) -> None:
+        message = clip(message)
         super().__init__(message)
         self.message = message
-        self.field = field
+        self.field = clip(field, 200)
         self.retry_after_s = retry_after_s
 
 

@@ -13,7 +13,6 @@ retry policies).
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import math
 import time
@@ -27,6 +26,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
+from server.auth import bearer_matches
 from server.codec import Observation, WireTensor, decode_observation, decode_tensor, encode_tensor
 from server.engine import (
     Engine,
@@ -39,7 +39,7 @@ from server.engine import (
     RolloutOutput,
     Timings,
 )
-from server.errors import Code, InvalidArgument, ServiceError
+from server.errors import Code, InvalidArgument, ServiceError, clip
 from server.grpc_gen import planner_pb2 as pb
 from server.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.metrics import Metrics
@@ -163,7 +163,7 @@ class PlannerService(pb_grpc.PlannerServicer):
             out = await await_ticket(ticket, deadline_at=_deadline_at(request, received))
             return plan_response(out, received)
 
-        return await self._handle("plan", context, work)
+        return await self._handle("plan", request, context, work)
 
     async def Rollout(self, request: pb.RolloutRequest, context: grpc.aio.ServicerContext) -> pb.RolloutResponse:
         async def work(received: float) -> pb.RolloutResponse:
@@ -171,7 +171,7 @@ class PlannerService(pb_grpc.PlannerServicer):
             ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, received)))
             return rollout_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
-        return await self._handle("rollout", context, work)
+        return await self._handle("rollout", request, context, work)
 
     async def Novelty(self, request: pb.NoveltyRequest, context: grpc.aio.ServicerContext) -> pb.NoveltyResponse:
         async def work(received: float) -> pb.NoveltyResponse:
@@ -179,29 +179,36 @@ class PlannerService(pb_grpc.PlannerServicer):
             ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, received)))
             return novelty_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
-        return await self._handle("novelty", context, work)
+        return await self._handle("novelty", request, context, work)
 
     async def Models(self, request: pb.ModelsRequest, context: grpc.aio.ServicerContext) -> pb.ModelsResponse:
         async def work(received: float) -> pb.ModelsResponse:
             limits = pb.ServerLimits(**public_limits(self.engine.settings, self.settings))
             return pb.ModelsResponse(models=[model_info(i) for i in self.engine.model_infos()], limits=limits)
 
-        return await self._handle("models", context, work)
+        return await self._handle("models", request, context, work)
 
     async def _offload(self, fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self.executor, fn)
 
-    async def _handle(self, operation: str, context: grpc.aio.ServicerContext, work: Callable[[float], Awaitable[Any]]) -> Any:
-        """Run ``work``, turning ServiceErrors into gRPC statuses; count the call."""
+    async def _handle(
+        self, operation: str, request: Any, context: grpc.aio.ServicerContext, work: Callable[[float], Awaitable[Any]]
+    ) -> Any:
+        """Run ``work``, turning ServiceErrors into gRPC statuses; count the call under its real code."""
         received = time.perf_counter()
         code = Code.OK
         try:
+            if isinstance(request, MalformedRequest):
+                raise InvalidArgument("request", f"is not a valid {request.message_type} message ({request.error})")
             return await work(received)
         except ServiceError as exc:
             code = exc.code
             await abort(context, exc)
         except asyncio.CancelledError:
-            code = Code.CANCELLED
+            # The gRPC deadline ends the call by cancelling it too: tell the two apart.
+            left = context.time_remaining()
+            code = Code.DEADLINE_EXCEEDED if left is not None and left <= 0 else Code.CANCELLED
+            self.metrics.rejected.labels("deadline" if code is Code.DEADLINE_EXCEEDED else "cancelled").inc()
             raise
         except Exception as exc:
             code = Code.INTERNAL
@@ -209,6 +216,38 @@ class PlannerService(pb_grpc.PlannerServicer):
             await context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
         finally:
             self.metrics.observe_request(operation, "grpc", code.value, time.perf_counter() - received)
+
+
+@dataclass(frozen=True)
+class MalformedRequest:
+    """What the lenient deserializer hands the handler for bytes that are not the request message."""
+
+    message_type: str
+    error: str
+
+
+def _lenient(message_class: Any) -> Callable[[bytes], Any]:
+    """A request deserializer that returns MalformedRequest instead of raising (gRPC would answer UNKNOWN)."""
+
+    def parse(data: bytes) -> Any:
+        try:
+            return message_class.FromString(data)
+        except Exception as exc:  # DecodeError, and whatever else junk bytes provoke
+            return MalformedRequest(message_class.DESCRIPTOR.full_name, clip(f"{type(exc).__name__}: {exc}", 200))
+
+    return parse
+
+
+def add_planner_service(service: PlannerService, server: grpc.aio.Server) -> None:
+    """Register ``wmvae.v1.Planner`` as the generated code would, with lenient request parsing."""
+    handlers = {}
+    for method in pb.DESCRIPTOR.services_by_name["Planner"].methods:
+        request_class, response_class = getattr(pb, method.input_type.name), getattr(pb, method.output_type.name)
+        handlers[method.name] = grpc.unary_unary_rpc_method_handler(
+            getattr(service, method.name), request_deserializer=_lenient(request_class),
+            response_serializer=response_class.SerializeToString,
+        )
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
 
 
 def _deadline_at(request: Any, received: float) -> float | None:
@@ -251,9 +290,7 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
     def _authorized(self, metadata: Any) -> bool:
         for key, value in metadata:
             if key == "authorization" and isinstance(value, str):
-                scheme, _, given = value.partition(" ")
-                # compare_digest: the time taken does not tell how much of a guess was right.
-                return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self._expected)
+                return bearer_matches(value, self._expected)
         return False
 
 
@@ -285,7 +322,7 @@ def create_grpc_server(
             ("grpc.so_reuseport", 0),
         ],
     )
-    pb_grpc.add_PlannerServicer_to_server(PlannerService(engine, settings, metrics, executor), server)
+    add_planner_service(PlannerService(engine, settings, metrics, executor), server)
     health = HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
     reflection.enable_server_reflection((SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server)

@@ -11,14 +11,13 @@ BaseHTTPMiddleware, which would hide client disconnects from the handlers.
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import math
 import time
 from concurrent.futures import Executor
 from typing import Any, Awaitable, Callable
 
-from fastapi import Depends, FastAPI, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -26,8 +25,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server import schemas
 from server.engine import Engine, Ticket
-from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, Unauthenticated
+from server.auth import bearer_matches, default_allowed_hosts, host_allowed
+from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip
 from server.metrics import CONTENT_TYPE, Metrics
+from server.openapi_docs import error_responses, install_request_examples, request_examples
 from server.settings import ServerSettings, public_limits
 from server.waiting import await_ticket
 
@@ -62,9 +63,10 @@ def create_app(
         version="1",
         description="CEM planning, rollouts and novelty scores of DINO-WM world models with a VAE novelty detector. "
         "Wire format: server/README.md.",
-        responses={422: {"model": schemas.ErrorResponse}, 429: {"model": schemas.ErrorResponse}},
+        responses=error_responses(400, 500),
     )
-    authorized = Depends(_bearer_check(settings.token))
+    post_errors = error_responses(401, 413, 415, 422, 429, 499, 503, 504)
+    install_request_examples(app, request_examples(engine.model_infos()[0]))
 
     async def offload(fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(executor, fn)
@@ -74,7 +76,7 @@ def create_app(
         deadline_at = received + deadline_s if deadline_s is not None else None
         return await await_ticket(ticket, deadline_at=deadline_at, disconnected=request.is_disconnected, poll_s=settings.disconnect_poll_s)
 
-    @app.post("/v1/plan", response_model=schemas.PlanResponse, dependencies=[authorized])
+    @app.post("/v1/plan", response_model=schemas.PlanResponse, responses=post_errors)
     async def plan(body: schemas.PlanRequest, request: Request) -> schemas.PlanResponse:
         """Plan actions from a start to a goal observation (CEM, eq. 4)."""
         received = request.scope[RECEIVED_AT]
@@ -83,7 +85,7 @@ def create_app(
         ticket = await offload(lambda: engine.submit_plan(body.to_input(received)))
         return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
 
-    @app.post("/v1/rollout", response_model=schemas.RolloutResponse, dependencies=[authorized])
+    @app.post("/v1/rollout", response_model=schemas.RolloutResponse, responses=post_errors)
     async def rollout(body: schemas.RolloutRequest, request: Request) -> schemas.RolloutResponse:
         """Predict the latents of an action sequence; novelty per step, latents and frames on request."""
         received = request.scope[RECEIVED_AT]
@@ -91,7 +93,7 @@ def create_app(
         ticket = await offload(lambda: engine.submit_rollout(body.to_input(received)))
         return schemas.RolloutResponse.of(await wait(ticket, request, body.deadline_s), received)
 
-    @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, dependencies=[authorized])
+    @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, responses=post_errors)
     async def novelty(body: schemas.NoveltyRequest, request: Request) -> schemas.NoveltyResponse:
         """Novelty score of each latent or image."""
         received = request.scope[RECEIVED_AT]
@@ -99,7 +101,7 @@ def create_app(
         ticket = await offload(lambda: engine.submit_novelty(body.to_input(received)))
         return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
 
-    @app.get("/v1/models", response_model=schemas.ModelsResponse, dependencies=[authorized])
+    @app.get("/v1/models", response_model=schemas.ModelsResponse, responses=error_responses(401))
     async def models() -> schemas.ModelsResponse:
         """The served models and the limits requests are checked against."""
         return models_response(engine, settings)
@@ -109,21 +111,24 @@ def create_app(
         """Liveness: the process answers (no token needed)."""
         return schemas.Status(status="ok")
 
-    @app.get("/readyz", response_model=schemas.Status, responses={503: {"model": schemas.Status}})
+    @app.get("/readyz", response_model=schemas.Status, responses={503: {"model": schemas.Status, "description": "starting or draining"}})
     async def readyz() -> Response:
         """Readiness: models loaded and warmed up, not draining (no token needed)."""
         if engine.ready:
             return JSONResponse({"status": "ready"})
         return JSONResponse({"status": "not ready"}, status_code=503)
 
-    @app.get("/metrics", dependencies=[authorized], response_class=Response)
+    @app.get("/metrics", response_class=Response, responses=error_responses(401))
     async def prometheus() -> Response:
         """Prometheus text exposition (needs the token when the server has one)."""
         return Response(metrics.render(), media_type=CONTENT_TYPE)
 
     _install_error_handlers(app)
-    # The last one added runs first: every answer is counted, a 413 included.
+    # The last one added runs first: every answer is counted, a 413 included; the host, the
+    # token and the content type are checked before the body is read.
     app.add_middleware(_BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    allowed = settings.allowed_hosts if settings.allowed_hosts is not None else default_allowed_hosts(settings.host)
+    app.add_middleware(_GateMiddleware, token=settings.token, allowed_hosts=allowed)
     app.add_middleware(_MetricsMiddleware, metrics=metrics)
     return app
 
@@ -133,27 +138,53 @@ def models_response(engine: Engine, settings: ServerSettings) -> schemas.ModelsR
     return schemas.ModelsResponse(models=[schemas.ModelInfo.of(i) for i in engine.model_infos()], limits=limits)
 
 
-# --- auth ----------------------------------------------------------------------------------------
-def _bearer_check(token: str | None) -> Callable[[Request], Awaitable[None]]:
-    """A dependency that demands ``Authorization: Bearer <token>`` (nothing when token is None)."""
-    expected = token.encode() if token else None
+# --- who may call, before any body is read -------------------------------------------------------
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+"""Paths answered without the token: probes and the schema (no data)."""
+JSON_TYPES = ("application/json",)
 
-    async def check(request: Request) -> None:
-        if expected is None:
+
+class _GateMiddleware:
+    """Refuses, before the body is read or parsed: a Host the server does not answer to (400),
+    a missing or wrong token (401), a POST whose Content-Type is not JSON (415)."""
+
+    def __init__(self, app: ASGIApp, token: str | None, allowed_hosts: tuple[str, ...] | None) -> None:
+        self.app = app
+        self.expected = token.encode() if token else None
+        self.allowed_hosts = allowed_hosts
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
             return
-        header = request.headers.get("authorization", "")
-        scheme, _, given = header.partition(" ")
-        # compare_digest: the time taken does not tell how much of a guess was right.
-        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), expected):
-            raise Unauthenticated("missing or wrong bearer token (Authorization: Bearer <token>)")
-
-    return check
+        headers = {k.lower(): v for k, v in scope.get("headers") or []}
+        host = headers.get(b"host", b"").decode("latin-1")
+        refusal = None
+        if not host_allowed(host, self.allowed_hosts):
+            refusal = error_response(Code.INVALID_ARGUMENT, f"host: this server does not answer to Host {host!r}", "host")
+            refusal.status_code = 400
+        elif self.expected is not None and scope.get("path") not in OPEN_PATHS and not bearer_matches(
+            headers.get(b"authorization", b"").decode("latin-1"), self.expected
+        ):
+            refusal = error_response(Code.UNAUTHENTICATED, "missing or wrong bearer token (Authorization: Bearer <token>)")
+        elif scope.get("method") == "POST":
+            media = headers.get(b"content-type", b"").decode("latin-1").split(";")[0].strip().lower()
+            if media not in JSON_TYPES:
+                refusal = error_response(
+                    Code.INVALID_ARGUMENT, f"content-type: must be application/json, got {media or 'none'!r}", "content-type"
+                )
+                refusal.status_code = 415
+        if refusal is None:
+            await self.app(scope, receive, send)
+        else:
+            await refusal(scope, receive, send)
 
 
 # --- errors --------------------------------------------------------------------------------------
 def error_response(code: Code, message: str, field: str | None = None, retry_after_s: float | None = None) -> JSONResponse:
     """The JSON error body with its HTTP status (and Retry-After / WWW-Authenticate headers)."""
-    body = schemas.ErrorResponse(error=schemas.ErrorDetail(code=code.value, message=message, field=field, retry_after_s=retry_after_s))
+    detail = schemas.ErrorDetail(code=code.value, message=clip(message), field=clip(field, 200), retry_after_s=retry_after_s)
+    body = schemas.ErrorResponse(error=detail)
     headers = {}
     if retry_after_s is not None:
         headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))  # delta-seconds is an integer

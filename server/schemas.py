@@ -29,7 +29,7 @@ from server.errors import InvalidArgument
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class Tensor(_Strict):

@@ -90,6 +90,9 @@ class ServerSettings:
     """On SIGTERM / Ctrl-C: how long in-flight requests may take to finish."""
     disconnect_poll_s: float = 0.05
     """How often an HTTP handler checks whether its client went away while it waits."""
+    allowed_hosts: tuple[str, ...] | None = None
+    """Host header names HTTP answers to ('*': any; '.example.org': the domain and its
+    subdomains). None: the loopback names when bound to loopback, any name otherwise."""
 
     def __post_init__(self) -> None:
         if self.max_body_bytes < 1024:

@@ -36,14 +36,14 @@ async def await_ticket(
                 left = deadline_at - time.perf_counter()
                 if left <= 0:
                     error = DeadlineExceeded("the request's deadline passed before its answer was ready")
-                    ticket.cancel(error)
+                    ticket.cancel(error, reason="deadline")
                     raise error
                 timeout = left if timeout is None else min(timeout, left)
             done, _ = await asyncio.wait({future}, timeout=timeout)
             if done:
                 return future.result()
             if disconnected is not None and await disconnected():
-                ticket.cancel(Cancelled("the client disconnected"))
+                ticket.cancel(Cancelled("the client disconnected"), reason="cancelled")
                 raise Cancelled("the client disconnected")
     except asyncio.CancelledError:
         ticket.cancel()

@@ -37,7 +37,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 @pytest.fixture(scope="module")
 def client(engine):
     app = create_app(engine, ServerSettings(token=TOKEN, max_body_bytes=2 * 1024 * 1024))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://localhost") as c:
         yield c
 
 
@@ -154,7 +154,7 @@ def test_huge_body_gets_413_and_the_server_keeps_serving(client):
 
 def test_concurrent_plans_are_batched_and_match_solo_runs(world_model, gate):
     engine = make_engine(world_model, gate=gate)
-    with TestClient(create_app(engine, ServerSettings())) as c:
+    with TestClient(create_app(engine, ServerSettings()), base_url="http://localhost") as c:
         solo = [c.post("/v1/plan", json=_plan_body(s)).json()["actions"] for s in range(4)]
         entered = hold(engine, gate)
         with ThreadPoolExecutor(4) as pool:
@@ -173,7 +173,7 @@ def test_concurrent_plans_are_batched_and_match_solo_runs(world_model, gate):
 
 def test_queue_full_gets_429_with_retry_after_and_deadline_gets_504(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_queue=1)
-    with TestClient(create_app(engine, ServerSettings())) as c, ThreadPoolExecutor(2) as pool:
+    with TestClient(create_app(engine, ServerSettings()), base_url="http://localhost") as c, ThreadPoolExecutor(2) as pool:
         entered = hold(engine, gate)
         running = pool.submit(c.post, "/v1/plan", json=_plan_body(0))
         assert wait_until(entered.is_set)
@@ -192,7 +192,7 @@ def test_queue_full_gets_429_with_retry_after_and_deadline_gets_504(world_model,
 
 def test_draining_server_refuses_new_work_with_503(world_model):
     engine = make_engine(world_model)
-    with TestClient(create_app(engine, ServerSettings())) as c:
+    with TestClient(create_app(engine, ServerSettings()), base_url="http://localhost") as c:
         closer = threading.Thread(target=engine.close)
         closer.start()
         closer.join(10)

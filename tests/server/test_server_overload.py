@@ -33,7 +33,7 @@ def _latent_plan(model, deadline_s=None, **kw) -> PlanInput:
 def test_a_full_queue_refuses_before_decoding_in_milliseconds(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_queue=1)
     big = b64(png_bytes(0, size=1024))
-    with TestClient(create_app(engine, ServerSettings())) as c, ThreadPoolExecutor(2) as pool:
+    with TestClient(create_app(engine, ServerSettings()), base_url="http://localhost") as c, ThreadPoolExecutor(2) as pool:
         entered = hold(engine, gate)
         running = pool.submit(c.post, "/v1/plan", json={"start_image": big, "goal_image": big, **SMALL_PLAN})
         assert wait_until(entered.is_set)
