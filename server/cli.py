@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
 
@@ -50,6 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="memory the request work may use on top of the loaded models, e.g. 8GiB (default: half of "
                              "the memory available once the models are loaded); plans that cannot fit it get "
                              "422 / INVALID_ARGUMENT, and plans are admitted only while their estimates fit it")
+    parser.add_argument("--request-timeout", type=float, default=d_server.request_timeout_s,
+                        help="seconds an HTTP request's headers and body may take to arrive (and a gRPC handshake); "
+                             "slower connections are closed")
+    parser.add_argument("--keep-alive-timeout", type=float, default=d_server.keep_alive_timeout_s,
+                        help="seconds an idle HTTP keep-alive connection stays open (gRPC: 60x this)")
+    parser.add_argument("--max-connections", type=int, default=None,
+                        help="connections per transport; more are closed at once (default: what the open-file limit allows)")
+    parser.add_argument("--allowed-hosts", default=None, metavar="NAMES",
+                        help="comma-separated Host header names HTTP answers to ('*': any; '.example.org': a domain); "
+                             "default: the loopback names when bound to loopback, any otherwise")
     parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
@@ -100,6 +111,15 @@ def load_models(run_dirs: list[Path], device: str, encoder_weights: str | None =
     return models
 
 
+def _host_list(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    names = tuple(n.strip().lower() for n in text.split(",") if n.strip())
+    if not names:
+        raise ValueError("--allowed-hosts needs at least one name ('*' for any)")
+    return names
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGTERM / Ctrl-C; 0 after a clean drain."""
     from server.engine import Engine
@@ -110,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     limits = Limits(max_horizon=args.max_horizon, max_iterations=args.max_iterations)
+    d_server_settings = ServerSettings()
     engine_settings = EngineSettings(
         max_batch_samples=args.max_batch_samples, max_queue=args.max_queue, batching=not args.no_batching, limits=limits,
         memory_budget_bytes=getattr(args, "memory_budget", None),
@@ -118,8 +139,12 @@ def run(args: argparse.Namespace) -> int:
         host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
         token=read_token(Path(args.token_file)) if args.token_file else None,
         max_body_bytes=int(args.max_body_mib * MiB), drain_timeout_s=args.drain_timeout,
+        request_timeout_s=getattr(args, "request_timeout", d_server_settings.request_timeout_s),
+        keep_alive_timeout_s=getattr(args, "keep_alive_timeout", d_server_settings.keep_alive_timeout_s),
+        max_connections=getattr(args, "max_connections", None),
+        allowed_hosts=_host_list(getattr(args, "allowed_hosts", None)),
     )
-    if settings.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
+    if settings.host not in LOOPBACK_HOSTS and settings.token is None:
         log.warning("binding %s without --token-file: anyone who can reach it can use the server", settings.host)
     models = load_models(args.checkpoint, args.device, args.encoder_weights)
     for name, model in models.items():

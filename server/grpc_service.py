@@ -309,15 +309,22 @@ class GrpcServer:
 
 
 def create_grpc_server(
-    engine: Engine, settings: ServerSettings, metrics: Metrics | None = None, executor: Executor | None = None
+    engine: Engine, settings: ServerSettings, metrics: Metrics | None = None, executor: Executor | None = None,
+    max_connections: int = 1024,
 ) -> GrpcServer:
     """Build the gRPC server on ``settings.host:settings.grpc_port`` (call in the loop that will run it)."""
     metrics = metrics or engine.metrics
     interceptors = [TokenInterceptor(settings.token, metrics)] if settings.token else []
     server = grpc.aio.server(
         interceptors=interceptors,
+        maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
         options=[
             ("grpc.max_receive_message_length", settings.max_body_bytes),
+            # Connections that never finish the HTTP/2 handshake, idle ones, and more than the
+            # cap are closed, so that idle or slow clients cannot use up file descriptors.
+            ("grpc.server_handshake_timeout_ms", int(settings.request_timeout_s * 1000)),
+            ("grpc.max_connection_idle_ms", int(settings.keep_alive_timeout_s * 60_000)),
+            ("grpc.max_allowed_incoming_connections", max_connections),
             # Off: two servers must not share a port silently (a busy port is an error).
             ("grpc.so_reuseport", 0),
         ],

@@ -55,6 +55,11 @@ class Metrics:
             ["reason"], registry=r,
         )
 
+        self.connections_closed = Counter(
+            "wmvae_connections_closed", "Connections the server closed, by transport and reason "
+            "(read_timeout: a request that did not arrive in time; max_connections: over the cap).",
+            ["transport", "reason"], registry=r,
+        )
         self.memory_budget = Gauge("wmvae_memory_budget_bytes", "The server's memory budget for request work.", registry=r)
         self.memory_reserved = Gauge(
             "wmvae_memory_reserved_bytes", "Estimated working set of the admitted plans (server.budget).", registry=r,

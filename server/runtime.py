@@ -23,6 +23,7 @@ from typing import Iterator
 
 import uvicorn
 
+from server.connections import default_max_connections, guarded_protocol, install_accept_error_filter, raise_open_file_limit
 from server.engine import Engine
 from server.errors import Unavailable
 from server.grpc_service import GrpcServer, create_grpc_server
@@ -71,15 +72,19 @@ class PlannerServer:
     async def start(self) -> None:
         """Bind and start both servers; returns once both listen."""
         self._loop = asyncio.get_running_loop()
-        self._loop.set_default_executor(self._executor)  # also what FastAPI's run_in_threadpool does not use
+        self._loop.set_default_executor(self._executor)
+        install_accept_error_filter(self._loop)
+        max_connections = self.settings.max_connections or default_max_connections(raise_open_file_limit())
         self._stop = asyncio.Event()
-        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor)
+        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor, max_connections=max_connections)
         self.grpc_port = self._grpc.port
         await self._grpc.server.start()
         await self._grpc.set_serving(self.engine.ready)
         config = uvicorn.Config(
             create_app(self.engine, self.settings, executor=self._executor), host=self.settings.host, port=self.settings.http_port,
             log_config=None, access_log=self.access_log, lifespan="off", timeout_graceful_shutdown=5,
+            timeout_keep_alive=self.settings.keep_alive_timeout_s,
+            http=guarded_protocol(self.settings.request_timeout_s, max_connections, self._count_closed),
         )
         self._http = _Uvicorn(config)
         self._http_task = asyncio.create_task(self._http.serve(), name="wmvae-http")
@@ -89,6 +94,9 @@ class PlannerServer:
                 raise RuntimeError(f"cannot start HTTP on {self.settings.host}:{self.settings.http_port} (in use?)")
             await asyncio.sleep(0.01)
         self.http_port = self._http.servers[0].sockets[0].getsockname()[1]
+
+    def _count_closed(self, reason: str) -> None:
+        self.engine.metrics.connections_closed.labels("http", reason).inc()
 
     async def wait_stopped(self) -> None:
         """Block until :meth:`request_stop` (or a signal) asks to stop, then drain and close."""

@@ -90,6 +90,15 @@ class ServerSettings:
     """On SIGTERM / Ctrl-C: how long in-flight requests may take to finish."""
     disconnect_poll_s: float = 0.05
     """How often an HTTP handler checks whether its client went away while it waits."""
+    request_timeout_s: float = 10.0
+    """HTTP: a request's headers and body must arrive within this many seconds of its first
+    byte (or of the connection, for the first request); gRPC: the connection handshake."""
+    keep_alive_timeout_s: float = 5.0
+    """Idle keep-alive HTTP connections are closed after this; idle gRPC ones after 60x it."""
+    max_connections: int | None = None
+    """Connections per transport; more are closed at once. None: what the open-file limit allows."""
+    max_concurrent_rpcs: int = 1024
+    """gRPC calls in progress beyond which new ones get RESOURCE_EXHAUSTED."""
     allowed_hosts: tuple[str, ...] | None = None
     """Host header names HTTP answers to ('*': any; '.example.org': the domain and its
     subdomains). None: the loopback names when bound to loopback, any name otherwise."""
@@ -99,6 +108,10 @@ class ServerSettings:
             raise ValueError(f"max_body_bytes must be >= 1024, got {self.max_body_bytes}")
         if self.token is not None and not self.token:
             raise ValueError("token must not be empty")
+        if not (self.request_timeout_s > 0 and self.keep_alive_timeout_s > 0):
+            raise ValueError("request_timeout_s and keep_alive_timeout_s must be > 0")
+        if (self.max_connections is not None and self.max_connections < 1) or self.max_concurrent_rpcs < 1:
+            raise ValueError("max_connections and max_concurrent_rpcs must be >= 1")
 
 
 def public_limits(engine: EngineSettings, server: ServerSettings) -> dict[str, int | float]:

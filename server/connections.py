@@ -1,0 +1,130 @@
+"""Connection limits of the two transports: read deadlines, a connection cap, quiet accept errors.
+
+uvicorn times out idle keep-alive connections but nothing else: a client that opens a
+connection and sends nothing, or trickles its headers or body a byte at a time
+(slowloris), holds a socket and a file descriptor for ever. :class:`GuardedH11Protocol`
+gives every request a deadline for arriving in full (headers and body), closes the
+connection when it passes, and closes new connections at once beyond a cap, so that the
+process keeps file descriptors for its health checks and real clients.
+
+When descriptors run out all the same, asyncio reports every failed ``accept()`` with a
+traceback; :func:`install_accept_error_filter` logs one line per interval instead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import logging
+import resource
+import time
+from typing import Any
+
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+log = logging.getLogger(__name__)
+
+FD_RESERVE = 256
+"""File descriptors kept free of client connections (models, logs, the engine, gRPC internals)."""
+MAX_CONNECTIONS_CAP = 8192
+ACCEPT_LOG_INTERVAL_S = 10.0
+
+
+def raise_open_file_limit() -> int:
+    """Raise this process's soft open-file limit to its hard limit; returns the soft limit now."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = hard if hard != resource.RLIM_INFINITY else max(soft, 65536)
+    if soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError):
+            pass
+    return soft
+
+
+def default_max_connections(open_file_limit: int) -> int:
+    """Connections per transport the open-file limit allows, two transports sharing it."""
+    return max(64, min(MAX_CONNECTIONS_CAP, (open_file_limit - FD_RESERVE) // 2))
+
+
+def guarded_protocol(request_timeout_s: float, max_connections: int, on_close: Any = None) -> type:
+    """An H11Protocol class whose requests must arrive within ``request_timeout_s`` and whose
+    server holds at most ``max_connections`` connections. ``on_close(reason)`` counts closures."""
+
+    class Guarded(GuardedH11Protocol):
+        pass
+
+    Guarded.request_timeout_s = request_timeout_s
+    Guarded.max_connections = max_connections
+    Guarded.on_close = staticmethod(on_close or (lambda reason: None))
+    return Guarded
+
+
+class GuardedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with a per-request read deadline and a connection cap."""
+
+    request_timeout_s: float = 10.0
+    max_connections: int = 1024
+    on_close: Any = staticmethod(lambda reason: None)
+    _read_deadline: asyncio.TimerHandle | None = None
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        over = len(self.connections) >= self.max_connections
+        super().connection_made(transport)
+        if over:
+            self.on_close("max_connections")
+            transport.close()
+            return
+        self._arm_read_deadline()
+
+    def data_received(self, data: bytes) -> None:
+        if self._read_deadline is None and (self.cycle is None or self.cycle.response_complete):
+            self._arm_read_deadline()  # the first bytes of the next request on a kept-alive connection
+        super().data_received(data)
+        if self.cycle is not None and not self.cycle.more_body and not self.cycle.response_complete:
+            self._cancel_read_deadline()  # the whole request is in: the handler's time is not limited here
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_read_deadline()
+        super().connection_lost(exc)
+
+    def _arm_read_deadline(self) -> None:
+        self._cancel_read_deadline()
+        self._read_deadline = self.loop.call_later(self.request_timeout_s, self._read_timed_out)
+
+    def _cancel_read_deadline(self) -> None:
+        if self._read_deadline is not None:
+            self._read_deadline.cancel()
+            self._read_deadline = None
+
+    def _read_timed_out(self) -> None:
+        self._read_deadline = None
+        if not self.transport.is_closing():
+            self.on_close("read_timeout")
+            self.transport.close()
+
+
+def install_accept_error_filter(loop: asyncio.AbstractEventLoop, interval_s: float = ACCEPT_LOG_INTERVAL_S) -> None:
+    """Log failed accept() calls (out of file descriptors) once per ``interval_s``, without tracebacks."""
+    previous = loop.get_exception_handler()
+    state = {"last": -float("inf"), "suppressed": 0}
+    resource_errors = {errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM}
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        exc = context.get("exception")
+        if "accept" in str(context.get("message", "")) and isinstance(exc, OSError) and exc.errno in resource_errors:
+            now = time.monotonic()
+            if now - state["last"] < interval_s:
+                state["suppressed"] += 1
+                return
+            log.warning("accept() failed: %s (%d more in the last %.0f s); raise the open-file limit or lower "
+                        "--max-connections", exc, state["suppressed"], interval_s)
+            state["last"], state["suppressed"] = now, 0
+            return
+        if previous is not None:
+            previous(loop, context)
+        else:
+            loop.default_exception_handler(context)
+
+    loop.set_exception_handler(handler)
