@@ -13,6 +13,10 @@ import time
 from dataclasses import dataclass, field
 
 
+RETRY_AFTER_SPREAD = 0.5
+"""With jitter, a server's Retry-After is waited on for up to this share longer."""
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     """How often and how long to wait between attempts."""
@@ -41,13 +45,17 @@ class RetryPolicy:
     def backoff(self, attempt: int, retry_after_s: float | None = None) -> float:
         """Seconds to wait after failed attempt number ``attempt`` (1-based).
 
-        The wait is at least the server's ``retry_after_s`` (capped at
-        ``max_retry_after_s``): the server knows when it will have room.
+        The wait is at least the server's ``retry_after_s``, up to :data:`RETRY_AFTER_SPREAD`
+        longer with jitter (capped at ``max_retry_after_s``): the server knows when it will
+        have room.
         """
         cap = min(self.max_delay_s, self.base_delay_s * self.multiplier ** max(0, attempt - 1))
         delay = self.rng.uniform(0.0, cap) if self.jitter else cap
         if retry_after_s is not None and retry_after_s > 0:
-            delay = max(delay, min(float(retry_after_s), self.max_retry_after_s))
+            # Clients refused together must not all come back together: spread them over
+            # [Retry-After, (1 + RETRY_AFTER_SPREAD) x Retry-After].
+            wait = float(retry_after_s) * (1.0 + (self.rng.uniform(0.0, RETRY_AFTER_SPREAD) if self.jitter else 0.0))
+            delay = max(delay, min(wait, self.max_retry_after_s))
         return delay
 
 

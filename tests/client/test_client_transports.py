@@ -183,6 +183,9 @@ def test_backoff_grows_exponentially_with_jitter_and_caps():
     assert 0 <= min(samples) and max(samples) <= 0.4 and np.std(samples) > 0.05
     assert policy.backoff(1, retry_after_s=2.5) == 2.5
     assert RetryPolicy(max_retry_after_s=3).backoff(1, retry_after_s=100) == 3
+    # With jitter, clients refused together come back spread over [Retry-After, 1.5 x Retry-After].
+    waits = [jittered.backoff(1, retry_after_s=2.0) for _ in range(200)]
+    assert 2.0 <= min(waits) and max(waits) <= 3.0 and np.std(waits) > 0.1
 
 
 def test_parse_retry_after():
