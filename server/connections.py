@@ -3,9 +3,10 @@
 uvicorn times out idle keep-alive connections but nothing else: a client that opens a
 connection and sends nothing, or trickles its headers or body a byte at a time
 (slowloris), holds a socket and a file descriptor for ever. :class:`GuardedH11Protocol`
-gives every request a deadline for arriving in full (headers and body), closes the
-connection when it passes, and closes new connections at once beyond a cap, so that the
-process keeps file descriptors for its health checks and real clients.
+gives every request a deadline for arriving in full (headers and body) and closes the
+connection when it passes; beyond a cap of connections, a new one evicts the oldest that
+is not being served, so that the process keeps file descriptors, and its health checks
+keep answering, whatever idle or slow clients do.
 
 When descriptors run out all the same, asyncio reports every failed ``accept()`` with a
 traceback; :func:`install_accept_error_filter` logs one line per interval instead.
@@ -68,15 +69,28 @@ class GuardedH11Protocol(H11Protocol):
     max_connections: int = 1024
     on_close: Any = staticmethod(lambda reason: None)
     _read_deadline: asyncio.TimerHandle | None = None
+    _opened_at: float = 0.0
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         over = len(self.connections) >= self.max_connections
         super().connection_made(transport)
+        self._opened_at = time.monotonic()
         if over:
-            self.on_close("max_connections")
-            transport.close()
-            return
+            # Make room by closing the oldest connection that is not being served (idle, or
+            # still sending its request): a health probe gets in even when slow clients fill
+            # the cap. Only when every connection is being served is the new one closed.
+            victim = min((c for c in self.connections if c is not self and c._waiting()), key=_opened_at, default=None)
+            if victim is None:
+                self.on_close("max_connections")
+                transport.close()
+                return
+            self.on_close("evicted")
+            victim.transport.close()
         self._arm_read_deadline()
+
+    def _waiting(self) -> bool:
+        """Whether no handler runs for this connection: idle, or its request still arriving."""
+        return self.cycle is None or self.cycle.response_complete or self.cycle.more_body
 
     def data_received(self, data: bytes) -> None:
         if self._read_deadline is None and (self.cycle is None or self.cycle.response_complete):
@@ -103,6 +117,10 @@ class GuardedH11Protocol(H11Protocol):
         if not self.transport.is_closing():
             self.on_close("read_timeout")
             self.transport.close()
+
+
+def _opened_at(protocol: Any) -> float:
+    return getattr(protocol, "_opened_at", 0.0)
 
 
 def install_accept_error_filter(loop: asyncio.AbstractEventLoop, interval_s: float = ACCEPT_LOG_INTERVAL_S) -> None:

@@ -99,19 +99,19 @@ def test_idle_and_slowloris_connections_are_closed_while_health_checks_answer(se
             s.close()
 
 
-def test_connections_over_the_cap_are_closed_at_once(world_model):
+def test_over_the_cap_a_new_connection_evicts_the_oldest_idle_one(world_model):
     engine = make_engine(world_model)
-    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=2.0, max_connections=20)
+    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=30.0, max_connections=20)
     server = PlannerServer(engine, settings).start_background()
     try:
         held = _open(server.http_port, 20)
-        extra = socket.create_connection(("127.0.0.1", server.http_port), timeout=5)
-        assert _closed_by_server(extra, 2.0)
-        assert server.engine.metrics.connections_closed.labels("http", "max_connections")._value.get() >= 1
+        time.sleep(0.2)  # let the server register them all, oldest first
+        # The cap is full of idle connections, and a health probe is still answered.
+        assert _healthz_ok(server.http_port)
+        assert _closed_by_server(held[0], 5.0)  # the oldest made room
+        assert server.engine.metrics.connections_closed.labels("http", "evicted")._value.get() >= 1
         for s in held:
             s.close()
-        # Once the held ones are gone, requests are served again.
-        assert wait_until(lambda: _healthz_ok(server.http_port), timeout_s=10)
     finally:
         server.stop_background()
         engine.close(drain=False)
