@@ -63,10 +63,12 @@ class Cell:
 class ServerProcess:
     """``wmvae serve`` in a subprocess on free loopback ports."""
 
-    def __init__(self, checkpoint: Path, args: argparse.Namespace, batching: bool) -> None:
+    def __init__(self, checkpoint: Path, args: argparse.Namespace, batching: bool, extra: list[str] | None = None,
+                 prefix: list[str] | None = None) -> None:
         command = [
-            sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", str(checkpoint), "--http-port", "0",
+            *(prefix or []), sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", str(checkpoint), "--http-port", "0",
             "--grpc-port", "0", "--threads", str(args.threads), "--max-queue", "256", "--precision", args.precision,
+            *(extra or []),
         ]
         if not batching:
             command.append("--no-batching")
@@ -120,8 +122,8 @@ class ServerProcess:
             self.process.kill()
 
 
-def make_checkpoint(folder: Path) -> Path:
-    """A ``cpu``-preset world model with random weights, saved as a checkpoint."""
+def make_checkpoint(folder: Path, preset: str = "cpu") -> Path:
+    """A world model of ``preset`` (``cpu`` by default) with random weights, saved as a checkpoint."""
     import torch
 
     from wmvae.checkpoint import save_checkpoint
@@ -129,7 +131,7 @@ def make_checkpoint(folder: Path) -> Path:
     from wmvae.world_model import WorldModel
 
     torch.manual_seed(0)
-    model = WorldModel.build(world_model_preset("cpu", scene="bench", encoder_weights="random")).eval()
+    model = WorldModel.build(world_model_preset(preset, scene="bench", encoder_weights="random")).eval()
     return save_checkpoint(model, folder / "bench")
 
 
