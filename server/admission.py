@@ -27,15 +27,23 @@ import threading
 
 EWMA_WEIGHT = 0.2
 """Weight of the newest step in the measured rate."""
+MAX_EXTRAPOLATION = 2
+"""Steps up to this many times the largest measured one are estimated from the rate."""
 FIXED_STEP_S = 0.002
 """Seconds of a step that do not grow with its size (sampling, sorting, bookkeeping)."""
 
 
 class StepRate:
-    """Units (sample x step) per second the world model gets through, per model (thread-safe)."""
+    """Units (sample x step) per second the world model gets through, per model (thread-safe).
+
+    It does not extrapolate: for a step more than :data:`MAX_EXTRAPOLATION` times the
+    largest one measured it has no estimate, so that the rate of small steps (the warm-up)
+    never refuses a large plan; the plan runs and its steps are measured.
+    """
 
     def __init__(self) -> None:
         self._rate: dict[str, float] = {}
+        self._largest: dict[str, int] = {}
         self._lock = threading.Lock()
 
     def observe(self, model: str, units: int, seconds: float) -> None:
@@ -45,12 +53,15 @@ class StepRate:
         with self._lock:
             old = self._rate.get(model)
             self._rate[model] = rate if old is None else (1 - EWMA_WEIGHT) * old + EWMA_WEIGHT * rate
+            self._largest[model] = max(units, self._largest.get(model, 0))
 
     def step_seconds(self, model: str, units: int) -> float | None:
-        """Expected seconds of one step over ``units``; None before any step was measured."""
+        """Expected seconds of one step over ``units``; None when not measured at such a size."""
         with self._lock:
-            rate = self._rate.get(model)
-        return None if rate is None else FIXED_STEP_S + units / rate
+            rate, largest = self._rate.get(model), self._largest.get(model, 0)
+        if rate is None or units > MAX_EXTRAPOLATION * largest:
+            return None
+        return FIXED_STEP_S + units / rate
 
     def seconds(self, model: str, units: int, steps: int) -> float | None:
         """Expected seconds of ``steps`` steps of ``units`` each (None: not measured yet)."""

@@ -53,7 +53,7 @@ def test_a_full_queue_refuses_before_decoding_in_milliseconds(world_model, gate)
 def test_a_plan_that_cannot_meet_its_deadline_is_refused_at_once(world_model, gate):
     engine = make_engine(world_model, gate=gate)
     try:
-        engine.step_rate.observe("test", 100, 0.1)  # 1,000 units per second, as if measured
+        engine.step_rate.observe("test", 1000, 1.0)  # about 1,000 units per second, as if measured
         # Alone it would take 3 iterations x (16 x 3) units / 1000 per s = 0.15 s: over 0.05 s.
         with pytest.raises(DeadlineExceeded, match="even alone"):
             engine.submit_plan(_latent_plan(world_model, deadline_s=0.05))
@@ -71,6 +71,19 @@ def test_a_plan_that_cannot_meet_its_deadline_is_refused_at_once(world_model, ga
             t.future.result(timeout=60)
     finally:
         gate.set()
+        engine.close(drain=False)
+
+
+def test_no_estimate_refuses_a_plan_much_larger_than_any_step_measured(world_model):
+    engine = make_engine(world_model)
+    try:
+        engine.step_rate.observe("test", 16, 1.0)  # only a tiny, slow step so far (a warm-up)
+        assert engine.step_rate.step_seconds("test", 48) is None
+        # 256 samples x 3 steps: far beyond what was measured, so it runs (and is measured).
+        out = engine.submit_plan(_latent_plan(world_model, deadline_s=30.0, samples=256)).future.result(timeout=60)
+        assert out.plan.iterations == SMALL_PLAN["iterations"]
+        assert engine.step_rate.step_seconds("test", 256 * 3) is not None
+    finally:
         engine.close(drain=False)
 
 
