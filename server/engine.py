@@ -706,11 +706,12 @@ class Engine:
             fits = fits and not memory_full
             if fits and max(shared, job.estimate.shared) + own + job.estimate.own > self.plan_memory_budget:
                 fits, memory_full = False, True
-            if fits and batch[job.model]:
-                # Joining must leave every plan of the batch, this one included, on time.
+            joined = batch[job.model] + [(job.inp.iterations, job.deadline)]
+            if fits and batch[job.model] and any(math.isfinite(d) for _, d in joined):
+                # Joining must leave every plan of the batch, this one included, on time. A
+                # batch larger than any step measured waits: it grows by at most 2x a turn.
                 step_s = self.step_rate.step_seconds(job.model, units[job.model] + job.units)
-                joined = batch[job.model] + [(job.inp.iterations, job.deadline)]
-                fits = step_s is None or admission.finishes_in_time(now, joined, step_s)
+                fits = step_s is not None and admission.finishes_in_time(now, joined, step_s)
             if not fits:
                 blocked.add(job.model)
                 continue

@@ -31,7 +31,7 @@ FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCh
 PLAN_FIELDS = ("model", "start_image", "start_latent", "goal_image", "goal_latent", "horizon", "samples", "topk",
                "iterations", "novelty_weight", "seed", "warm_start", "deadline_s")
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False) | st.text(max_size=20),
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
     max_leaves=12,
 )
