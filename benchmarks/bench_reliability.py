@@ -31,7 +31,7 @@ from typing import Iterator
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_server import ServerProcess, _png, make_checkpoint, model_info  # noqa: E402
+from bench_server import ServerProcess, make_checkpoint, model_info  # noqa: E402
 
 SMALL_PLAN = {"horizon": 3, "samples": 16, "topk": 4, "iterations": 3}
 

@@ -24,6 +24,10 @@ from __future__ import annotations
 
 import math
 import threading
+import time
+from typing import Any, Iterable, Mapping
+
+from server.errors import DeadlineExceeded, QueueFull
 
 EWMA_WEIGHT = 0.2
 """Weight of the newest step in the measured rate."""
@@ -82,3 +86,93 @@ def finishes_in_time(now: float, batch: list[tuple[int, float]], step_s: float) 
 def edf_key(deadline: float, received_at: float, max_deadline_s: float) -> tuple[float, float]:
     """Sort key of a queued plan: its deadline, or ``max_deadline_s`` after arrival without one."""
     return (deadline if math.isfinite(deadline) else received_at + max_deadline_s, received_at)
+
+
+class Admission:
+    """The engine's admission decisions, over its queue and active plans (call with its lock held).
+
+    Plans are duck-typed: ``model``, ``samples``, ``units``, ``deadline``, ``estimate``
+    (shared / own bytes), ``inp.iterations``, ``inp.received_at``, ``iterations_left()`` and
+    ``ticket.future``.
+    """
+
+    def __init__(self, settings: Any, rate: StepRate, memory_budget: int, metrics: Any) -> None:
+        self.settings = settings
+        self.rate = rate
+        self.memory_budget = memory_budget
+        self.metrics = metrics
+
+    def _key(self, job: Any) -> tuple[float, float]:
+        return edf_key(job.deadline, job.inp.received_at, self.settings.limits.max_deadline_s)
+
+    def check_deadline(
+        self, model: str, units: int, iterations: int, deadline: float, received_at: float,
+        queue: Iterable[Any], active: Mapping[str, list[Any]],
+    ) -> None:
+        """Refuse a plan that cannot finish by ``deadline``: alone (DeadlineExceeded) or behind
+        the work due before it, active and queued earlier-deadline plans (QueueFull, retry later)."""
+        own = self.rate.seconds(model, units, iterations)
+        if not math.isfinite(deadline) or own is None:
+            return
+        now = time.perf_counter()
+        if now + own > deadline:
+            self.metrics.rejected.labels("deadline").inc()
+            raise DeadlineExceeded(
+                f"the plan would take about {own:.2f} s even alone, more than its deadline leaves "
+                f"({max(0.0, deadline - now):.2f} s): ask for fewer samples, steps or iterations, or a later deadline"
+            )
+        key = edf_key(deadline, received_at, self.settings.limits.max_deadline_s)
+        ahead = sum(self.rate.seconds(j.model, j.units, j.iterations_left()) or 0.0 for a in active.values() for j in a)
+        ahead += sum(self.rate.seconds(j.model, j.units, j.inp.iterations) or 0.0 for j in queue if self._key(j) <= key)
+        if now + ahead + own > deadline:
+            self.metrics.rejected.labels("late").inc()
+            raise QueueFull(
+                f"the plan cannot finish by its deadline behind the work due before it (about {ahead:.2f} s); retry later",
+                retry_after_s=ahead,
+            )
+
+    def select(self, now: float, queue: Iterable[Any], active: Mapping[str, list[Any]]) -> tuple[list[Any], list[Any]]:
+        """(plans to admit now, plans that can no longer meet their deadline even alone), EDF order."""
+        budget = self.settings.max_batch_samples
+        running = [j for a in active.values() for j in a]
+        used = {name: sum(j.samples for j in a) for name, a in active.items()}
+        units = {name: sum(j.units for j in a) for name, a in active.items()}
+        batch = {name: [(j.iterations_left(), j.deadline) for j in a] for name, a in active.items()}
+        shared = max((j.estimate.shared for j in running), default=0)
+        own = sum(j.estimate.own for j in running)
+        admitted: list[Any] = []
+        hopeless: list[Any] = []
+        blocked: set[str] = set()
+        memory_full = False
+        for job in sorted(queue, key=self._key):
+            if job.ticket.future.done():
+                continue
+            alone = self.rate.step_seconds(job.model, job.units)
+            if alone is not None and not finishes_in_time(now, [(job.inp.iterations, job.deadline)], alone):
+                hopeless.append(job)
+                continue
+            if not self.settings.batching:
+                fits = len(running) + len(admitted) == 0
+            else:
+                # A model whose first plan in line does not fit admits nothing after it, so
+                # that a large plan is not overtaken forever by small ones.
+                fits = job.model not in blocked and used[job.model] + job.samples <= budget
+            fits = fits and not memory_full
+            if fits and max(shared, job.estimate.shared) + own + job.estimate.own > self.memory_budget:
+                fits, memory_full = False, True
+            joined = batch[job.model] + [(job.inp.iterations, job.deadline)]
+            if fits and batch[job.model] and any(math.isfinite(d) for _, d in joined):
+                # Joining must leave every plan of the batch, this one included, on time. A
+                # batch larger than any step measured waits: it grows by at most 2x a turn.
+                step_s = self.rate.step_seconds(job.model, units[job.model] + job.units)
+                fits = step_s is not None and finishes_in_time(now, joined, step_s)
+            if not fits:
+                blocked.add(job.model)
+                continue
+            used[job.model] += job.samples
+            units[job.model] += job.units
+            batch[job.model].append((job.inp.iterations, job.deadline))
+            shared, own = max(shared, job.estimate.shared), own + job.estimate.own
+            admitted.append(job)
+        self.metrics.memory_reserved.set(shared + own)
+        return admitted, hopeless

@@ -292,6 +292,7 @@ class Engine:
             for name, m in self.models.items()
         }
         self.step_rate = admission.StepRate()
+        self.admission = admission.Admission(self.settings, self.step_rate, self.plan_memory_budget, self.metrics)
         self._work_since_trim = False
         self.metrics.memory_budget.set(self.memory_budget)
         self._in_turn = 0  # requests taken off the queues by the running turn, not yet active or done
@@ -497,28 +498,7 @@ class Engine:
     def _check_room_locked(self, name: str, units: int, iterations: int, deadline: float, received_at: float) -> None:
         """Queue room, and a deadline the plan can meet behind the work due before it (server.admission)."""
         self._check_queue_locked()
-        own = self.step_rate.seconds(name, units, iterations)
-        if not math.isfinite(deadline) or own is None:
-            return
-        now = time.perf_counter()
-        if now + own > deadline:
-            self.metrics.rejected.labels("deadline").inc()
-            raise DeadlineExceeded(
-                f"the plan would take about {own:.2f} s even alone, more than its deadline leaves "
-                f"({max(0.0, deadline - now):.2f} s): ask for fewer samples, steps or iterations, or a later deadline"
-            )
-        key = admission.edf_key(deadline, received_at, self.settings.limits.max_deadline_s)
-        ahead = sum(self.step_rate.seconds(j.model, j.units, j.iterations_left()) or 0.0 for a in self._active.values() for j in a)
-        ahead += sum(
-            self.step_rate.seconds(j.model, j.units, j.inp.iterations) or 0.0 for j in self._queue
-            if admission.edf_key(j.deadline, j.inp.received_at, self.settings.limits.max_deadline_s) <= key
-        )
-        if now + ahead + own > deadline:
-            self.metrics.rejected.labels("late").inc()
-            raise QueueFull(
-                f"the plan cannot finish by its deadline behind the work due before it (about {ahead:.2f} s); retry later",
-                retry_after_s=ahead,
-            )
+        self.admission.check_deadline(name, units, iterations, deadline, received_at, self._queue, self._active)
 
     def _check_accepting(self) -> None:
         if not self._accepting:
@@ -678,52 +658,14 @@ class Engine:
 
     def _admit_locked(self, now: float) -> list[_PlanJob]:
         """Queued plans, earliest deadline first, while samples, memory and deadlines allow (server.admission)."""
-        budget = self.settings.max_batch_samples
-        active = [j for a in self._active.values() for j in a]
-        used = {name: sum(j.samples for j in a) for name, a in self._active.items()}
-        units = {name: sum(j.units for j in a) for name, a in self._active.items()}
-        batch = {name: [(j.iterations_left(), j.deadline) for j in a] for name, a in self._active.items()}
-        shared = max((j.estimate.shared for j in active), default=0)
-        own = sum(j.estimate.own for j in active)
-        admitted: list[_PlanJob] = []
-        blocked: set[str] = set()
-        memory_full = False
-        max_deadline = self.settings.limits.max_deadline_s
-        for job in sorted(self._queue, key=lambda j: admission.edf_key(j.deadline, j.inp.received_at, max_deadline)):
-            if job.ticket.future.done():
-                continue
-            alone = self.step_rate.step_seconds(job.model, job.units)
-            if alone is not None and not admission.finishes_in_time(now, [(job.inp.iterations, job.deadline)], alone):
-                self.metrics.rejected.labels("deadline").inc()
-                _settle(job.ticket.future, error=DeadlineExceeded("the plan can no longer finish by its deadline"))
-                continue
-            if not self.settings.batching:
-                fits = len(active) + len(admitted) == 0
-            else:
-                # A model whose first plan in line does not fit admits nothing after it, so
-                # that a large plan is not overtaken forever by small ones.
-                fits = job.model not in blocked and used[job.model] + job.samples <= budget
-            fits = fits and not memory_full
-            if fits and max(shared, job.estimate.shared) + own + job.estimate.own > self.plan_memory_budget:
-                fits, memory_full = False, True
-            joined = batch[job.model] + [(job.inp.iterations, job.deadline)]
-            if fits and batch[job.model] and any(math.isfinite(d) for _, d in joined):
-                # Joining must leave every plan of the batch, this one included, on time. A
-                # batch larger than any step measured waits: it grows by at most 2x a turn.
-                step_s = self.step_rate.step_seconds(job.model, units[job.model] + job.units)
-                fits = step_s is not None and admission.finishes_in_time(now, joined, step_s)
-            if not fits:
-                blocked.add(job.model)
-                continue
-            used[job.model] += job.samples
-            units[job.model] += job.units
-            batch[job.model].append((job.inp.iterations, job.deadline))
-            shared, own = max(shared, job.estimate.shared), own + job.estimate.own
-            job.admitted_at = now
-            admitted.append(job)
+        admitted, hopeless = self.admission.select(now, self._queue, self._active)
+        for job in hopeless:
+            self.metrics.rejected.labels("deadline").inc()
+            _settle(job.ticket.future, error=DeadlineExceeded("the plan can no longer finish by its deadline"))
         taken = set(map(id, admitted))
         self._queue = deque(j for j in self._queue if id(j) not in taken and not j.ticket.future.done())
-        self.metrics.memory_reserved.set(shared + own)
+        for job in admitted:
+            job.admitted_at = now
         return admitted
 
     def _start_plans(self, admitted: list[_PlanJob]) -> None:

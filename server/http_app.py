@@ -15,7 +15,7 @@ import logging
 import math
 import time
 from concurrent.futures import Executor
-from typing import Any, Awaitable, Callable
+from typing import Any, Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError

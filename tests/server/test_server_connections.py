@@ -14,7 +14,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
-from server_testkit import make_engine, wait_until
+from server_testkit import make_engine
 
 pytestmark = pytest.mark.integration
 IDLE = 150
