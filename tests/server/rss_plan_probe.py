@@ -1,12 +1,14 @@
-"""Run one plan in a fresh process and print its peak resident memory as JSON (used by test_server_budget).
+"""Run plans in a fresh process and print its peak resident memory as JSON (used by test_server_budget).
 
-usage: python rss_plan_probe.py BUDGET_MIB SAMPLES HORIZON
+usage: python rss_plan_probe.py BUDGET_MIB SAMPLES HORIZON     one latent plan through the engine
+       python rss_plan_probe.py images CONCURRENT SIDE          concurrent HTTP plans of two flat SIDE^2 PNGs
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
 
 import numpy as np
 import torch
@@ -26,7 +28,54 @@ def status_bytes(key: str) -> int:
     raise KeyError(key)
 
 
+def reset_peak() -> int:
+    """Reset VmHWM to the current resident set; returns that."""
+    base = status_bytes("VmRSS")
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    return base
+
+
+def images(concurrent: int, side: int) -> None:
+    import base64
+    import io
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+    from PIL import Image
+
+    from server.runtime import PlannerServer
+    from server.settings import ServerSettings
+
+    torch.manual_seed(0)
+    model = WorldModel.build(tiny_config("test")).eval()
+    engine = Engine({"test": model}, EngineSettings()).start()
+    engine.mark_ready()
+    server = PlannerServer(engine, ServerSettings(http_port=0, grpc_port=0)).start_background()
+    buffer = io.BytesIO()
+    Image.new("RGB", (side, side), (90, 120, 150)).save(buffer, format="PNG")
+    image = base64.b64encode(buffer.getvalue()).decode()
+    body = {"start_image": image, "goal_image": image, "horizon": 2, "samples": 8, "topk": 2, "iterations": 1}
+    url = f"http://127.0.0.1:{server.http_port}/v1/plan"
+    httpx.post(url, json=body, timeout=120).raise_for_status()  # first decode and plan allocate
+    base = reset_peak()
+    with ThreadPoolExecutor(concurrent) as pool:
+        codes = list(pool.map(lambda _: httpx.post(url, json=body, timeout=300).status_code, range(concurrent)))
+    estimate = engine.estimators["test"].plan(8, 2)
+    peak = status_bytes("VmHWM")
+    time.sleep(2.5)  # the engine returns freed memory after a second idle
+    print(json.dumps({
+        "peak_delta": peak - base, "after_idle_delta": status_bytes("VmRSS") - base, "codes": codes, "decode_reserve": engine.settings.decode_reserve_bytes(),
+        "plans": concurrent * estimate.own + estimate.shared, "full_decodes": concurrent * 2 * side * side * 3,
+    }))
+    server.stop_background()
+    engine.close(drain=False)
+
+
 def main() -> None:
+    if sys.argv[1] == "images":
+        images(int(sys.argv[2]), int(sys.argv[3]))
+        return
     budget_mib, samples, horizon = (int(v) for v in sys.argv[1:4])
     torch.manual_seed(0)
     model = WorldModel.build(tiny_config("test")).eval()
@@ -41,9 +90,7 @@ def main() -> None:
         engine.submit_plan(inp).future.result(timeout=300)
 
     plan(64, 4)  # first calls allocate and pick kernels
-    base = status_bytes("VmRSS")
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # resets VmHWM, the peak resident set, to the current one
+    base = reset_peak()
     estimate = engine.estimators["test"].plan(samples, horizon)
     plan(samples, horizon)
     n, d = model.latent_shape

@@ -87,16 +87,37 @@ def test_plans_are_admitted_only_while_their_estimates_fit_the_budget(world_mode
         engine.close(drain=False)
 
 
-@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux /proc peak-RSS accounting")
-def test_a_long_plan_peaks_within_its_estimate_and_below_every_samples_latents_rss_measured():
+def _probe(*args: str) -> dict:
+    """Run tests/server/rss_plan_probe.py in a fresh process (a clean peak-RSS count); its JSON."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PROBE.parents[2]), os.environ.get("PYTHONPATH", "")])}
-    out = subprocess.run([sys.executable, str(PROBE), "400", "2048", "32"], capture_output=True, text=True, timeout=300, env=env)
+    out = subprocess.run([sys.executable, str(PROBE), *args], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr
-    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+needs_peak_rss = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux /proc peak-RSS accounting")
+
+
+@needs_peak_rss
+def test_a_long_plan_peaks_within_its_estimate_and_below_every_samples_latents_rss_measured():
+    figures = _probe("400", "2048", "32")
     assert 0 < figures["peak_delta"] <= figures["estimate"] <= figures["plan_budget"]
     # Holding the predictions of every sample would have taken this much on its own.
     assert figures["peak_delta"] < figures["all_latents"] / 2
     assert figures["chunk"] < 2048
+
+
+@needs_peak_rss
+def test_concurrent_large_image_plans_stay_within_the_decode_reserve_rss_measured():
+    """Plans of two flat 4096 x 4096 PNGs (the issue's case), 8 at once over HTTP: decoded two
+    at a time in the shared pool and at reduced size, never all at full size together, and
+    the memory is returned after the burst."""
+    figures = _probe("images", "8", "4096")
+    assert figures["codes"] == [200] * 8
+    assert 0 < figures["peak_delta"] <= figures["decode_reserve"] + figures["plans"]
+    assert figures["peak_delta"] < figures["full_decodes"] / 4
+    # Once the engine is idle it hands the freed memory back: the burst's peak does not stay.
+    assert figures["after_idle_delta"] < figures["peak_delta"] / 2
 
 
 def test_sizes_parse_and_the_default_budget_comes_from_the_machine():
