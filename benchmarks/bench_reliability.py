@@ -220,10 +220,11 @@ def run_memory(args: argparse.Namespace) -> None:
         print(f"memory: baseline RSS {mib(baseline):.0f} MiB, budget {mib(budget):.0f} MiB on top of it")
         nrng = np.random.default_rng(0)
         for samples, horizon in ((4096, 64), (1024, 64)):
+            first = len(sampler.samples)
             t0 = time.perf_counter()
             r = httpx.post(f"{base}/v1/plan", json=latent_body(info, nrng, samples=samples, horizon=horizon, iterations=2, topk=30),
                            timeout=3600)
-            peak = max(rss for _, rss in sampler.samples[-int((time.perf_counter() - t0) / 0.2) - 2:])
+            peak = max((rss for _, rss in sampler.samples[first:]), default=sampler.rss())
             print(f"  plan {samples} samples x {horizon} steps x 2 iterations: HTTP {r.status_code} in "
                   f"{time.perf_counter() - t0:.1f} s, peak RSS {mib(peak):.0f} MiB "
                   f"({mib(peak - baseline):.0f} MiB over the baseline){'' if r.status_code == 200 else ': ' + r.text[:200]}")
@@ -233,11 +234,11 @@ def run_memory(args: argparse.Namespace) -> None:
         Image.new("RGB", (args.image_side, args.image_side), (90, 120, 150)).save(buffer, format="PNG")
         image = base64.b64encode(buffer.getvalue()).decode()
         body = {"start_image": image, "goal_image": image, **SMALL_PLAN}
+        first = len(sampler.samples)
         t0 = time.perf_counter()
         with ThreadPoolExecutor(args.images) as pool:
             codes = list(pool.map(lambda _: httpx.post(f"{base}/v1/plan", json=body, timeout=600).status_code, range(args.images)))
-        samples = sampler.stop()
-        peak = max(rss for _, rss in samples)
+        peak = max((rss for _, rss in sampler.stop()[first:]), default=baseline)
         time.sleep(3)
         after = RssSampler(server.process.pid).rss()
         print(f"  {args.images} concurrent plans with two {args.image_side}^2 PNGs ({len(buffer.getvalue()) // 1024} KiB each): "
