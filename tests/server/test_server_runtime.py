@@ -85,6 +85,8 @@ def test_wmvae_serve_starts_serves_both_transports_and_drains_on_sigterm(checkpo
     command = [
         sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", str(checkpoint_dir), "--http-port", "0",
         "--grpc-port", "0", "--token-file", str(token_file), "--threads", "1", "--drain-timeout", "30",
+        "--memory-budget", "2GiB", "--request-timeout", "5", "--keep-alive-timeout", "2", "--max-connections", "256",
+        "--allowed-hosts", "127.0.0.1,localhost",
     ]
     process = subprocess.Popen(command, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     lines: list[str] = []
@@ -94,6 +96,7 @@ def test_wmvae_serve_starts_serves_both_transports_and_drains_on_sigterm(checkpo
         auth = {"Authorization": "Bearer cli-token"}
         assert httpx.get(f"{base}/readyz", timeout=10).json() == {"status": "ready"}
         assert httpx.post(f"{base}/v1/plan", json=_plan_body(), headers=auth, timeout=30).status_code == 200
+        assert httpx.get(f"{base}/healthz", headers={"host": "attacker.example"}, timeout=10).status_code == 400
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
             status = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10).status
             assert status == health_pb2.HealthCheckResponse.SERVING
@@ -120,6 +123,7 @@ def test_wmvae_serve_starts_serves_both_transports_and_drains_on_sigterm(checkpo
             process.wait(10)
     log = "".join(lines) + process.stderr.read()
     assert "RANDOM-INIT encoder" in log and "draining" in log and "server stopped" in log
+    assert "memory budget 2.00 GiB" in log
 
 
 def test_serve_rejects_a_negative_inference_chunk(tmp_path):
@@ -133,3 +137,19 @@ def test_serve_rejects_a_negative_inference_chunk(tmp_path):
     assert args.precision == "auto" and parser.parse_args(["--checkpoint", "x"]).inference_chunk == 256
     with pytest.raises(ValueError, match="--inference-chunk"):
         run(args)
+
+
+def test_serve_parses_sizes_and_host_lists():
+    import argparse
+
+    from server.cli import _host_list, add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--checkpoint", "x", "--memory-budget", "512MiB"])
+    assert args.memory_budget == 512 * 2**20 and parser.parse_args(["--checkpoint", "x"]).memory_budget is None
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--checkpoint", "x", "--memory-budget", "lots"])
+    assert _host_list("Planner.internal, .example.org") == ("planner.internal", ".example.org") and _host_list(None) is None
+    with pytest.raises(ValueError):
+        _host_list(" , ")
