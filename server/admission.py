@@ -33,6 +33,8 @@ EWMA_WEIGHT = 0.2
 """Weight of the newest step in the measured rate."""
 MAX_EXTRAPOLATION = 2
 """Steps up to this many times the largest measured one are estimated from the rate."""
+TIME_MARGIN = 1.2
+"""A batch is joined, or a plan queued behind others, only if it would finish with this factor of its time to spare."""
 FIXED_STEP_S = 0.002
 """Seconds of a step that do not grow with its size (sampling, sorting, bookkeeping)."""
 
@@ -79,8 +81,9 @@ def plan_units(samples: int, horizon: int) -> int:
 
 
 def finishes_in_time(now: float, batch: list[tuple[int, float]], step_s: float) -> bool:
-    """Whether each (iterations left, deadline) of a batch ends by its deadline at ``step_s`` per step."""
-    return all(now + left * step_s <= deadline for left, deadline in batch if math.isfinite(deadline))
+    """Whether each (iterations left, deadline) of a batch ends by its deadline at ``step_s`` per
+    step, with :data:`TIME_MARGIN` to spare (step times vary)."""
+    return all(now + TIME_MARGIN * left * step_s <= deadline for left, deadline in batch if math.isfinite(deadline))
 
 
 def edf_key(deadline: float, received_at: float, max_deadline_s: float) -> tuple[float, float]:
@@ -124,7 +127,7 @@ class Admission:
         key = edf_key(deadline, received_at, self.settings.limits.max_deadline_s)
         ahead = sum(self.rate.seconds(j.model, j.units, j.iterations_left()) or 0.0 for a in active.values() for j in a)
         ahead += sum(self.rate.seconds(j.model, j.units, j.inp.iterations) or 0.0 for j in queue if self._key(j) <= key)
-        if now + ahead + own > deadline:
+        if now + TIME_MARGIN * (ahead + own) > deadline:
             self.metrics.rejected.labels("late").inc()
             raise QueueFull(
                 f"the plan cannot finish by its deadline behind the work due before it (about {ahead:.2f} s); retry later",

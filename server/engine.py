@@ -424,13 +424,24 @@ class Engine:
             self._cond.notify_all()
         return job.ticket
 
+    def check_queues(self, kind: str) -> None:
+        """Whether a ``plan`` or ``job`` (rollout / novelty) could queue now: Unavailable or QueueFull if not.
+
+        Needs nothing of the request, so that HTTP can refuse before it reads the body.
+        """
+        with self._cond:
+            self._check_accepting()
+            if kind == "plan":
+                self._purge_queue_locked()
+                self._check_queue_locked()
+            else:
+                self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
+                self._check_jobs_locked()
+
     def precheck_job(self, model: str | None) -> None:
         """The refusals of a rollout / novelty request that need no decoding (draining, a full queue)."""
         self.resolve_model(model)
-        with self._cond:
-            self._check_accepting()
-            self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
-            self._check_jobs_locked()
+        self.check_queues("job")
 
     def submit_rollout(self, inp: RolloutInput) -> Ticket:
         """Validate a rollout request and queue it for the worker."""

@@ -128,7 +128,7 @@ def create_app(
     # token and the content type are checked before the body is read.
     app.add_middleware(_BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     allowed = settings.allowed_hosts if settings.allowed_hosts is not None else default_allowed_hosts(settings.host)
-    app.add_middleware(_GateMiddleware, token=settings.token, allowed_hosts=allowed)
+    app.add_middleware(_GateMiddleware, token=settings.token, allowed_hosts=allowed, check_queues=engine.check_queues)
     app.add_middleware(_MetricsMiddleware, metrics=metrics)
     return app
 
@@ -144,14 +144,22 @@ OPEN_PATHS = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect",
 JSON_TYPES = ("application/json",)
 
 
+QUEUE_OF_PATH = {"/v1/plan": "plan", "/v1/rollout": "job", "/v1/novelty": "job"}
+
+
 class _GateMiddleware:
     """Refuses, before the body is read or parsed: a Host the server does not answer to (400),
-    a missing or wrong token (401), a POST whose Content-Type is not JSON (415)."""
+    a missing or wrong token (401), a POST whose Content-Type is not JSON (415), work for a
+    full queue or a draining server (429 / 503: under overload, parsing the bodies of
+    requests that are refused anyway would hold up the event loop)."""
 
-    def __init__(self, app: ASGIApp, token: str | None, allowed_hosts: tuple[str, ...] | None) -> None:
+    def __init__(
+        self, app: ASGIApp, token: str | None, allowed_hosts: tuple[str, ...] | None, check_queues: Callable[[str], None]
+    ) -> None:
         self.app = app
         self.expected = token.encode() if token else None
         self.allowed_hosts = allowed_hosts
+        self.check_queues = check_queues
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -174,6 +182,11 @@ class _GateMiddleware:
                     Code.INVALID_ARGUMENT, f"content-type: must be application/json, got {media or 'none'!r}", "content-type"
                 )
                 refusal.status_code = 415
+            elif scope.get("path") in QUEUE_OF_PATH:
+                try:
+                    self.check_queues(QUEUE_OF_PATH[scope["path"]])
+                except ServiceError as exc:
+                    refusal = error_response(exc.code, exc.message, exc.field, exc.retry_after_s)
         if refusal is None:
             await self.app(scope, receive, send)
         else:
