@@ -176,16 +176,18 @@ def run_overload(args: argparse.Namespace) -> None:
     policy = RetryPolicy()
     with serving(args) as (_, info, base):
         for clients in args.clients:
-            ok, refused, late, timeouts = [], [], [0], [0]
+            ok, refused, late, timeouts = [], [], [], [0]
             end = time.perf_counter() + args.seconds
 
             def client(index: int) -> None:
                 nrng = np.random.default_rng(index)
                 with httpx.Client(base_url=base, timeout=args.deadline + 10) as c:
                     while time.perf_counter() < end:
+                        # The body is built and encoded before the clock starts: only the server's time counts.
+                        body = json.dumps(latent_body(info, nrng, deadline_s=args.deadline)).encode()
                         t0 = time.perf_counter()
                         try:
-                            r = c.post("/v1/plan", json=latent_body(info, nrng, deadline_s=args.deadline))
+                            r = c.post("/v1/plan", content=body, headers={"content-type": "application/json"})
                         except httpx.TimeoutException:
                             timeouts[0] += 1
                             continue
@@ -196,14 +198,18 @@ def run_overload(args: argparse.Namespace) -> None:
                             refused.append(dt)
                             time.sleep(policy.backoff(1, parse_retry_after(r.headers.get("retry-after"))))
                         else:
-                            late[0] += 1
+                            late.append(dt)
 
             with ThreadPoolExecutor(clients) as pool:
                 list(pool.map(client, range(clients)))
             print(f"overload {clients} clients, {args.seconds:.0f} s, deadline {args.deadline} s: "
                   f"{len(ok) / args.seconds:.2f} plans/s completed (p50 {percentile(ok, 50) * 1e3:.0f} ms, "
                   f"p99 {percentile(ok, 99) * 1e3:.0f} ms); {len(refused)} x 429 (p50 {percentile(refused, 50) * 1e3:.1f} ms, "
-                  f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {late[0]} other errors; {timeouts[0]} client timeouts")
+                  f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {len(late)} other errors "
+                  f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts[0]} client timeouts")
+            reasons = [line for line in httpx.get(f"{base}/metrics", timeout=30).text.splitlines()
+                       if line.startswith("wmvae_engine_rejected_total")]
+            print("  server, so far: " + "; ".join(reasons))
 
 
 # --- memory ----------------------------------------------------------------------------------------

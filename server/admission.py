@@ -35,6 +35,8 @@ MAX_EXTRAPOLATION = 2
 """Steps up to this many times the largest measured one are estimated from the rate."""
 TIME_MARGIN = 1.2
 """A batch is joined, or a plan queued behind others, only if it would finish with this factor of its time to spare."""
+SERVICE_SHARE = 0.5
+"""A plan joins a batch only if it would run in at most this share of its deadline."""
 FIXED_STEP_S = 0.002
 """Seconds of a step that do not grow with its size (sampling, sorting, bookkeeping)."""
 
@@ -169,6 +171,10 @@ class Admission:
                 # batch larger than any step measured waits: it grows by at most 2x a turn.
                 step_s = self.rate.step_seconds(job.model, units[job.model] + job.units)
                 fits = step_s is not None and finishes_in_time(now, joined, step_s)
+                # Leave part of the new plan's deadline for waiting: a batch whose plans took
+                # their whole deadline to run would let no queued plan join in time.
+                span = job.deadline - job.inp.received_at
+                fits = fits and (not math.isfinite(span) or job.inp.iterations * step_s <= SERVICE_SHARE * span)
             if not fits:
                 blocked.add(job.model)
                 continue
