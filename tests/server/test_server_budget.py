@@ -109,7 +109,7 @@ def test_a_long_plan_peaks_within_its_estimate_and_below_every_samples_latents_r
 
 @needs_peak_rss
 def test_concurrent_large_image_plans_stay_within_the_decode_reserve_rss_measured():
-    """Plans of two flat 4096 x 4096 PNGs (the issue's case), 8 at once over HTTP: decoded two
+    """Plans of two flat 4096 x 4096 PNGs (a reported overload case), 8 at once over HTTP: decoded two
     at a time in the shared pool and at reduced size, never all at full size together, and
     the memory is returned after the burst."""
     figures = _probe("images", "8", "4096")
