@@ -23,6 +23,7 @@ from typing import Iterator
 
 import uvicorn
 
+from server.connections import default_max_connections, guarded_protocol, install_accept_error_filter, raise_open_file_limit
 from server.engine import Engine
 from server.errors import Unavailable
 from server.grpc_service import GrpcServer, create_grpc_server
@@ -30,8 +31,6 @@ from server.http_app import create_app
 from server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
-
-DECODE_THREADS = 4
 
 
 class _Uvicorn(uvicorn.Server):
@@ -60,7 +59,8 @@ class PlannerServer:
         self.access_log = access_log
         self.http_port: int | None = None
         self.grpc_port: int | None = None
-        self._executor = ThreadPoolExecutor(max_workers=DECODE_THREADS, thread_name_prefix="wmvae-decode")
+        # One small decode pool for both transports: its size bounds the images decoded at once.
+        self._executor = ThreadPoolExecutor(max_workers=engine.settings.decode_threads, thread_name_prefix="wmvae-decode")
         self._http: _Uvicorn | None = None
         self._http_task: asyncio.Task | None = None
         self._grpc: GrpcServer | None = None
@@ -72,15 +72,19 @@ class PlannerServer:
     async def start(self) -> None:
         """Bind and start both servers; returns once both listen."""
         self._loop = asyncio.get_running_loop()
-        self._loop.set_default_executor(self._executor)  # also what FastAPI's run_in_threadpool does not use
+        self._loop.set_default_executor(self._executor)
+        install_accept_error_filter(self._loop)
+        max_connections = self.settings.max_connections or default_max_connections(raise_open_file_limit())
         self._stop = asyncio.Event()
-        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor)
+        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor, max_connections=max_connections)
         self.grpc_port = self._grpc.port
         await self._grpc.server.start()
         await self._grpc.set_serving(self.engine.ready)
         config = uvicorn.Config(
-            create_app(self.engine, self.settings), host=self.settings.host, port=self.settings.http_port,
+            create_app(self.engine, self.settings, executor=self._executor), host=self.settings.host, port=self.settings.http_port,
             log_config=None, access_log=self.access_log, lifespan="off", timeout_graceful_shutdown=5,
+            timeout_keep_alive=self.settings.keep_alive_timeout_s,
+            http=guarded_protocol(self.settings.request_timeout_s, max_connections, self._count_closed),
         )
         self._http = _Uvicorn(config)
         self._http_task = asyncio.create_task(self._http.serve(), name="wmvae-http")
@@ -90,6 +94,9 @@ class PlannerServer:
                 raise RuntimeError(f"cannot start HTTP on {self.settings.host}:{self.settings.http_port} (in use?)")
             await asyncio.sleep(0.01)
         self.http_port = self._http.servers[0].sockets[0].getsockname()[1]
+
+    def _count_closed(self, reason: str) -> None:
+        self.engine.metrics.connections_closed.labels("http", reason).inc()
 
     async def wait_stopped(self) -> None:
         """Block until :meth:`request_stop` (or a signal) asks to stop, then drain and close."""
