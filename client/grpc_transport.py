@@ -50,10 +50,6 @@ RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED)
 _CONNECT_FAILURE_MARKERS = ("failed to connect", "connection refused", "dns resolution failed", "connect failed", "no address")
 
 
-class _RpcFailed(Exception):
-    """Internal: one failed attempt, carrying the client error it maps to."""
-
-
 class GrpcPlannerClient(PlannerClient):
     """:class:`PlannerClient` over gRPC on one shared, thread-safe channel.
 

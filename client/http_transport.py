@@ -166,7 +166,7 @@ class HttpPlannerClient(PlannerClient):
             raise ProtocolError(f"{op}: expected a JSON object from {url}, got {type(data).__name__}")
         timings = Timings(round_trip_s=round_trip, retry_wait_s=waited, attempts=attempts)
         if isinstance(data, dict):
-            wire.fill_server_timings(timings, data.get("timings"), response.headers.get("server-timing"))
+            wire.fill_server_timings(timings, data.get("timings"))
         return data, timings  # type: ignore[return-value]
 
 

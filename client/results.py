@@ -64,7 +64,6 @@ class PlanResult:
     stop_reason: str = ""
     novelty_cost: float = 0.0
     """w * sum_t L_r as the server computed it (0 when w = 0)."""
-    request_id: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     """Fields of the answer this client does not model (kept for the record)."""
 

@@ -130,7 +130,7 @@ def _tensor(value: Any, what: str) -> np.ndarray:
         raise ProtocolError(f"{what} is neither a tensor object nor a nested list: {exc}") from exc
 
 
-def fill_server_timings(timings: Timings, server: Any, server_timing_header: str | None = None) -> None:
+def fill_server_timings(timings: Timings, server: Any) -> None:
     """Copy the server's timings (a ``{name: seconds}`` object) into ``timings``."""
     values: dict[str, float] = {}
     if isinstance(server, dict):
@@ -139,17 +139,6 @@ def fill_server_timings(timings: Timings, server: Any, server_timing_header: str
                 values[str(key)] = float(value)
             except (TypeError, ValueError):
                 continue
-    elif server_timing_header:
-        # Server-Timing: name;dur=12.3 (milliseconds), comma-separated.
-        for part in server_timing_header.split(","):
-            name, _, rest = part.strip().partition(";")
-            for param in rest.split(";"):
-                k, _, v = param.strip().partition("=")
-                if k == "dur":
-                    try:
-                        values[f"{name}_s"] = float(v) / 1000.0
-                    except ValueError:
-                        pass
     timings.server = values
     timings.server_total_s = values.get("total_s", 0.0)
 
@@ -168,7 +157,6 @@ def plan_result_from_json(data: dict, timings: Timings) -> PlanResult:
         model=str(data.get("model", "")),
         stop_reason=str(data.get("stop_reason", "")),
         novelty_cost=float(data.get("novelty_cost", 0.0)),
-        request_id=str(data.get("request_id", "")),
         extra={k: v for k, v in data.items() if k not in known},
     )
 

@@ -871,10 +871,9 @@ def _int_in(field_name: str, value: int | None, default: int, low: int, high: in
 def _model_info(name: str, model: WorldModel) -> ModelInfo:
     cfg = model.config
     source = cfg.encoder_weights_source or str(getattr(model.encoder, "weights_source", ""))
-    random_init = bool(getattr(model.encoder, "is_random", False)) or source.startswith("random")
     return ModelInfo(
         name=name, encoder=str(getattr(model.encoder, "readout_name", cfg.encoder.name)), encoder_weights_source=source,
-        encoder_weights_sha256=cfg.encoder_weights_sha256, encoder_random_init=random_init,
+        encoder_weights_sha256=cfg.encoder_weights_sha256, encoder_random_init=model.encoder_random_init,
         image_size=int(cfg.encoder.image_size), latent_shape=tuple(int(v) for v in model.latent_shape),
         action_dim=int(cfg.action_dim), step_action_dim=int(cfg.step_action_dim),
         action_low=tuple(float(v) for v in model.action_low), action_high=tuple(float(v) for v in model.action_high),

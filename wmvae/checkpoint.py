@@ -170,6 +170,6 @@ def load_checkpoint(
         raise CheckpointError(f"{run_dir}: {exc}") from exc
     for part in parts:
         _load_part(model, run_dir, part)
-    if getattr(encoder, "is_random", False):
+    if model.encoder_random_init:
         log.warning("checkpoint %s uses a RANDOM-INIT encoder (%s), not pretrained DINOv2", run_dir, config.encoder_weights_source)
     return model.to(device or "cpu").eval()

@@ -158,6 +158,12 @@ class WorldModel(nn.Module):
         return float(self.config.novelty_train_mean)
 
     @property
+    def encoder_random_init(self) -> bool:
+        """True when the encoder is a seeded random init, not a pretrained DINOv2: the one rule
+        every checkpoint, table and model description uses to say so."""
+        return bool(getattr(self.encoder, "is_random", False))
+
+    @property
     def device(self) -> torch.device:
         return self.action_mean.device
 

@@ -206,7 +206,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
                 )
                 files[f"strip_{int(e)}"] = name
 
-    random_init = bool(getattr(model.encoder, "is_random", False))
+    random_init = model.encoder_random_init
     report = EvalReport(
         run_dir=str(run_dir), data=str(data_path), out_dir=str(out), scene=mcfg.scene,
         encoder=f"{getattr(model.encoder, 'readout_name', mcfg.encoder.name)} ({mcfg.encoder_weights_source})",

@@ -82,10 +82,6 @@ class PlannerStats:
     """Seconds inside step() in total (sampling, model, costs, refit, bookkeeping)."""
 
     @property
-    def other_time_s(self) -> float:
-        return self.step_time_s - self.model_time_s
-
-    @property
     def model_share(self) -> float:
         """Fraction of step time spent in the world model."""
         return self.model_time_s / self.step_time_s if self.step_time_s > 0 else float("nan")

@@ -372,7 +372,7 @@ def train(
                 f"{run_dir}: the encoder weights ({config.encoder_weights_source}) differ from the ones the run "
                 f"was started with ({previous.get('encoder_weights_source')}); use a new --out"
             )
-        if getattr(model.encoder, "is_random", False):
+        if model.encoder_random_init:
             log.warning("training on a RANDOM-INIT encoder (%s): not pretrained DINOv2; recorded in the checkpoint", config.encoder_weights_source)
 
         frames = data.num_frames
@@ -684,7 +684,7 @@ def _novelty_report(
         "novelty_train_mean": cfg.novelty_train_mean,
         "encoder": str(getattr(model.encoder, "readout_name", cfg.encoder.name)),
         "encoder_weights_source": cfg.encoder_weights_source,
-        "encoder_is_random": bool(getattr(model.encoder, "is_random", False)),
+        "encoder_is_random": model.encoder_random_init,
         "ood_normalised_magnitude": [tc.novelty_ood_low, tc.novelty_ood_high],
         "ood_actions_scene_units": {
             "min": [round(float(v), 4) for v in ood_scene.amin(dim=(0, 1))],
