@@ -37,7 +37,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -56,126 +56,35 @@ from server.errors import (
     Unavailable,
 )
 from server.metrics import Metrics
+from server.requests import (
+    DEFAULT_HORIZON,
+    DEFAULT_ITERATIONS,
+    DEFAULT_NOVELTY_WEIGHT,
+    DEFAULT_SAMPLES,
+    DEFAULT_SEED,
+    DEFAULT_TOPK,
+    MAX_SEED,
+    ModelInfo,
+    NoveltyInput,
+    NoveltyOutput,
+    PlanInput,
+    PlanOutput,
+    RolloutInput,
+    RolloutOutput,
+    Timings,
+    model_info,
+)
 from server.settings import EngineSettings
-from wmvae.planning import CEMPlanner, Plan, PlanProblem, PlanState
+from wmvae.planning import CEMPlanner, PlanProblem, PlanState
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
 log = logging.getLogger(__name__)
 
-# Defaults of the CEM settings a request leaves out: DINO-WM's CEM, as PlanProblem's.
-DEFAULT_HORIZON = 5
-DEFAULT_SAMPLES = 300
-DEFAULT_TOPK = 30
-DEFAULT_ITERATIONS = 30
-MAX_SEED = 2**63 - 1
 # How long an idle worker sleeps before it looks at its state again (it is woken on work).
 IDLE_WAIT_S = 0.5
 # Idle this long after work, the worker returns freed memory to the system.
 TRIM_AFTER_IDLE_S = 1.0
-
-
-# --- requests and answers (transport-free) -------------------------------------------------
-@dataclass
-class PlanInput:
-    """A plan request, decoded; None fields take the defaults."""
-
-    model: str | None
-    start: Observation
-    goal: Observation
-    horizon: int | None = None
-    samples: int | None = None
-    topk: int | None = None
-    iterations: int | None = None
-    novelty_weight: float | None = None
-    seed: int | None = None
-    warm_start: np.ndarray | None = None
-    """(T', A) initial mean in scene units."""
-    deadline_s: float | None = None
-    received_at: float = field(default_factory=time.perf_counter)
-    """perf_counter() when the request arrived (timings and deadlines count from here)."""
-
-
-@dataclass
-class RolloutInput:
-    """A rollout request, decoded."""
-
-    model: str | None
-    start: Observation
-    actions: np.ndarray
-    """(T, A) in scene units."""
-    return_latents: bool = False
-    return_frames: bool = False
-    deadline_s: float | None = None
-    received_at: float = field(default_factory=time.perf_counter)
-
-
-@dataclass
-class NoveltyInput:
-    """A novelty request, decoded: latents (B, N, D) or (N, D), or a list of image observations."""
-
-    model: str | None
-    latents: np.ndarray | None = None
-    images: list[Observation] | None = None
-    deadline_s: float | None = None
-    received_at: float = field(default_factory=time.perf_counter)
-
-
-@dataclass
-class Timings:
-    """Where a request's time went, in seconds (see the ``Timings`` proto message)."""
-
-    queue_s: float = 0.0
-    encode_s: float = 0.0
-    compute_s: float = 0.0
-    total_s: float = 0.0
-
-
-@dataclass
-class PlanOutput:
-    model: str
-    plan: Plan
-    timings: Timings
-
-
-@dataclass
-class RolloutOutput:
-    model: str
-    novelty: np.ndarray
-    """(T,)"""
-    latents: np.ndarray | None
-    """(T, N, D) when asked for."""
-    frames: list[bytes] | None
-    """T PNG images when asked for."""
-    timings: Timings
-
-
-@dataclass
-class NoveltyOutput:
-    model: str
-    scores: np.ndarray
-    """(B,)"""
-    timings: Timings
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """What a served model is (see the ``ModelInfo`` proto message)."""
-
-    name: str
-    encoder: str
-    encoder_weights_source: str
-    encoder_weights_sha256: str
-    encoder_random_init: bool
-    image_size: int
-    latent_shape: tuple[int, int]
-    action_dim: int
-    step_action_dim: int
-    action_low: tuple[float, ...]
-    action_high: tuple[float, ...]
-    history: int
-    frameskip: int
-    novelty_train_mean: float
 
 
 class Ticket:
@@ -270,7 +179,7 @@ class Engine:
         self.metrics = metrics or Metrics()
         self.models: dict[str, WorldModel] = dict(models)
         self.planners: dict[str, CEMPlanner] = {name: planner_factory(m) for name, m in self.models.items()}
-        self._infos = {name: _model_info(name, m) for name, m in self.models.items()}
+        self._infos = {name: model_info(name, m) for name, m in self.models.items()}
         self._cond = threading.Condition()
         self._queue: deque[_PlanJob] = deque()
         self._jobs: deque[_Job] = deque()
@@ -532,8 +441,8 @@ class Engine:
         samples = _int_in("samples", inp.samples, DEFAULT_SAMPLES, 1, max_samples)
         topk = _int_in("topk", inp.topk, min(DEFAULT_TOPK, samples), 1, samples)
         iterations = _int_in("iterations", inp.iterations, DEFAULT_ITERATIONS, 1, lim.max_iterations)
-        seed = _int_in("seed", inp.seed, 0, 0, MAX_SEED)
-        w = 0.0 if inp.novelty_weight is None else inp.novelty_weight
+        seed = _int_in("seed", inp.seed, DEFAULT_SEED, 0, MAX_SEED)
+        w = DEFAULT_NOVELTY_WEIGHT if inp.novelty_weight is None else inp.novelty_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
             raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
         start = self._check_start(model, inp.start)
@@ -866,16 +775,3 @@ def _int_in(field_name: str, value: int | None, default: int, low: int, high: in
     if not low <= value <= high:
         raise InvalidArgument(field_name, f"must be in [{low}, {high}], got {value}")
     return int(value)
-
-
-def _model_info(name: str, model: WorldModel) -> ModelInfo:
-    cfg = model.config
-    source = cfg.encoder_weights_source or str(getattr(model.encoder, "weights_source", ""))
-    return ModelInfo(
-        name=name, encoder=str(getattr(model.encoder, "readout_name", cfg.encoder.name)), encoder_weights_source=source,
-        encoder_weights_sha256=cfg.encoder_weights_sha256, encoder_random_init=model.encoder_random_init,
-        image_size=int(cfg.encoder.image_size), latent_shape=tuple(int(v) for v in model.latent_shape),
-        action_dim=int(cfg.action_dim), step_action_dim=int(cfg.step_action_dim),
-        action_low=tuple(float(v) for v in model.action_low), action_high=tuple(float(v) for v in model.action_high),
-        history=int(cfg.history), frameskip=int(cfg.frameskip), novelty_train_mean=float(cfg.novelty_train_mean),
-    )

@@ -28,8 +28,8 @@ from grpc_reflection.v1alpha import reflection
 
 from server.auth import bearer_matches
 from server.codec import Observation, WireTensor, decode_observation, decode_tensor, encode_tensor
-from server.engine import (
-    Engine,
+from server.engine import Engine
+from server.requests import (
     ModelInfo,
     NoveltyInput,
     NoveltyOutput,

@@ -15,7 +15,7 @@ import time
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from server import engine as eng
+from server import requests as req
 from server.codec import (
     Observation,
     WireTensor,
@@ -60,7 +60,7 @@ class Timings(BaseModel):
     total_s: float = Field(description="from arrival to answer")
 
     @classmethod
-    def of(cls, t: eng.Timings, received_at: float) -> "Timings":
+    def of(cls, t: req.Timings, received_at: float) -> "Timings":
         return cls(queue_s=t.queue_s, encode_s=t.encode_s, compute_s=t.compute_s, total_s=time.perf_counter() - received_at)
 
 
@@ -76,16 +76,16 @@ class PlanRequest(_Strict):
     start_latent: Tensor | None = Field(None, description="or its latent (N, D) / history (H, N, D)")
     goal_image: str | None = Field(None, description="base64 PNG/JPEG of the goal")
     goal_latent: Tensor | None = Field(None, description="or its latent (N, D)")
-    horizon: int | None = Field(None, description="T, model steps planned (default 5)")
-    samples: int | None = Field(None, description="trajectories per CEM iteration (default 300)")
-    topk: int | None = Field(None, description="elites, <= samples (default 30)")
-    iterations: int | None = Field(None, description="CEM iterations (default 30)")
-    novelty_weight: float | None = Field(None, description="w of eq. 4, finite and >= 0 (default 0)")
-    seed: int | None = Field(None, description="seed of the sampler (default 0)")
+    horizon: int | None = Field(None, description=f"T, model steps planned (default {req.DEFAULT_HORIZON})")
+    samples: int | None = Field(None, description=f"trajectories per CEM iteration (default {req.DEFAULT_SAMPLES})")
+    topk: int | None = Field(None, description=f"elites, <= samples (default {req.DEFAULT_TOPK})")
+    iterations: int | None = Field(None, description=f"CEM iterations (default {req.DEFAULT_ITERATIONS})")
+    novelty_weight: float | None = Field(None, description=f"w of eq. 4, finite and >= 0 (default {req.DEFAULT_NOVELTY_WEIGHT:g})")
+    seed: int | None = Field(None, description=f"seed of the sampler (default {req.DEFAULT_SEED})")
     warm_start: list[list[float]] | None = Field(None, description="(T', A) initial mean in scene units")
     deadline_s: float | None = Field(None, description="seconds the caller will wait")
 
-    def to_input(self, received_at: float) -> eng.PlanInput:
+    def to_input(self, received_at: float) -> req.PlanInput:
         """Decode base64 and tensors (call off the event loop: large bodies take a while)."""
         start = decode_observation(
             "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent")
@@ -93,7 +93,7 @@ class PlanRequest(_Strict):
         goal = decode_observation(
             "goal", _image(self.goal_image, "goal_image"), self.goal_latent and self.goal_latent.wire("goal_latent")
         )
-        return eng.PlanInput(
+        return req.PlanInput(
             model=self.model, start=start, goal=goal, horizon=self.horizon, samples=self.samples, topk=self.topk,
             iterations=self.iterations, novelty_weight=self.novelty_weight, seed=self.seed,
             warm_start=_matrix(self.warm_start, "warm_start"), deadline_s=self.deadline_s, received_at=received_at,
@@ -115,7 +115,7 @@ class PlanResponse(BaseModel):
     timings: Timings
 
     @classmethod
-    def of(cls, out: eng.PlanOutput, received_at: float) -> "PlanResponse":
+    def of(cls, out: req.PlanOutput, received_at: float) -> "PlanResponse":
         p = out.plan
         return cls(
             model=out.model, actions=p.actions.tolist(), total_cost=p.total_cost, goal_cost=p.goal_cost,
@@ -135,11 +135,11 @@ class RolloutRequest(_Strict):
     return_frames: bool = Field(False, description="return one decoded PNG per step")
     deadline_s: float | None = None
 
-    def to_input(self, received_at: float) -> eng.RolloutInput:
+    def to_input(self, received_at: float) -> req.RolloutInput:
         start = decode_observation(
             "start", _image(self.start_image, "start_image"), self.start_latent and self.start_latent.wire("start_latent")
         )
-        return eng.RolloutInput(
+        return req.RolloutInput(
             model=self.model, start=start, actions=_matrix(self.actions, "actions"), return_latents=self.return_latents,
             return_frames=self.return_frames, deadline_s=self.deadline_s, received_at=received_at,
         )
@@ -153,7 +153,7 @@ class RolloutResponse(BaseModel):
     timings: Timings
 
     @classmethod
-    def of(cls, out: eng.RolloutOutput, received_at: float) -> "RolloutResponse":
+    def of(cls, out: req.RolloutOutput, received_at: float) -> "RolloutResponse":
         return cls(
             model=out.model, novelty=out.novelty.tolist(),
             latents=Tensor.of(out.latents) if out.latents is not None else None,
@@ -170,12 +170,12 @@ class NoveltyRequest(_Strict):
     images: list[str] | None = Field(None, description="base64 PNG/JPEG images, each encoded first")
     deadline_s: float | None = None
 
-    def to_input(self, received_at: float) -> eng.NoveltyInput:
+    def to_input(self, received_at: float) -> req.NoveltyInput:
         latents = self.latents.array("latents") if self.latents is not None else None
         images = None
         if self.images is not None:
             images = [Observation(f"images[{i}]", image_bytes=b64decode(s, f"images[{i}]")) for i, s in enumerate(self.images)]
-        return eng.NoveltyInput(model=self.model, latents=latents, images=images, deadline_s=self.deadline_s, received_at=received_at)
+        return req.NoveltyInput(model=self.model, latents=latents, images=images, deadline_s=self.deadline_s, received_at=received_at)
 
 
 class NoveltyResponse(BaseModel):
@@ -184,7 +184,7 @@ class NoveltyResponse(BaseModel):
     timings: Timings
 
     @classmethod
-    def of(cls, out: eng.NoveltyOutput, received_at: float) -> "NoveltyResponse":
+    def of(cls, out: req.NoveltyOutput, received_at: float) -> "NoveltyResponse":
         return cls(model=out.model, scores=out.scores.tolist(), timings=Timings.of(out.timings, received_at))
 
 
@@ -207,7 +207,7 @@ class ModelInfo(BaseModel):
     novelty_train_mean: float
 
     @classmethod
-    def of(cls, info: eng.ModelInfo) -> "ModelInfo":
+    def of(cls, info: req.ModelInfo) -> "ModelInfo":
         def bound(values: tuple[float, ...]) -> list[float | None]:
             return [v if math.isfinite(v) else None for v in values]
 

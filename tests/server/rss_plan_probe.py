@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from server.codec import Observation
-from server.engine import Engine, PlanInput
+from server.engine import Engine
+from server.requests import PlanInput
 from server.settings import EngineSettings, Limits
 from wmvae.config import tiny_config
 from wmvae.world_model import WorldModel

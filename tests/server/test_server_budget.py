@@ -13,7 +13,7 @@ import pytest
 
 from server.budget import GiB, MiB, MemoryEstimator, ModelShape, default_memory_budget, parse_bytes
 from server.codec import Observation
-from server.engine import PlanInput
+from server.requests import PlanInput
 from server.errors import InvalidArgument
 from server.settings import EngineSettings, Limits
 from server_testkit import hold, make_engine, wait_until

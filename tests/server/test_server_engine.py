@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from server.codec import Observation
-from server.engine import NoveltyInput, PlanInput, RolloutInput
+from server.requests import NoveltyInput, PlanInput, RolloutInput
 from server.errors import Cancelled, DeadlineExceeded, InvalidArgument, QueueFull, Unavailable
 from server_testkit import SMALL_PLAN, histogram, hold, make_engine, wait_until
 

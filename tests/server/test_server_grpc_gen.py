@@ -41,4 +41,18 @@ def test_generated_stub_imports_inside_the_package():
     assert planner_pb2.DESCRIPTOR.package == "wmvae.v1"
     assert set(planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name) == {"Plan", "Rollout", "Novelty", "Models"}
     assert "import planner_pb2" not in (ROOT / "server" / "grpc_gen" / "planner_pb2_grpc.py").read_text().replace("from . import planner_pb2", "")
-    assert planner_pb2_grpc.PlannerStub
+    assert planner_pb2_grpc.PlannerStub.__module__ == "server.grpc_gen.planner_pb2_grpc"
+
+
+@pytest.mark.unit
+def test_the_proto_and_the_openapi_document_state_the_defaults_the_engine_applies():
+    from server import requests as req
+    from server.schemas import PlanRequest
+
+    proto = (ROOT / "protos" / "wmvae" / "v1" / "planner.proto").read_text()
+    defaults = {"horizon": req.DEFAULT_HORIZON, "samples": req.DEFAULT_SAMPLES, "topk": req.DEFAULT_TOPK,
+                "iterations": req.DEFAULT_ITERATIONS, "novelty_weight": req.DEFAULT_NOVELTY_WEIGHT, "seed": req.DEFAULT_SEED}
+    for field_name, value in defaults.items():
+        comment = re.search(rf"//([^\n]*)\n\s*optional \w+ {field_name} =", proto)
+        assert comment and f"(default {value:g}" in comment.group(1), (field_name, comment and comment.group(1))
+        assert f"(default {value:g})" in PlanRequest.model_fields[field_name].description, field_name

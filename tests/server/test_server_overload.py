@@ -14,7 +14,7 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 from server.codec import Observation
-from server.engine import PlanInput
+from server.requests import PlanInput
 from server.errors import DeadlineExceeded, QueueFull
 from server.http_app import create_app
 from server.settings import ServerSettings
