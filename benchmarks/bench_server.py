@@ -190,8 +190,8 @@ def http_caller(server: ServerProcess, info: dict, args: argparse.Namespace):
 def grpc_caller(server: ServerProcess, info: dict, args: argparse.Namespace):
     import grpc
 
-    from server.grpc_gen import planner_pb2 as pb
-    from server.grpc_gen import planner_pb2_grpc as pb_grpc
+    from protos.grpc_gen import planner_pb2 as pb
+    from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 
     channel = grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}")
     stub = pb_grpc.PlannerStub(channel)

@@ -1,6 +1,6 @@
 """The gRPC transport of :class:`client.PlannerClient` (service ``wmvae.v1.Planner``).
 
-The generated message classes come from ``server/grpc_gen`` (regenerated from
+The generated message classes come from ``protos/grpc_gen`` (regenerated from
 ``protos/wmvae/v1/planner.proto``); they import only grpc and protobuf, never the
 server's engine or torch. Readiness uses the standard ``grpc.health.v1`` service.
 """
@@ -19,8 +19,8 @@ from client.errors import PlannerError, PlannerTimeout, ProtocolError, ServerUna
 from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
 from client.retry import RetryPolicy, parse_retry_after
 from client.wire import SERVER_TIMING_KEYS, model_info_from_dict
-from server.grpc_gen import planner_pb2 as pb
-from server.grpc_gen import planner_pb2_grpc as pb_grpc
+from protos.grpc_gen import planner_pb2 as pb
+from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 
 SERVICE_NAME = "wmvae.v1.Planner"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024

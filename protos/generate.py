@@ -1,6 +1,6 @@
-"""Regenerate the gRPC Python code in ``server/grpc_gen`` from ``protos/wmvae/v1/planner.proto``.
+"""Regenerate the gRPC Python code in ``protos/grpc_gen`` from ``protos/wmvae/v1/planner.proto``.
 
-    python protos/generate.py            # rewrite server/grpc_gen/planner_pb2*.py(i)
+    python protos/generate.py            # rewrite protos/grpc_gen/planner_pb2*.py(i)
     python protos/generate.py --out DIR  # write them to DIR instead (the drift test does this)
 
 Needs grpcio-tools (the ``test`` extra). protoc names the generated module after the proto's
@@ -20,7 +20,7 @@ from pathlib import Path
 
 PROTO_ROOT = Path(__file__).resolve().parent
 PROTO = Path("wmvae/v1/planner.proto")
-DEFAULT_OUT = PROTO_ROOT.parent / "server" / "grpc_gen"
+DEFAULT_OUT = PROTO_ROOT / "grpc_gen"
 GENERATED = ("planner_pb2.py", "planner_pb2.pyi", "planner_pb2_grpc.py")
 
 
@@ -54,7 +54,7 @@ def generate(out_dir: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default: server/grpc_gen)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default: protos/grpc_gen)")
     args = parser.parse_args(argv)
     for path in generate(args.out):
         print(path)

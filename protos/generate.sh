@@ -1,5 +1,5 @@
 #!/bin/sh
-# Regenerate server/grpc_gen from protos/wmvae/v1/planner.proto (needs grpcio-tools).
+# Regenerate protos/grpc_gen from protos/wmvae/v1/planner.proto (needs grpcio-tools).
 set -e
 cd "$(dirname "$0")/.."
 exec python protos/generate.py "$@"

@@ -40,8 +40,8 @@ from server.requests import (
     Timings,
 )
 from server.errors import Code, InvalidArgument, ServiceError, clip
-from server.grpc_gen import planner_pb2 as pb
-from server.grpc_gen import planner_pb2_grpc as pb_grpc
+from protos.grpc_gen import planner_pb2 as pb
+from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.metrics import Metrics
 from server.settings import ServerSettings, public_limits
 from server.waiting import await_ticket

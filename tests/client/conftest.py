@@ -202,8 +202,8 @@ def make_grpc_server(script: Script):
     import grpc
     from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-    from server.grpc_gen import planner_pb2 as pb
-    from server.grpc_gen import planner_pb2_grpc as pb_grpc
+    from protos.grpc_gen import planner_pb2 as pb
+    from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 
     codes = {429: grpc.StatusCode.RESOURCE_EXHAUSTED, 503: grpc.StatusCode.UNAVAILABLE, 400: grpc.StatusCode.INVALID_ARGUMENT}
 

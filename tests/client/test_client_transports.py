@@ -22,11 +22,11 @@ def _image(seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (32, 32, 3), dtype=np.uint8)
 
 
-def test_import_client_does_not_import_torch():
+def test_import_client_does_not_import_torch_or_the_server():
     code = (
         "import sys, client\n"
         "c = client.connect('http://127.0.0.1:9'); g = client.connect('grpc://127.0.0.1:9')\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'fastapi', 'uvicorn', 'wmvae')]\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'fastapi', 'uvicorn', 'wmvae', 'server')]\n"
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

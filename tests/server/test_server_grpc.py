@@ -8,8 +8,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from server.grpc_gen import planner_pb2 as pb
-from server.grpc_gen import planner_pb2_grpc as pb_grpc
+from protos.grpc_gen import planner_pb2 as pb
+from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
 from server_testkit import SMALL_PLAN, TOKEN, histogram, hold, huge_png_header, make_engine, png_bytes, wait_until

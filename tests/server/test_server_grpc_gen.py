@@ -1,4 +1,4 @@
-"""The committed gRPC code in server/grpc_gen is what protos/generate.py makes of the proto today."""
+"""The committed gRPC code in protos/grpc_gen is what protos/generate.py makes of the proto today."""
 
 from __future__ import annotations
 
@@ -29,19 +29,19 @@ def test_committed_grpc_code_matches_the_proto(tmp_path):
     subprocess.run([sys.executable, str(ROOT / "protos" / "generate.py"), "--out", str(tmp_path)], check=True, cwd=ROOT)
     for name in GENERATED:
         fresh = _normalised((tmp_path / name).read_text())
-        committed = _normalised((ROOT / "server" / "grpc_gen" / name).read_text())
-        assert fresh == committed, f"server/grpc_gen/{name} is stale: run protos/generate.sh and commit the result"
+        committed = _normalised((ROOT / "protos" / "grpc_gen" / name).read_text())
+        assert fresh == committed, f"protos/grpc_gen/{name} is stale: run protos/generate.sh and commit the result"
 
 
 @pytest.mark.unit
 def test_generated_stub_imports_inside_the_package():
-    from server.grpc_gen import planner_pb2, planner_pb2_grpc
+    from protos.grpc_gen import planner_pb2, planner_pb2_grpc
 
     assert planner_pb2.DESCRIPTOR.name == "wmvae/v1/planner.proto"
     assert planner_pb2.DESCRIPTOR.package == "wmvae.v1"
     assert set(planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name) == {"Plan", "Rollout", "Novelty", "Models"}
-    assert "import planner_pb2" not in (ROOT / "server" / "grpc_gen" / "planner_pb2_grpc.py").read_text().replace("from . import planner_pb2", "")
-    assert planner_pb2_grpc.PlannerStub.__module__ == "server.grpc_gen.planner_pb2_grpc"
+    assert "import planner_pb2" not in (ROOT / "protos" / "grpc_gen" / "planner_pb2_grpc.py").read_text().replace("from . import planner_pb2", "")
+    assert planner_pb2_grpc.PlannerStub.__module__ == "protos.grpc_gen.planner_pb2_grpc"
 
 
 @pytest.mark.unit

@@ -14,8 +14,8 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-from server.grpc_gen import planner_pb2 as pb
-from server.grpc_gen import planner_pb2_grpc as pb_grpc
+from protos.grpc_gen import planner_pb2 as pb
+from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.http_app import create_app
 from server.settings import ServerSettings
 from server_testkit import SMALL_PLAN, TOKEN, hold, latent_json, make_engine, wait_until
