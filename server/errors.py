@@ -8,6 +8,7 @@ the same name. The message is the same on both transports and names the offendin
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 
 
@@ -51,6 +52,11 @@ def clip(text: str | None, limit: int = MAX_MESSAGE_CHARS) -> str | None:
     if text is None or len(text) <= limit:
         return text
     return f"{text[: limit - 40]}... ({len(text) - limit + 40} more characters)"
+
+
+def retry_after_header(retry_after_s: float) -> str:
+    """The Retry-After value both transports send: whole seconds (HTTP's delta-seconds), >= 1."""
+    return str(max(1, math.ceil(retry_after_s)))
 
 
 class ServiceError(Exception):

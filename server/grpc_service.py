@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ from server.requests import (
     RolloutOutput,
     Timings,
 )
-from server.errors import Code, InvalidArgument, ServiceError, clip
+from server.errors import Code, InvalidArgument, ServiceError, clip, retry_after_header
 from protos.grpc_gen import planner_pb2 as pb
 from protos.grpc_gen import planner_pb2_grpc as pb_grpc
 from server.metrics import Metrics
@@ -261,7 +260,7 @@ async def abort(context: grpc.aio.ServicerContext, exc: ServiceError) -> None:
     if exc.field:
         metadata.append(("wmvae-field", exc.field))
     if exc.retry_after_s is not None:
-        metadata.append(("retry-after", str(max(1, math.ceil(exc.retry_after_s)))))
+        metadata.append(("retry-after", retry_after_header(exc.retry_after_s)))
         metadata.append(("grpc-retry-pushback-ms", str(int(exc.retry_after_s * 1000))))
     if metadata:
         context.set_trailing_metadata(tuple(metadata))

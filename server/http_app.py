@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from concurrent.futures import Executor
 from typing import Any, Callable
@@ -26,7 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from server import schemas
 from server.engine import Engine, Ticket
 from server.auth import bearer_matches, default_allowed_hosts, host_allowed
-from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip
+from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip, retry_after_header
 from server.metrics import CONTENT_TYPE, Metrics
 from server.openapi_docs import error_responses, install_request_examples, request_examples
 from server.settings import ServerSettings, public_limits
@@ -200,7 +199,7 @@ def error_response(code: Code, message: str, field: str | None = None, retry_aft
     body = schemas.ErrorResponse(error=detail)
     headers = {}
     if retry_after_s is not None:
-        headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))  # delta-seconds is an integer
+        headers["Retry-After"] = retry_after_header(retry_after_s)
     if code is Code.UNAUTHENTICATED:
         headers["WWW-Authenticate"] = "Bearer"
     return JSONResponse(body.model_dump(), status_code=HTTP_STATUS[code], headers=headers)
