@@ -13,6 +13,7 @@ retry policies).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import time
 from concurrent.futures import Executor
@@ -132,13 +133,7 @@ def novelty_response(out: NoveltyOutput, received_at: float) -> pb.NoveltyRespon
 
 
 def model_info(info: ModelInfo) -> pb.ModelInfo:
-    return pb.ModelInfo(
-        name=info.name, encoder=info.encoder, encoder_weights_source=info.encoder_weights_source,
-        encoder_weights_sha256=info.encoder_weights_sha256, encoder_random_init=info.encoder_random_init,
-        image_size=info.image_size, latent_shape=list(info.latent_shape), action_dim=info.action_dim,
-        step_action_dim=info.step_action_dim, action_low=list(info.action_low), action_high=list(info.action_high),
-        history=info.history, frameskip=info.frameskip, novelty_train_mean=info.novelty_train_mean,
-    )
+    return pb.ModelInfo(**dataclasses.asdict(info))
 
 
 # --- the service -----------------------------------------------------------------------------

@@ -9,6 +9,7 @@ here check types and reject unknown fields.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -211,13 +212,8 @@ class ModelInfo(BaseModel):
         def bound(values: tuple[float, ...]) -> list[float | None]:
             return [v if math.isfinite(v) else None for v in values]
 
-        return cls(
-            name=info.name, encoder=info.encoder, encoder_weights_source=info.encoder_weights_source,
-            encoder_weights_sha256=info.encoder_weights_sha256, encoder_random_init=info.encoder_random_init,
-            image_size=info.image_size, latent_shape=list(info.latent_shape), action_dim=info.action_dim,
-            step_action_dim=info.step_action_dim, action_low=bound(info.action_low), action_high=bound(info.action_high),
-            history=info.history, frameskip=info.frameskip, novelty_train_mean=info.novelty_train_mean,
-        )
+        fields = dataclasses.asdict(info)
+        return cls(**{**fields, "action_low": bound(info.action_low), "action_high": bound(info.action_high)})
 
 
 class ServerLimits(BaseModel):
