@@ -65,6 +65,29 @@ def check_actions(actions: Any, name: str = "actions") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+@dataclass(frozen=True)
+class PlanSettings:
+    """What a plan request asks besides its start and goal; None takes the server's default.
+
+    The one list of plan options: :meth:`PlannerClient.plan` builds it, each transport only
+    writes it on its wire (a new option is a field here plus its line in each wire format)."""
+
+    model: str | None = None
+    novelty_weight: float = 0.0
+    horizon: int | None = None
+    samples: int | None = None
+    topk: int | None = None
+    iterations: int | None = None
+    seed: int | None = None
+    warm_start: np.ndarray | None = None
+    """(T', 4) scene units, checked by :func:`check_actions`."""
+
+    def numeric_options(self) -> dict[str, int | float]:
+        """The numeric options that are set, typed as the wire wants them."""
+        ints = {k: int(v) for k in ("horizon", "samples", "topk", "iterations", "seed") if (v := getattr(self, k)) is not None}
+        return {**ints, "novelty_weight": float(self.novelty_weight)}
+
+
 class PlannerClient(abc.ABC):
     """Plan, roll out and score novelty on a WM-VAE server, over HTTP or gRPC.
 
@@ -83,7 +106,6 @@ class PlannerClient(abc.ABC):
         self.retry = retry or RetryPolicy()
 
     # ------------------------------------------------------------------ the interface
-    @abc.abstractmethod
     def plan(
         self,
         observation: np.ndarray,
@@ -105,6 +127,14 @@ class PlannerClient(abc.ABC):
         unexecuted remainder); the server pads or truncates it to the horizon. Settings
         left None take the server's defaults.
         """
+        if warm_start is not None:
+            warm_start = check_actions(warm_start, "warm_start")
+        settings = PlanSettings(model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start)
+        return self._plan(observation, goal, settings, timeout_s)
+
+    @abc.abstractmethod
+    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
+        """Send one plan request and parse its answer (the transport's part of :meth:`plan`)."""
 
     @abc.abstractmethod
     def rollout(

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import grpc
 import numpy as np
 
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, check_actions, encode_state
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, PlanSettings, check_actions, encode_state
 from client.codec import decode_image, latent_from_bytes, latent_to_bytes
 from client.errors import PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
 from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
@@ -83,30 +83,14 @@ class GrpcPlannerClient(PlannerClient):
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
 
     # ------------------------------------------------------------------ the verbs
-    def plan(
-        self,
-        observation: np.ndarray,
-        goal: np.ndarray,
-        *,
-        model: str | None = None,
-        novelty_weight: float = 0.0,
-        horizon: int | None = None,
-        samples: int | None = None,
-        topk: int | None = None,
-        iterations: int | None = None,
-        seed: int | None = None,
-        warm_start: np.ndarray | None = None,
-        timeout_s: float | None = None,
-    ) -> PlanResult:
-        req = pb.PlanRequest(model=model or "")
+    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
+        req = pb.PlanRequest(model=settings.model or "")
         _set_state(req, "start", encode_state(observation, "observation"))
         _set_state(req, "goal", encode_state(goal, "goal"))
-        for name, value in (("horizon", horizon), ("samples", samples), ("topk", topk), ("iterations", iterations), ("seed", seed)):
-            if value is not None:
-                setattr(req, name, int(value))
-        req.novelty_weight = float(novelty_weight)
-        if warm_start is not None:
-            req.warm_start.CopyFrom(_tensor_pb(check_actions(warm_start, "warm_start")))
+        for name, value in settings.numeric_options().items():
+            setattr(req, name, value)
+        if settings.warm_start is not None:
+            req.warm_start.CopyFrom(_tensor_pb(settings.warm_start))
         resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
         actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
         return PlanResult(

@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 
 from client import wire
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, PlannerClient, check_actions
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, PlannerClient, PlanSettings, check_actions
 from client.errors import ClientError, PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
 from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
 from client.retry import RetryPolicy, parse_retry_after
@@ -52,25 +52,8 @@ class HttpPlannerClient(PlannerClient):
         )
 
     # ------------------------------------------------------------------ the verbs
-    def plan(
-        self,
-        observation: np.ndarray,
-        goal: np.ndarray,
-        *,
-        model: str | None = None,
-        novelty_weight: float = 0.0,
-        horizon: int | None = None,
-        samples: int | None = None,
-        topk: int | None = None,
-        iterations: int | None = None,
-        seed: int | None = None,
-        warm_start: np.ndarray | None = None,
-        timeout_s: float | None = None,
-    ) -> PlanResult:
-        body = wire.plan_request_json(
-            observation, goal, model=model, novelty_weight=novelty_weight, horizon=horizon, samples=samples,
-            topk=topk, iterations=iterations, seed=seed, warm_start=warm_start, deadline_s=wire.deadline_for(self._timeout(timeout_s)),
-        )
+    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
+        body = wire.plan_request_json(observation, goal, settings, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
         data, timings = self._request("POST", wire.HTTP_PLAN, body, timeout_s, "plan")
         return wire.plan_result_from_json(data, timings)
 

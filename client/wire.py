@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from client.base import EncodedState, check_actions, encode_state
+from client.base import EncodedState, PlanSettings, check_actions, encode_state
 from client.codec import b64decode, b64encode, decode_image, latent_from_json, latent_to_json
 from client.errors import ProtocolError
 from client.results import ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
@@ -48,36 +48,14 @@ def _optional(body: dict[str, Any], **fields: Any) -> None:
             body[key] = value
 
 
-def plan_request_json(
-    observation: np.ndarray,
-    goal: np.ndarray,
-    *,
-    model: str | None,
-    novelty_weight: float,
-    horizon: int | None,
-    samples: int | None,
-    topk: int | None,
-    iterations: int | None,
-    seed: int | None,
-    warm_start: np.ndarray | None,
-    deadline_s: float | None = None,
-) -> dict[str, Any]:
+def plan_request_json(observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, deadline_s: float | None = None) -> dict[str, Any]:
     body: dict[str, Any] = {}
-    _optional(body, model=model or None)
+    _optional(body, model=settings.model or None)
     _state_json(body, "start", encode_state(observation, "observation"))
     _state_json(body, "goal", encode_state(goal, "goal"))
-    _optional(
-        body,
-        horizon=None if horizon is None else int(horizon),
-        samples=None if samples is None else int(samples),
-        topk=None if topk is None else int(topk),
-        iterations=None if iterations is None else int(iterations),
-        novelty_weight=float(novelty_weight),
-        seed=None if seed is None else int(seed),
-        deadline_s=deadline_s,
-    )
-    if warm_start is not None:
-        body["warm_start"] = check_actions(warm_start, "warm_start").astype(float).tolist()
+    _optional(body, **settings.numeric_options(), deadline_s=deadline_s)
+    if settings.warm_start is not None:
+        body["warm_start"] = settings.warm_start.astype(float).tolist()
     return body
 
 

@@ -58,9 +58,9 @@ class RecordingPlanner(PlannerClient):
         super().__init__("fake://recording")
         self.calls: list[dict] = []
 
-    def plan(self, observation, goal, **kw):
-        self.calls.append(kw)
-        horizon = kw["horizon"]
+    def _plan(self, observation, goal, settings, timeout_s):
+        self.calls.append(settings)
+        horizon = settings.horizon
         actions = np.linspace(-0.1, 0.1, horizon * 4, dtype=np.float32).reshape(horizon, 4) + 0.01 * len(self.calls)
         return PlanResult(actions, 1.0, 0.5, np.full(horizon, 0.2, np.float32), 1, Timings(round_trip_s=0.02, server_total_s=0.015))
 
@@ -84,8 +84,8 @@ def test_each_plan_is_warm_started_from_the_previous_plans_remainder(fast_scene)
     planner = RecordingPlanner()
     settings = PlannerSettings(horizon=4, samples=8, topk=2, iterations=1, actions_per_plan=2, budget=3)
     result = run_episode(planner, EpisodeSpec("granular", 0.5, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
-    assert [c["warm_start"] is None for c in planner.calls] == [True, False]
-    np.testing.assert_allclose(planner.calls[1]["warm_start"], np.asarray(result.plans[0].actions, np.float32)[2:])
+    assert [c.warm_start is None for c in planner.calls] == [True, False]
+    np.testing.assert_allclose(planner.calls[1].warm_start, np.asarray(result.plans[0].actions, np.float32)[2:])
     assert [p.executed for p in result.plans] == [2, 1] and len(result.actions) == 3
-    assert all(c["novelty_weight"] == 0.5 and c["horizon"] == 4 for c in planner.calls)
+    assert all(c.novelty_weight == 0.5 and c.horizon == 4 for c in planner.calls)
     assert result.timings.transport_s == pytest.approx(2 * 0.005)

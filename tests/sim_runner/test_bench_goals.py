@@ -77,11 +77,11 @@ class FakePlanner(PlannerClient):
         super().__init__("fake://bench")
         self.plans = 0
 
-    def plan(self, observation, goal, **kw):
+    def _plan(self, observation, goal, settings, timeout_s):
         self.plans += 1
         step = np.tile(np.array([-0.25, 0.0, 0.05, 0.0], np.float32), FRAMESKIP)
-        actions = np.tile(step, (kw["horizon"], 1))
-        return PlanResult(actions, 1.0, 1.0, np.zeros(kw["horizon"], np.float32), 1, Timings(round_trip_s=0.01, server_total_s=0.01))
+        actions = np.tile(step, (settings.horizon, 1))
+        return PlanResult(actions, 1.0, 1.0, np.zeros(settings.horizon, np.float32), 1, Timings(round_trip_s=0.01, server_total_s=0.01))
 
     def rollout(self, observation, actions, **kw):
         raise AssertionError("figures are off")
