@@ -192,7 +192,10 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
             for ep in pool.imap_unordered(_work, items, chunksize=1):
                 if isinstance(ep, Diverged):
                     if ep.attempt >= MAX_REDRAWS:
-                        raise RuntimeError(f"episode {ep.index} diverged in {ep.attempt + 1} draws; last: {ep.reason}")
+                        raise SimulationDiverged(
+                            f"episode {ep.index} diverged in {ep.attempt + 1} draws in a row; last: {ep.reason}. "
+                            "The scene's physics settings (--param) are likely unstable"
+                        )
                     print(f"warning: episode {ep.index}: {ep.reason}; redrawing it", file=sys.stderr)
                     redraw.append((ep.index, ep.attempt + 1))
                     continue
@@ -265,6 +268,9 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, TypeError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except SimulationDiverged as exc:
+        print(f"error: {exc}; the episodes written so far stay in {args.out}.partial", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"interrupted: re-run the same command to resume {args.out}.partial", file=sys.stderr)
         return 130

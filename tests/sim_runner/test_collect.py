@@ -106,6 +106,15 @@ def test_diverged_episodes_are_redrawn_and_their_seeds_recorded(tmp_path, capfd)
         np.testing.assert_array_equal(ep.particles, ds.particles[0])
 
 
+def test_a_scene_that_always_diverges_stops_the_cli_with_a_clear_error(tmp_path):
+    """Half a table (0.1 m) loses particles in every draw: the CLI names the episode and stops."""
+    out = tmp_path / "d.h5"
+    r = cli("--scene", "granular", "--episodes", "1", "--frames", "3", "--image-size", "48", "--param=table_half_extent=0.1", "--out", str(out))
+    assert r.returncode == 1, r.stderr
+    assert "episode 0 diverged in 6 draws in a row" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
 def test_divergence_names_what_left_the_scene():
     from sim_runner.scenes.base import divergence
 
