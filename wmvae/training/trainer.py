@@ -376,6 +376,12 @@ def train(
             log.warning("training on a RANDOM-INIT encoder (%s): not pretrained DINOv2; recorded in the checkpoint", config.encoder_weights_source)
 
         frames = data.num_frames
+        fit = max_rollout_steps(frames, config.history, config.frameskip)
+        if tc.rollout_loss_steps > fit:  # refused before the latent cache is built
+            raise ValueError(
+                f"rollout_loss_steps={tc.rollout_loss_steps} needs episodes of more than {frames} frames "
+                f"(at most {fit} model steps fit after {config.history} history frames)"
+            )
         split = split_episodes(data.num_episodes, tc.val_fraction, tc.seed)
         mean, std = action_stats(data.actions, split.train, config.frameskip)
         model.set_action_stats(mean.to(device), std.to(device))
@@ -449,12 +455,7 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
     model, tc, cfg = run.model, run.tc, run.model.config
     h, f = cfg.history, cfg.frameskip
     frames = latents.shape[1]
-    loss_steps = tc.rollout_loss_steps
-    if loss_steps > max_rollout_steps(frames, h, f):
-        raise ValueError(
-            f"rollout_loss_steps={loss_steps} needs episodes of more than {frames} frames "
-            f"(at most {max_rollout_steps(frames, h, f)} model steps fit after {h} history frames)"
-        )
+    loss_steps = tc.rollout_loss_steps  # checked against the episodes in train()
     train_idx = window_starts(split.train, frames, h, f, extra_steps=loss_steps - 1)
     val_idx = window_starts(split.val, frames, h, f)
     horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
