@@ -13,7 +13,7 @@ import abc
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Mapping, TypeVar
 
 import numpy as np
 
@@ -81,6 +81,10 @@ class PlanSettings:
     seed: int | None = None
     warm_start: np.ndarray | None = None
     """(T', 4) scene units, checked by :func:`check_actions`."""
+    planner: str | None = None
+    """'cem' or 'icem' (None: the server's default, cem)."""
+    planner_options: Mapping[str, float] | None = None
+    """The planner's own settings by name, e.g. ``{"noise_beta": 2.0}`` for icem."""
 
     def numeric_options(self) -> dict[str, int | float]:
         """The numeric options that are set, typed as the wire wants them."""
@@ -119,17 +123,25 @@ class PlannerClient(abc.ABC):
         iterations: int | None = None,
         seed: int | None = None,
         warm_start: np.ndarray | None = None,
+        planner: str | None = None,
+        planner_options: Mapping[str, float] | None = None,
         timeout_s: float | None = None,
     ) -> PlanResult:
-        """CEM-plan from ``observation`` to ``goal`` with the eq. 4 cost (weight ``novelty_weight``).
+        """Plan from ``observation`` to ``goal`` with the eq. 4 cost (weight ``novelty_weight``).
 
-        ``warm_start`` (T', 4) scene units seeds the CEM mean (e.g. the previous plan's
-        unexecuted remainder); the server pads or truncates it to the horizon. Settings
-        left None take the server's defaults.
+        ``warm_start`` (T', 4) scene units seeds the sampling mean (e.g. the previous plan's
+        unexecuted remainder); the server pads or truncates it to the horizon. ``planner``
+        ('cem', 'icem') and its ``planner_options`` are checked by the server. Settings left
+        None take the server's defaults.
         """
         if warm_start is not None:
             warm_start = check_actions(warm_start, "warm_start")
-        settings = PlanSettings(model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start)
+        options = None
+        if planner_options:
+            options = {str(k): float(v) for k, v in planner_options.items()}
+        settings = PlanSettings(
+            model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start, planner or None, options
+        )
         return self._plan(observation, goal, settings, timeout_s)
 
     @abc.abstractmethod

@@ -91,6 +91,8 @@ class GrpcPlannerClient(PlannerClient):
             setattr(req, name, value)
         if settings.warm_start is not None:
             req.warm_start.CopyFrom(_tensor_pb(settings.warm_start))
+        req.planner = settings.planner or ""
+        req.planner_options.update(settings.planner_options or {})
         resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
         actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
         return PlanResult(

@@ -75,7 +75,9 @@ from server.requests import (
     model_info,
 )
 from server.settings import EngineSettings
-from wmvae.planning import CEMPlanner, PlanProblem, PlanState
+from wmvae.planning import DEFAULT_PLANNER, PLANNERS, PlanProblem, parse_options, planner_spec
+from wmvae.planning.sampling import OptionError
+from wmvae.planning.protocol import Planner, PlannerState
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
@@ -132,7 +134,9 @@ class _PlanJob:
     """Memory the plan needs once admitted (:mod:`server.budget`)."""
     admitted_at: float = 0.0
     encode_s: float = 0.0
-    state: PlanState | None = None
+    planner: Planner | None = None
+    """The planner instance that runs it (set when it starts)."""
+    state: PlannerState | None = None
 
     @property
     def units(self) -> int:
@@ -163,7 +167,8 @@ class Engine:
         settings: batch budget, queue bound, batching on or off, request limits.
         metrics: where queue depth, batch sizes and iteration counts go (a fresh registry
             by default).
-        planner_factory: builds the planner of each model (``CEMPlanner`` by default).
+        planner_factory: ``(model, planner_class) -> planner``, called once per model and
+            planner class of :data:`wmvae.planning.PLANNERS` (default ``planner_class(model)``).
     """
 
     def __init__(
@@ -171,14 +176,19 @@ class Engine:
         models: Mapping[str, WorldModel],
         settings: EngineSettings | None = None,
         metrics: Metrics | None = None,
-        planner_factory: Callable[[WorldModel], CEMPlanner] = CEMPlanner,
+        planner_factory: Callable[[WorldModel, type], Planner] | None = None,
     ) -> None:
         if not models:
             raise ValueError("the engine needs at least one model")
         self.settings = settings or EngineSettings()
         self.metrics = metrics or Metrics()
         self.models: dict[str, WorldModel] = dict(models)
-        self.planners: dict[str, CEMPlanner] = {name: planner_factory(m) for name, m in self.models.items()}
+        factory = planner_factory or (lambda model, planner_class: planner_class(model))
+        classes = list(dict.fromkeys(spec.planner_class for spec in PLANNERS.values()))
+        # Plans of planners that share a class share its batched world-model calls.
+        self.planners: dict[str, dict[type, Planner]] = {
+            name: {cls: factory(m, cls) for cls in classes} for name, m in self.models.items()
+        }
         self._infos = {name: model_info(name, m) for name, m in self.models.items()}
         self._cond = threading.Condition()
         self._queue: deque[_PlanJob] = deque()
@@ -445,6 +455,17 @@ class Engine:
         w = DEFAULT_NOVELTY_WEIGHT if inp.novelty_weight is None else inp.novelty_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
             raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
+        planner = inp.planner or DEFAULT_PLANNER
+        try:
+            planner_spec(planner)
+        except ValueError as exc:
+            raise InvalidArgument("planner", str(exc)) from None
+        try:
+            options = parse_options(planner, inp.planner_options)
+        except OptionError as exc:
+            raise InvalidArgument(f"planner_options.{exc.option}", f"planner_{exc}") from None
+        except ValueError as exc:
+            raise InvalidArgument("planner_options", f"planner_{exc}") from None
         start = self._check_start(model, inp.start)
         goal = self._check_goal(model, inp.goal)
         warm = None
@@ -452,7 +473,8 @@ class Engine:
             warm = check_matrix(inp.warm_start, "warm_start", model.step_action_dim, lim.max_horizon)
         checked = PlanInput(
             model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
-            novelty_weight=float(w), seed=seed, warm_start=warm, deadline_s=inp.deadline_s, received_at=inp.received_at,
+            novelty_weight=float(w), seed=seed, warm_start=warm, planner=planner, planner_options=options,
+            deadline_s=inp.deadline_s, received_at=inp.received_at,
         )
         estimate = self.estimators[name].plan(samples, horizon)
         self.estimators[name].check(
@@ -608,7 +630,8 @@ class Engine:
                 z_start, z_goal = latents[2 * i], latents[2 * i + 1]
                 job.encode_s = encode_s
                 try:
-                    job.state = self.planners[name].start(self._problem(model, job.inp, z_start, z_goal))
+                    job.planner = self.planners[name][planner_spec(job.inp.planner).planner_class]
+                    job.state = job.planner.start(self._problem(model, job.inp, z_start, z_goal))
                 except ValueError as exc:  # validated before, so a mismatch with the planner's own checks
                     _settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
                     continue
@@ -643,23 +666,35 @@ class Engine:
         return PlanProblem(
             z_start=self._history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
             topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
-            warm_start=warm,
+            warm_start=warm, planner=inp.planner, options=inp.planner_options,
         )
 
     def _step(self, name: str, active: list[_PlanJob]) -> None:
-        """One CEM iteration of every active plan of model ``name``, then settle the finished ones."""
-        planner = self.planners[name]
+        """One iteration of every active plan of model ``name``, then settle the finished ones.
+
+        Plans are stepped per planner instance: one batched world-model call for each planner
+        class that has active plans (CEM and iCEM share one).
+        """
         step_units = sum(j.units for j in active)
-        if isinstance(planner, CEMPlanner):  # rows per world-model call: within the memory budget
-            planner.chunk = self.estimators[name].chunk_rows(max(j.inp.horizon for j in active), sum(j.samples for j in active))
+        groups: dict[int, list[_PlanJob]] = {}
+        for job in active:
+            groups.setdefault(id(job.planner), []).append(job)
         t0 = time.perf_counter()
-        try:
-            planner.step([j.state for j in active])
-        except Exception as exc:
-            log.exception("planner step failed for model %s", name)
-            for job in active:
-                _settle(job.ticket.future, error=InternalError(f"the planner failed: {type(exc).__name__}: {exc}"))
-            self._active[name] = []
+        failed: set[int] = set()
+        for jobs in groups.values():
+            planner = jobs[0].planner
+            if hasattr(planner, "chunk"):  # rows per world-model call: within the memory budget
+                planner.chunk = self.estimators[name].chunk_rows(max(j.inp.horizon for j in jobs), sum(j.samples for j in jobs))
+            try:
+                planner.step([j.state for j in jobs])
+            except Exception as exc:
+                log.exception("planner step failed for model %s", name)
+                for job in jobs:
+                    failed.add(id(job))
+                    _settle(job.ticket.future, error=InternalError(f"the planner failed: {type(exc).__name__}: {exc}"))
+        active = [j for j in active if id(j) not in failed]
+        self._active[name] = active
+        if not active:
             return
         now = time.perf_counter()
         self.step_rate.observe(name, step_units, now - t0)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 
 from server.codec import Observation
-from wmvae.planning import Plan, PlanProblem
+from wmvae.planning import DEFAULT_PLANNER as _DEFAULT_PLANNER
+from wmvae.planning import PLANNERS, Plan, PlanProblem, option_fields
 from wmvae.world_model import WorldModel
 
 # Defaults of the CEM settings a request leaves out: DINO-WM's CEM, as PlanProblem's.
@@ -22,6 +24,12 @@ DEFAULT_ITERATIONS: int = _PROBLEM_DEFAULTS["iterations"]
 DEFAULT_NOVELTY_WEIGHT: float = _PROBLEM_DEFAULTS["novelty_weight"]
 DEFAULT_SEED: int = _PROBLEM_DEFAULTS["seed"]
 MAX_SEED = 2**63 - 1
+DEFAULT_PLANNER: str = _DEFAULT_PLANNER
+PLANNER_CHOICES = ", ".join(f"{name} ({spec.summary})" for name, spec in PLANNERS.items())
+PLANNER_OPTIONS_DOC = "; ".join(
+    f"{name}: " + (", ".join(f"{k} (default {v:g})" for k, v in option_fields(name).items()) or "none")
+    for name in PLANNERS
+)
 
 
 @dataclass
@@ -39,6 +47,10 @@ class PlanInput:
     seed: int | None = None
     warm_start: np.ndarray | None = None
     """(T', A) initial mean in scene units."""
+    planner: str | None = None
+    """A name of :data:`wmvae.planning.PLANNERS` (None: 'cem')."""
+    planner_options: Mapping[str, Any] | None = None
+    """That planner's own settings by name (None: its defaults)."""
     deadline_s: float | None = None
     received_at: float = field(default_factory=time.perf_counter)
     """perf_counter() when the request arrived (timings and deadlines count from here)."""

@@ -84,6 +84,10 @@ class PlanRequest(_Strict):
     novelty_weight: float | None = Field(None, description=f"w of eq. 4, finite and >= 0 (default {req.DEFAULT_NOVELTY_WEIGHT:g})")
     seed: int | None = Field(None, description=f"seed of the sampler (default {req.DEFAULT_SEED})")
     warm_start: list[list[float]] | None = Field(None, description="(T', A) initial mean in scene units")
+    planner: str | None = Field(None, description=f"planner: {req.PLANNER_CHOICES} (default {req.DEFAULT_PLANNER})")
+    planner_options: dict[str, float] | None = Field(
+        None, description=f"the planner's own settings by name (default: its defaults): {req.PLANNER_OPTIONS_DOC}"
+    )
     deadline_s: float | None = Field(None, description="seconds the caller will wait")
 
     def to_input(self, received_at: float) -> req.PlanInput:
@@ -97,7 +101,8 @@ class PlanRequest(_Strict):
         return req.PlanInput(
             model=self.model, start=start, goal=goal, horizon=self.horizon, samples=self.samples, topk=self.topk,
             iterations=self.iterations, novelty_weight=self.novelty_weight, seed=self.seed,
-            warm_start=_matrix(self.warm_start, "warm_start"), deadline_s=self.deadline_s, received_at=received_at,
+            warm_start=_matrix(self.warm_start, "warm_start"), planner=self.planner, planner_options=self.planner_options,
+            deadline_s=self.deadline_s, received_at=received_at,
         )
 
 

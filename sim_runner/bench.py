@@ -65,7 +65,6 @@ from sim_runner.episode import (
     RANDOM_POLICY,
     RECORDED_ACTIONS,
     BaselineSpec,
-    EpisodeResult,
     EpisodeSpec,
     GoalSource,
     PlannerSettings,
@@ -73,6 +72,7 @@ from sim_runner.episode import (
     run_baseline,
     run_episode,
 )
+from wmvae.planning.registry import PLANNERS, parse_options
 
 log = logging.getLogger(__name__)
 
@@ -380,7 +380,7 @@ def markdown_table(
         "",
         f"**{encoder_note(encoders)}**",
         "",
-        f"CEM: horizon {settings.horizon}, {settings.samples} samples, top-{settings.topk}, {settings.iterations} iterations; "
+        f"{settings.describe()}; "
         f"MPC: {settings.actions_per_plan} action(s) per plan, {settings.budget} actions per episode. "
         "CD cells: mean ± std (95% CI of the mean, Student t; n episodes); best mean per scene in bold. "
         "final/start: mean of each episode's final CD / start CD (95% CI).",
@@ -884,6 +884,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the start/goal pairs and of the CEM (default 0)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"), help="output folder; its results.jsonl makes the run resumable (default bench_out)")
     parser.add_argument("--clients", type=int, default=1, help="episodes in flight at once, sharing the server's batches (default 1)")
+    parser.add_argument("--planner", default=d.planner, help=f"the server's planner: {', '.join(PLANNERS)} (default {d.planner})")
+    parser.add_argument(
+        "--planner-option", type=_param, action="append", default=[], metavar="KEY=VALUE",
+        help="an option of the planner, e.g. noise_beta=2 for icem; repeatable",
+    )
     parser.add_argument("--horizon", type=int, default=d.horizon, help=f"CEM horizon in model steps (default {d.horizon})")
     parser.add_argument("--samples", type=int, default=d.samples, help=f"CEM samples per iteration (default {d.samples})")
     parser.add_argument("--topk", type=int, default=d.topk, help=f"CEM elites (default {d.topk})")
@@ -923,9 +928,14 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.clients < 1:
         raise ValueError(f"--clients must be >= 1, got {args.clients}")
+    try:
+        parse_options(args.planner, dict(args.planner_option))
+    except ValueError as exc:
+        raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
     settings = PlannerSettings(
         horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
-        actions_per_plan=args.actions_per_plan, budget=args.budget,
+        actions_per_plan=args.actions_per_plan, budget=args.budget, planner=args.planner,
+        planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
     )
     params = dict(args.scene_param)
     if args.image_size:

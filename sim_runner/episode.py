@@ -48,7 +48,7 @@ CD_UNITS_PER_METRE = 1000.0
 
 @dataclass(frozen=True)
 class PlannerSettings:
-    """The CEM and MPC settings of an episode (the same for every episode of a benchmark)."""
+    """The planner and MPC settings of an episode (the same for every episode of a benchmark)."""
 
     horizon: int = 5
     """T: model steps each plan looks ahead."""
@@ -63,6 +63,28 @@ class PlannerSettings:
     budget: int = 5
     """Actions (model steps) executed per episode in all; with frameskip F each is F
     environment actions."""
+    planner: str = "cem"
+    """The server's planner: 'cem' or 'icem' (wmvae.planning.PLANNERS)."""
+    planner_options: tuple[tuple[str, float], ...] = ()
+    """That planner's own settings, as sorted (name, value) pairs so that the settings hash."""
+
+    @property
+    def key_payload(self) -> dict[str, Any]:
+        """The settings that decide the results; CEM without options keys as before planners were selectable."""
+        out = asdict(self)
+        if self.planner == "cem" and not self.planner_options:
+            del out["planner"], out["planner_options"]
+        else:
+            out["planner_options"] = [list(kv) for kv in self.planner_options]
+        return out
+
+    def describe(self) -> str:
+        """One line for tables: the planner, its budget and options."""
+        options = "".join(f", {k} {v:g}" for k, v in self.planner_options)
+        return (
+            f"{self.planner.upper()}: horizon {self.horizon}, {self.samples} samples, top-{self.topk}, "
+            f"{self.iterations} iterations{options}"
+        )
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):
@@ -152,7 +174,7 @@ class EpisodeSpec:
             "w": round(float(self.novelty_weight), 9),
             "episode": int(self.episode),
             "seed": int(self.seed),
-            "settings": asdict(self.settings),
+            "settings": self.settings.key_payload,
             "scene_kwargs": [list(kv) for kv in self.scene_kwargs],
             "model": self.model or self.scene,
         }
@@ -405,6 +427,7 @@ def run_episode(
             plan = planner.plan(
                 obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=s.horizon, samples=s.samples,
                 topk=s.topk, iterations=s.iterations, seed=plan_seed, warm_start=warm,
+                planner=s.planner, planner_options=dict(s.planner_options) or None,
             )
             timings.plan_round_trip_s += plan.timings.round_trip_s
             timings.planning_s += plan.timings.server_total_s

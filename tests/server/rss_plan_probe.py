@@ -18,6 +18,7 @@ from server.engine import Engine
 from server.requests import PlanInput
 from server.settings import EngineSettings, Limits
 from wmvae.config import tiny_config
+from wmvae.planning import CEMPlanner
 from wmvae.world_model import WorldModel
 
 
@@ -97,7 +98,7 @@ def main() -> None:
     n, d = model.latent_shape
     print(json.dumps({
         "peak_delta": status_bytes("VmHWM") - base, "estimate": estimate.total, "plan_budget": engine.plan_memory_budget,
-        "chunk": engine.planners["test"].chunk, "all_latents": samples * horizon * n * d * 4,
+        "chunk": engine.planners["test"][CEMPlanner].chunk, "all_latents": samples * horizon * n * d * 4,
     }))
     engine.close(drain=False)
 

@@ -47,10 +47,10 @@ class GatedPlanner(CEMPlanner):
 
 def make_engine(model, gate: threading.Event | None = None, step_delay_s: float = 0.0, **settings) -> Engine:
     """A started, ready engine over ``model``; with ``gate``, its planner waits on it each step."""
-    factory: Callable = CEMPlanner
+    factory: Callable | None = None
     if gate is not None or step_delay_s:
         gate = gate or _open_gate()
-        factory = lambda m: GatedPlanner(m, gate, step_delay_s)  # noqa: E731
+        factory = lambda m, cls: GatedPlanner(m, gate, step_delay_s) if cls is CEMPlanner else cls(m)  # noqa: E731
     engine = Engine({"test": model}, EngineSettings(**settings), planner_factory=factory).start()
     engine.mark_ready()
     return engine
@@ -101,7 +101,7 @@ def huge_png_header(width: int = 20000, height: int = 20000) -> bytes:
 def hold(engine: Engine, gate: threading.Event) -> threading.Event:
     """Close ``gate``: the engine's next CEM step waits. Returns the event set once it does."""
     gate.clear()
-    planner = engine.planners["test"]
+    planner = engine.planners["test"][CEMPlanner]
     planner.entered.clear()
     return planner.entered
 

@@ -34,16 +34,17 @@ def _histogram(engine, name: str) -> dict[str, float]:
     return histogram(engine.metrics.render().decode(), name)
 
 
-def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
+def _solo_then_batched(world_model, gate, requests: list[PlanInput]):
+    """Plan ``requests`` one at a time, then all together; returns (solo plans, batched plans, engine)."""
     engine = make_engine(world_model, gate=gate)
     try:
-        solo = [engine.submit_plan(_plan(seed)).future.result(30).plan for seed in range(5)]
+        solo = [engine.submit_plan(r).future.result(30).plan for r in requests]
         # Hold the worker inside the first plan's first iteration so that the others queue up
         # and are admitted together at the next turn.
         entered = hold(engine, gate)
-        tickets = [engine.submit_plan(_plan(0))]
+        tickets = [engine.submit_plan(requests[0])]
         assert wait_until(entered.is_set)
-        tickets += [engine.submit_plan(_plan(seed)) for seed in range(1, 5)]
+        tickets += [engine.submit_plan(r) for r in requests[1:]]
         gate.set()
         batched = [t.future.result(30).plan for t in tickets]
     finally:
@@ -51,9 +52,22 @@ def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
     for a, b in zip(solo, batched):
         np.testing.assert_array_equal(a.actions, b.actions)
         assert a.total_cost == b.total_cost
+    return solo, batched, engine
+
+
+def test_batched_plans_give_the_actions_of_solo_plans(world_model, gate):
+    _, _, engine = _solo_then_batched(world_model, gate, [_plan(seed) for seed in range(5)])
     requests = _histogram(engine, "wmvae_step_requests")
     assert requests["1.0"] < requests["_count"], "no world-model batch held more than one plan"
     assert requests["4.0"] < requests["_count"] or requests["6.0"] > requests["4.0"]
+
+
+def test_cem_and_icem_plans_share_batches_and_match_their_solo_runs(world_model, gate):
+    icem = {"planner": "icem", "planner_options": {"noise_beta": 1.5, "keep_elites": 0.5}}
+    solo, _, engine = _solo_then_batched(world_model, gate, [_plan(0), _plan(1, **icem), _plan(2), _plan(3, **icem)])
+    requests_per_step = _histogram(engine, "wmvae_step_requests")
+    assert requests_per_step["2.0"] < requests_per_step["_count"], "CEM and iCEM plans never shared a step"
+    assert solo[1].iterations == solo[3].iterations == SMALL_PLAN["iterations"]
 
 
 def test_sample_budget_bounds_each_batch(world_model, gate):
@@ -163,6 +177,10 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"warm_start": np.zeros((2, 3), np.float32)}, "warm_start"),
         ({"warm_start": np.full((2, 4), np.nan, np.float32)}, "warm_start"),
         ({"model": "rope"}, "model"),
+        ({"planner": "mppi"}, "planner"),
+        ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),
+        ({"planner": "icem", "planner_options": {"population_decay": float("nan")}}, "planner_options.population_decay"),
+        ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options
     ],
 )
 def test_invalid_plans_name_the_field(engine, overrides, field):

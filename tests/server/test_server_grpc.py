@@ -83,6 +83,18 @@ def test_same_plan_over_grpc_and_from_latents(stub, world_model):
     np.testing.assert_array_equal(a, b)
 
 
+def test_icem_is_selectable_per_request_and_deterministic(stub):
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(2, 16, 32)).astype(np.float32)
+    fields = dict(start_latent=_tensor(z[0]), goal_latent=_tensor(z[1]), seed=5, **SMALL_PLAN)
+    icem = pb.PlanRequest(planner="icem", planner_options={"noise_beta": 1.0}, **fields)
+    a = _array(stub.Plan(icem, metadata=AUTH, timeout=TIMEOUT_S).actions)
+    b = _array(stub.Plan(icem, metadata=AUTH, timeout=TIMEOUT_S).actions)
+    cem = _array(stub.Plan(pb.PlanRequest(**fields), metadata=AUTH, timeout=TIMEOUT_S).actions)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == cem.shape == (3, 4) and not np.array_equal(a, cem)
+
+
 def test_health_and_reflection_need_no_token(channel):
     health = health_pb2_grpc.HealthStub(channel)
     for service in ("", "wmvae.v1.Planner"):
@@ -115,6 +127,8 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"novelty_weight": float("nan")}, "novelty_weight"),
         ({"warm_start": _tensor(np.zeros((2, 7)))}, "warm_start"),
         ({"deadline_s": 1e9}, "deadline_s"),
+        ({"planner": "mppi"}, "planner"),
+        ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
     ],
 )
 def test_bad_inputs_are_invalid_argument_naming_the_field(stub, overrides, field):

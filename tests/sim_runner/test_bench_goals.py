@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import h5py
@@ -154,9 +154,15 @@ def test_recorded_actions_replay_to_the_goal(heldout_rope, steps):
 def test_result_keys_differ_between_goal_modes(heldout):
     teleport = EpisodeSpec("granular", 0.25, 0, seed=0, settings=SETTINGS)
     # Teleport keys are what they were before goal modes existed (old results files resume).
-    legacy = {"scene": "granular", "w": 0.25, "episode": 0, "seed": 0, "settings": asdict(SETTINGS), "scene_kwargs": [], "model": "granular"}
+    # So do CEM keys since the planner became selectable: the settings as they were then.
+    legacy_settings = {k: v for k, v in asdict(SETTINGS).items() if k not in ("planner", "planner_options")}
+    legacy = {"scene": "granular", "w": 0.25, "episode": 0, "seed": 0, "settings": legacy_settings, "scene_kwargs": [], "model": "granular"}
     digest = hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:16]
     assert teleport.key == f"granular-w0.25-e0-s0-{digest}"
+    icem = replace(SETTINGS, planner="icem")
+    icem_beta = replace(SETTINGS, planner="icem", planner_options=(("noise_beta", 1.0),))
+    planner_keys = {EpisodeSpec("granular", 0.25, 0, seed=0, settings=s).key for s in (SETTINGS, icem, icem_beta)}
+    assert len(planner_keys) == 3
 
     g2, g1 = source(heldout, 2), source(heldout, 1)
     keys = {teleport.key}

@@ -1,5 +1,5 @@
-"""CEM planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
-problems, and a model-predictive-control helper.
+"""Planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
+problems: CEM and iCEM (:data:`PLANNERS`), and a model-predictive-control helper.
 
 The planner talks to the world model only through :class:`PlanningModel`; it knows nothing
 of HTTP or gRPC. The server's engine drives it one iteration at a time with
@@ -10,19 +10,25 @@ from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
 from wmvae.planning.mpc import MPCController, MPCStep, split_plan
 from wmvae.planning.problem import Plan, PlanProblem
 from wmvae.planning.protocol import PlanningModel
-
-PLANNERS = {"cem": CEMPlanner}
-"""Planners by name."""
+from wmvae.planning.registry import DEFAULT_PLANNER, PLANNERS, PlannerSpec, option_fields, parse_options, planner_spec
+from wmvae.planning.sampling import CEMOptions, ICEMOptions
 
 __all__ = [
+    "CEMOptions",
     "CEMPlanner",
+    "DEFAULT_PLANNER",
+    "ICEMOptions",
     "MPCController",
     "MPCStep",
     "PLANNERS",
     "Plan",
     "PlanProblem",
     "PlanState",
+    "PlannerSpec",
     "PlannerStats",
     "PlanningModel",
+    "option_fields",
+    "parse_options",
+    "planner_spec",
     "split_plan",
 ]

@@ -10,6 +10,10 @@ One CEM iteration of a problem (Algorithm 1, after DINO-WM):
 3. cost (eq. 4): ``L = MSE(z_T, z_goal) + w * sum_{t=1..T} L_r(z_t)``;
 4. the ``topk`` lowest-cost samples (elites) refit the mean and the element-wise std.
 
+The same planner runs iCEM: a problem's ``options`` (:mod:`wmvae.planning.sampling`) decide
+how many samples it draws in each iteration, their noise and how many elites it keeps, so
+CEM and iCEM problems share one batched world-model call per step.
+
 Batching. :meth:`CEMPlanner.step` advances any number of :class:`PlanState` objects by one
 iteration with ONE batched ``rollout`` and ONE batched ``novelty`` call over the samples of
 all of them (one per chunk of ``chunk`` rows when set: each chunk's predicted latents are
@@ -53,6 +57,7 @@ from wmvae.planning.problem import (
     PlanProblem,
 )
 from wmvae.planning.protocol import PlanningModel
+from wmvae.planning.sampling import CEMOptions
 from wmvae.runtime import retain_freed_memory
 
 
@@ -123,6 +128,8 @@ class PlanState:
     elite_indices: Tensor | None = None
     """(K,) sample indices of the last iteration's elites, lowest cost first."""
     elite_costs: Tensor | None = None
+    kept_elites: Tensor | None = field(default=None, repr=False)
+    """(K', T, A) the last iteration's best elites that join the next candidates (iCEM), or None."""
     # Fixed at start: device copies of the problem and its bounds.
     _planner: "CEMPlanner | None" = field(default=None, repr=False)
     _z_start: Tensor | None = field(default=None, repr=False)  # (H, N, D)
@@ -139,6 +146,12 @@ class PlanState:
     @property
     def horizon(self) -> int:
         return self.problem.horizon
+
+    @property
+    def population(self) -> int:
+        """Samples the next iteration draws (the problem's ``samples``, or fewer as iCEM shrinks)."""
+        p = self.problem
+        return p.options.population(p.samples, p.topk, self.iteration)
 
     def cancel(self) -> None:
         """Stop planning this problem; :meth:`result` then returns the best trajectory so far."""
@@ -258,6 +271,8 @@ class CEMPlanner:
         """Validate ``problem`` against the model and set up its CEM state (no model call)."""
         if not isinstance(problem, PlanProblem):
             raise TypeError(f"expected a PlanProblem, got {type(problem).__name__}")
+        if not isinstance(problem.options, CEMOptions):
+            raise ValueError(f"PlanProblem.planner {problem.planner!r} is not a sampling planner of the CEM family")
         problem.validate(self.model)
         dev = self.device
         a = int(self.model.step_action_dim)
@@ -378,52 +393,70 @@ class CEMPlanner:
         return z_pred, novelty
 
     def _iterate(self, states: list[PlanState]) -> None:
-        """One CEM iteration (Algorithm 1) of ``states``, stacked: P problems, S_max x T_max samples."""
-        dev, cd = self.device, self._cost_dtype
-        a = int(self.model.step_action_dim)
-        p_count = len(states)
-        s_list = [s.problem.samples for s in states]
+        """One iteration (Algorithm 1) of ``states``, stacked: P problems, S_max x T_max samples."""
+        s_list = [s.population for s in states]
         t_list = [s.problem.horizon for s in states]
-        k_list = [s.problem.topk for s in states]
-        s_max, t_max, k_max = max(s_list), max(t_list), max(k_list)
-        same_s, same_t = len(set(s_list)) == 1, len(set(t_list)) == 1
-        s_t = torch.tensor(s_list, device=dev)
-        t_t = torch.tensor(t_list, device=dev)
-        k_t = torch.tensor(k_list, device=dev)
+        cand = self._draw(states, s_list, t_list)
+        costs_of, rows = self._score(states, cand, s_list, t_list)
+        costs, order = self._rank(costs_of.total, s_list)
+        self._refit(states, cand, costs, order, s_list, t_list)
+        self._record(states, cand, costs_of, costs, order, s_list, t_list)
+        self.stats.steps += 1
+        self.stats.state_iterations += len(states)
+        self.stats.rows += rows
 
-        # 1. Sample. Each problem's noise comes from its own generator, on the CPU so that a
-        # seed gives the same samples on every device and in every batch.
+    def _draw(self, states: list[PlanState], s_list: list[int], t_list: list[int]) -> Tensor:
+        """Step 1, the candidates (P, S_max, T_max, A), normalised and clamped to the sample bounds.
+
+        Sample 0 of each problem is its current mean (DINO-WM); its last rows are the elites
+        it kept from the previous iteration, if its options keep any (iCEM); steps after a
+        problem's horizon hold the prior mean 0.
+        """
+        dev = self.device
+        a = int(self.model.step_action_dim)
+        p_count, s_max, t_max = len(states), max(s_list), max(t_list)
+        # Each problem's noise comes from its own generator, on the CPU, so that a seed gives
+        # the same samples on every device and in every batch.
         noise = torch.zeros(p_count, s_max, t_max, a)
         for p, s in enumerate(states):
-            noise[p, : s_list[p], : t_list[p]] = torch.randn(
-                s_list[p], t_list[p], a, generator=s._generator
-            )
+            noise[p, : s_list[p], : t_list[p]] = s.problem.options.noise(s_list[p], t_list[p], a, s._generator)
         noise = noise.to(dev)
         mean = _pad_stack([s.mean for s in states], t_max)  # (P, T_max, A), 0 after each horizon
         std = _pad_stack([s.std for s in states], t_max)
         low = torch.stack([s._sample_low for s in states])[:, None, None, :]  # (P, 1, 1, A)
         high = torch.stack([s._sample_high for s in states])[:, None, None, :]
         cand = mean[:, None] + std[:, None] * noise  # (P, S_max, T_max, A)
-        cand[:, 0] = mean  # sample 0 is the current mean (DINO-WM)
+        cand[:, 0] = mean
+        for p, s in enumerate(states):
+            if s.kept_elites is not None:
+                kept = s.kept_elites[: s_list[p] - 1]
+                cand[p, s_list[p] - kept.shape[0] : s_list[p], : t_list[p]] = kept
         cand = torch.minimum(torch.maximum(cand, low), high)
-        if not same_t:
-            step_valid = torch.arange(t_max, device=dev)[None, :] < t_t[:, None]  # (P, T_max)
-            cand = cand * step_valid[:, None, :, None]  # padded steps: the prior mean 0
+        if len(set(t_list)) > 1:
+            step_valid = torch.arange(t_max, device=dev)[None, :] < torch.tensor(t_list, device=dev)[:, None]
+            cand = cand * step_valid[:, None, :, None]
+        return cand
 
-        # 2.-3. Roll out all real samples in chunks of rows and cost them (eq. 4) chunk by
-        # chunk: only (B,) costs, (B, T) novelty and each problem's best latents outlive a
-        # chunk, never the (B, T, N, D) predictions of every sample.
-        if same_s:
+    def _score(
+        self, states: list[PlanState], cand: Tensor, s_list: list[int], t_list: list[int]
+    ) -> tuple[ChunkCosts, int]:
+        """Steps 2-3: roll out all real samples in chunks of rows and cost them (eq. 4).
+
+        Only (B,) costs, (B, T) novelty and each problem's best latents outlive a chunk,
+        never the (B, T, N, D) predictions of every sample.
+        """
+        p_count, s_max, t_max, a = cand.shape
+        if len(set(s_list)) == 1:
             flat = cand.reshape(p_count * s_max, t_max, a)
         else:
-            sample_valid = torch.arange(s_max, device=dev)[None, :] < s_t[:, None]  # (P, S_max)
-            flat = cand[sample_valid]  # (B, T_max, A), problem-major
+            flat = cand[self._sample_valid(s_list)]  # (B, T_max, A), problem-major
         rows = flat.shape[0]
         weights = [s.problem.novelty_weight for s in states]
         need_novelty = any(w > 0 for w in weights)
         costs_of = ChunkCosts(
-            torch.stack([s._z_start for s in states]), torch.stack([s._z_goal for s in states]), s_list, t_t,
-            [w / s._novelty_scale for w, s in zip(weights, states)], need_novelty, cd,
+            torch.stack([s._z_start for s in states]), torch.stack([s._z_goal for s in states]), s_list,
+            torch.tensor(t_list, device=self.device),
+            [w / s._novelty_scale for w, s in zip(weights, states)], need_novelty, self._cost_dtype,
         )
         chunk = self._chunk_rows(rows)
         for r0 in range(0, rows, chunk):
@@ -431,15 +464,32 @@ class CEMPlanner:
             z_chunk, nov_chunk = self._evaluate(costs_of.history(r0, r1), flat[r0:r1], need_novelty)
             costs_of.add(r0, z_chunk, nov_chunk)
             del z_chunk, nov_chunk  # before the next chunk's rollout allocates its own
-        goal_cost, novelty, novelty_cost, total = costs_of.goal, costs_of.novelty, costs_of.novelty_cost, costs_of.total
+        return costs_of, rows
 
-        # 4. Elites: stable sort (ties by sample index), per problem, padded samples at +inf.
-        if same_s:
+    def _sample_valid(self, s_list: list[int]) -> Tensor:
+        """(P, S_max) True where sample s is one of problem p's real samples."""
+        s_t = torch.tensor(s_list, device=self.device)
+        return torch.arange(max(s_list), device=self.device)[None, :] < s_t[:, None]
+
+    def _rank(self, total: Tensor, s_list: list[int]) -> tuple[Tensor, Tensor]:
+        """Step 4a: (B,) costs -> (P, S_max) costs (padded samples at +inf) and their stable sort order."""
+        p_count, s_max = len(s_list), max(s_list)
+        if len(set(s_list)) == 1:
             costs = total.view(p_count, s_max)
         else:
-            costs = torch.full((p_count, s_max), math.inf, dtype=cd, device=dev)
-            costs[sample_valid] = total
-        order = torch.sort(costs, dim=1, stable=True).indices  # (P, S_max)
+            costs = torch.full((p_count, s_max), math.inf, dtype=self._cost_dtype, device=self.device)
+            costs[self._sample_valid(s_list)] = total
+        return costs, torch.sort(costs, dim=1, stable=True).indices  # ties by sample index
+
+    def _refit(
+        self, states: list[PlanState], cand: Tensor, costs: Tensor, order: Tensor, s_list: list[int], t_list: list[int]
+    ) -> None:
+        """Step 4b: the top-k elites refit each problem's mean and element-wise std."""
+        dev, cd = self.device, self._cost_dtype
+        p_count, s_max, t_max, a = cand.shape
+        k_list = [s.problem.topk for s in states]
+        k_max = max(k_list)
+        k_t = torch.tensor(k_list, device=dev)
         elite = order[:, :k_max]  # (P, K_max), lowest cost first
         elite_valid = torch.arange(k_max, device=dev)[None, :] < k_t[:, None]
         elite_costs = costs.gather(1, elite)
@@ -453,23 +503,33 @@ class CEMPlanner:
         # Unbiased element-wise variance as DINO-WM (torch.std); a single elite gives std 0.
         new_var = ((x - new_mean[:, None]).square() * wk).sum(dim=1) / (k_f - 1).clamp_min(1)
         new_mean, new_std = new_mean.to(torch.float32), new_var.sqrt().to(torch.float32)
-        max_std = new_std.flatten(1).amax(dim=1)  # padded steps hold std 0
-
-        # 5. Per-problem bookkeeping (cheap): best so far, stopping.
-        best = order[:, 0]  # (P,)
-        offsets = torch.cumsum(s_t, 0) - s_t
-        best_rows = offsets + best
-        best_actions = cand[torch.arange(p_count, device=dev), best]  # (P, T_max, A)
-        best_latents = costs_of.best_latents  # (P, T_max, N, D), the rows ``best`` points at
-        best_novelty = novelty[best_rows] if novelty is not None else None  # (P, T_max)
-        best_cost_l = costs.gather(1, best[:, None])[:, 0].tolist()
-        best_goal_l = goal_cost[best_rows].tolist()
-        best_nov_l = novelty_cost[best_rows].tolist()
-        max_std_l = max_std.tolist()
         for p, s in enumerate(states):
             t, k = t_list[p], k_list[p]
             s.mean, s.std = new_mean[p, :t], new_std[p, :t]
             s.elite_indices, s.elite_costs = elite[p, :k], elite_costs[p, :k]
+            keep = s.problem.options.kept_elites(k)
+            s.kept_elites = cand[p, elite[p, :keep], :t].clone() if keep > 0 else None
+
+    def _record(
+        self, states: list[PlanState], cand: Tensor, costs_of: ChunkCosts, costs: Tensor, order: Tensor,
+        s_list: list[int], t_list: list[int],
+    ) -> None:
+        """Step 5, per problem (cheap): the best trajectory so far and whether to stop."""
+        dev = self.device
+        p_count = len(states)
+        best = order[:, 0]  # (P,)
+        s_t = torch.tensor(s_list, device=dev)
+        best_rows = torch.cumsum(s_t, 0) - s_t + best
+        best_actions = cand[torch.arange(p_count, device=dev), best]  # (P, T_max, A)
+        best_latents = costs_of.best_latents  # (P, T_max, N, D), the rows ``best`` points at
+        novelty = costs_of.novelty
+        best_novelty = novelty[best_rows] if novelty is not None else None  # (P, T_max)
+        best_cost_l = costs.gather(1, best[:, None])[:, 0].tolist()
+        best_goal_l = costs_of.goal[best_rows].tolist()
+        best_nov_l = costs_of.novelty_cost[best_rows].tolist()
+        max_std_l = torch.stack([s.std.amax() for s in states]).tolist()
+        for p, s in enumerate(states):
+            t = t_list[p]
             s.iteration += 1
             cost = best_cost_l[p]
             s.cost_history.append(cost)
@@ -486,6 +546,3 @@ class CEMPlanner:
                 s._finish(STOP_STD)
             elif prob.patience is not None and s.stale >= prob.patience:
                 s._finish(STOP_PATIENCE)
-        self.stats.steps += 1
-        self.stats.state_iterations += p_count
-        self.stats.rows += rows

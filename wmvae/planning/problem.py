@@ -1,4 +1,4 @@
-"""A planning problem (one start, one goal, the CEM settings) and a plan (the answer).
+"""A planning problem (one start, one goal, the planner and its settings) and a plan (the answer).
 
 Shapes: ``H`` history frames, ``N`` patches, ``D`` latent channels, ``T`` the horizon
 (model steps), ``A`` numbers in one model-step action (``frameskip * action_dim``).
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -93,6 +93,11 @@ class PlanProblem:
     far by more than ``min_improvement`` (None: off)."""
     min_improvement: float = 0.0
     """Absolute cost decrease that counts as an improvement for ``patience``."""
+    planner: str = "cem"
+    """Which planner of :data:`wmvae.planning.PLANNERS` solves it ('cem', 'icem')."""
+    options: Any = None
+    """That planner's own settings: a map of names to numbers, or its options dataclass (None:
+    its defaults). Stored as the planner's options dataclass."""
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "seed"):
@@ -122,6 +127,13 @@ class PlanProblem:
             if isinstance(self.patience, bool) or not isinstance(self.patience, (int, np.integer)) or self.patience < 1:
                 raise ValueError(f"PlanProblem.patience must be None or an integer >= 1, got {self.patience!r}")
             self.patience = int(self.patience)
+
+        from wmvae.planning.registry import parse_options  # the registry imports the planners, which import this
+
+        try:
+            self.options = parse_options(self.planner, self.options)
+        except ValueError as exc:
+            raise ValueError(f"PlanProblem.{exc}") from None
 
         self.z_start = _as_float_tensor(self.z_start, "z_start")
         if self.z_start.ndim == 2:

@@ -1,7 +1,9 @@
-"""What the planner needs from a world model: a small structural protocol.
+"""The planning contracts: what a planner needs from a world model (:class:`PlanningModel`)
+and what the engine, MPC and the benchmarks need from a planner (:class:`Planner`).
 
-:class:`wmvae.world_model.WorldModel` satisfies it, and so does any toy model in the tests.
-The planner never imports the facade; it only calls these verbs.
+:class:`wmvae.world_model.WorldModel` satisfies the first, and so does any toy model in the
+tests; the planner never imports the facade, it only calls these verbs.
+:class:`wmvae.planning.CEMPlanner` satisfies the second.
 
 Shapes: ``B`` batch, ``T`` steps, ``H`` history frames, ``N`` patches, ``D`` latent
 channels, ``A`` numbers in one model-step action (``frameskip * action_dim``).
@@ -9,10 +11,13 @@ channels, ``A`` numbers in one model-step action (``frameskip * action_dim``).
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from wmvae.planning.problem import Plan, PlanProblem
 
 
 @runtime_checkable
@@ -54,4 +59,44 @@ class PlanningModel(Protocol):
 
     def denormalize_actions(self, a: Tensor) -> Tensor:
         """Normalised -> scene units, (..., A)."""
+        ...
+
+
+class PlannerState(Protocol):
+    """One problem being planned, between the planner's steps."""
+
+    problem: "PlanProblem"
+    done: bool
+    """True once it stopped (iteration limit, convergence or :meth:`cancel`)."""
+    iteration: int
+    """Iterations run so far."""
+
+    def cancel(self) -> None:
+        """Stop planning it; :meth:`result` then returns the best plan so far."""
+        ...
+
+    def result(self) -> "Plan":
+        """The best plan so far (at least one step must have run)."""
+        ...
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """A batched, steppable planner over one :class:`PlanningModel`.
+
+    The server's engine calls :meth:`start` for each admitted problem and then :meth:`step`
+    over every unfinished state of the model, one iteration at a time, so that requests
+    arriving mid-plan join the next world-model batch; :meth:`plan` runs problems to the end.
+    """
+
+    def start(self, problem: "PlanProblem") -> PlannerState:
+        """Validate ``problem`` against the model and set up its state (no model call); ValueError names the field."""
+        ...
+
+    def step(self, states: Sequence[PlannerState]) -> None:
+        """Advance every unfinished state by one iteration, batched over the model."""
+        ...
+
+    def plan(self, problems: Sequence["PlanProblem"]) -> list["Plan"]:
+        """Plan every problem to completion."""
         ...

@@ -1,0 +1,146 @@
+"""Plan quality against compute: CEM and iCEM on reachable goals, in the model.
+
+    python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
+        [--episodes 24] [--weight 0] [--json OUT.json]
+
+Problems: for each held-out episode e and start frame s (``--starts``), the start latent is
+frame s and the goal frame s + K (``--steps``), which the recorded actions reach; horizon K.
+Every planner configuration plans every problem (all problems batched in one planner, seed
+1000 + problem index) and is scored by the eq. 4 cost of its plan in the model. Compute is
+counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
+FLOPs are rows x horizon x the per-step cost, the same for every configuration here).
+
+The reference is DINO-WM's CEM (300 samples, top-30, 30 iterations). A configuration "reaches"
+it when its median cost is at most the reference's median cost. Printed and written: per
+configuration, the median cost with a 95 % bootstrap interval over problems, the median of
+each problem's cost ratio to the reference, the rows per plan and their share of the
+reference's, and the recorded actions' cost for scale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+from wmvae.checkpoint import load_checkpoint
+from wmvae.data import open_dataset
+from wmvae.planning import CEMPlanner, PlanProblem
+
+# (label, planner, samples, topk, iterations, options)
+CONFIGS = [
+    ("cem 300x30 (DINO-WM)", "cem", 300, 30, 30, None),
+    ("cem 100x10", "cem", 100, 10, 10, None),
+    ("cem 64x5", "cem", 64, 8, 5, None),
+    ("cem 32x4", "cem", 32, 4, 4, None),
+    ("icem 300x10", "icem", 300, 30, 10, None),
+    ("icem 100x10", "icem", 100, 10, 10, None),
+    ("icem 100x5", "icem", 100, 10, 5, None),
+    ("icem 64x5", "icem", 64, 8, 5, None),
+    ("icem 32x4", "icem", 32, 4, 4, None),
+    ("icem 64x5 white", "icem", 64, 8, 5, {"noise_beta": 0.0}),
+]
+
+
+def bootstrap_median_ci(values: np.ndarray, rng: np.random.Generator, draws: int = 2000) -> tuple[float, float]:
+    idx = rng.integers(0, len(values), size=(draws, len(values)))
+    medians = np.median(values[idx], axis=1)
+    return float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))
+
+
+def load_problems(model, path: str, steps: int, starts: list[int], episodes: int):
+    """(z_start (H, N, D), z_goal (N, D), recorded normalised actions (K, A)) per problem."""
+    problems = []
+    with open_dataset(path) as ds:
+        for e in range(min(episodes, ds.num_episodes)):
+            for s in starts:
+                if s + steps > ds.num_frames - 1:
+                    continue
+                z0, zg = model.encode(np.stack([ds.frame(e, s), ds.frame(e, s + steps)]))
+                recorded = torch.as_tensor(np.asarray(ds.actions[e, s : s + steps]), dtype=torch.float32)
+                problems.append((z0[None].float(), zg.float(), model.normalize_actions(recorded)))
+    return problems
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir")
+    p.add_argument("--data", required=True, help="held-out data set (another seed than the training data)")
+    p.add_argument("--steps", type=int, default=3, help="K: goal = K frames after the start; the plan's horizon")
+    p.add_argument("--starts", default="0,5,10", help="comma-separated start frames within each episode")
+    p.add_argument("--episodes", type=int, default=24)
+    p.add_argument("--weight", type=float, default=0.0, help="w of eq. 4 (the same for every configuration)")
+    p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
+    p.add_argument("--precision", default="auto")
+    p.add_argument("--json", default="")
+    args = p.parse_args()
+    model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
+    model.set_inference_dtype(args.precision)
+    starts = [int(v) for v in args.starts.split(",") if v.strip()]
+    problems = load_problems(model, args.data, args.steps, starts, args.episodes)
+    if len(problems) < 20:
+        raise SystemExit(f"only {len(problems)} problems from {args.data}: need >= 20 (more --episodes or --starts)")
+    with torch.no_grad():
+        recorded = []
+        for z0, zg, actions in problems:
+            z = model.rollout(z0[None], actions[None])
+            cost = float((z[0, -1].float() - zg).pow(2).mean())
+            if args.weight > 0:
+                cost += args.weight * float(model.novelty(z)[0].sum())
+            recorded.append(cost)
+    chosen = [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]
+    results = {}
+    for label, name, samples, topk, iterations, options in chosen:
+        planner = CEMPlanner(model)
+        batch = [
+            PlanProblem(z0, zg, horizon=args.steps, samples=samples, topk=topk, iterations=iterations,
+                        novelty_weight=args.weight, seed=1000 + i, planner=name, options=options)
+            for i, (z0, zg, _) in enumerate(problems)
+        ]
+        t0 = time.perf_counter()
+        plans = planner.plan(batch)
+        seconds = time.perf_counter() - t0
+        results[label] = {
+            "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
+            "costs": [plan.total_cost for plan in plans],
+            "rows_per_plan": planner.stats.rows / len(problems),
+            "seconds": seconds,
+        }
+        print(f"{label}: median cost {np.median(results[label]['costs']):.5f}, "
+              f"{results[label]['rows_per_plan']:.0f} rows per plan, {seconds:.1f} s", flush=True)
+    ref_label = CONFIGS[0][0]
+    rng = np.random.default_rng(0)
+    ref = np.asarray(results[ref_label]["costs"]) if ref_label in results else None
+    lines = [
+        f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g}; "
+        f"recorded actions: median cost {np.median(recorded):.5f}",
+        "",
+        "| planner | median cost [95% CI] | median cost / reference's | rows per plan | share of reference rows | reaches reference |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, r in results.items():
+        costs = np.asarray(r["costs"])
+        lo, hi = bootstrap_median_ci(costs, rng)
+        if ref is not None:
+            ratio = f"{np.median(costs / ref):.3f}"
+            share = r["rows_per_plan"] / results[ref_label]["rows_per_plan"]
+            reaches = "yes" if np.median(costs) <= np.median(ref) else "no"
+            share_text = f"{share:.3f}"
+        else:
+            ratio = share_text = reaches = "-"
+        r.update(median_cost=float(np.median(costs)), median_ci=[lo, hi])
+        lines.append(f"| {label} | {np.median(costs):.5f} [{lo:.5f}, {hi:.5f}] | {ratio} | {r['rows_per_plan']:.0f} | {share_text} | {reaches} |")
+    print("\n".join(lines))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": vars(args), "problems": len(problems), "recorded_costs": recorded, "results": results,
+                       "table": lines}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

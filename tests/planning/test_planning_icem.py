@@ -1,0 +1,131 @@
+"""iCEM and the planner registry: coloured noise, the shrinking population, kept elites,
+batching with CEM, option errors, and the Planner protocol."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wmvae.planning import PLANNERS, CEMPlanner, ICEMOptions, PlanProblem, parse_options
+from wmvae.planning.protocol import Planner
+from wmvae.planning.sampling import OptionError, colored_noise
+
+from planning_toys import LinearToyModel
+
+pytestmark = pytest.mark.unit
+
+
+def _slot_toy() -> LinearToyModel:
+    """Three steps, each action moves its own token: the optimal sequence is unique."""
+    b = torch.zeros(3, 6, 2)
+    for t in range(3):
+        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
+    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5)
+
+
+def _lag1_correlation(x: torch.Tensor) -> float:
+    """Mean correlation of consecutive steps of (S, T, A) noise."""
+    a, b = x[:, :-1].reshape(-1), x[:, 1:].reshape(-1)
+    return float(torch.corrcoef(torch.stack([a, b]))[0, 1])
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 5, 8])
+def test_colored_noise_has_unit_variance_and_more_correlation_with_beta(horizon):
+    g = torch.Generator().manual_seed(0)
+    white = colored_noise(20_000, horizon, 2, 0.0, g)
+    pink = colored_noise(20_000, horizon, 2, 2.0, g)
+    assert white.shape == pink.shape == (20_000, horizon, 2)
+    assert abs(float(pink.var(dim=0).mean()) - 1.0) < 0.05
+    if horizon >= 5:
+        assert _lag1_correlation(white) < 0.05 < 0.3 < _lag1_correlation(pink)
+
+
+def test_population_shrinks_to_twice_topk_and_elites_are_kept():
+    options = ICEMOptions(population_decay=2.0, keep_elites=0.5)
+    assert [options.population(64, 4, i) for i in range(5)] == [64, 32, 16, 8, 8]
+    assert options.kept_elites(8) == 4
+    cem = parse_options("cem", None)
+    assert cem.population(64, 4, 3) == 64 and cem.kept_elites(8) == 0
+
+
+def test_icem_rolls_out_fewer_rows_and_still_reaches_the_optimum():
+    goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
+    rows = {}
+    plans = {}
+    for name, options in (("cem", None), ("icem", {"population_decay": 1.5})):
+        model = _slot_toy()
+        planner = CEMPlanner(model)
+        problem = PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=20, iterations=12, seed=3,
+                              planner=name, options=options)
+        plans[name] = planner.plan([problem])[0]
+        rows[name] = sum(model.rollout_rows)
+    assert rows["icem"] < 0.5 * rows["cem"]
+    for plan in plans.values():
+        np.testing.assert_allclose(plan.actions, goal.numpy(), atol=0.05)
+
+
+def test_kept_elites_join_the_next_iteration():
+    model = _slot_toy()
+    planner = CEMPlanner(model)
+    problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=32, topk=8, iterations=3,
+                          planner="icem", options={"keep_elites": 0.5, "population_decay": 1.0})
+    state = planner.start(problem)
+    planner.step([state])
+    kept = state.kept_elites.clone()
+    best_first = state.best_actions.clone()
+    assert kept.shape == (4, 3, 2)
+    torch.testing.assert_close(kept[0], best_first)  # the elites are kept best first
+    planner.step([state])
+    # The best of the second iteration can only be as good as the kept best of the first or better.
+    assert state.cost_history[1] <= state.cost_history[0]
+
+
+def test_cem_and_icem_problems_in_one_batch_match_their_solo_runs():
+    goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
+    problems = [
+        PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=40, topk=5, iterations=5, seed=1),
+        PlanProblem(torch.zeros(1, 3, 2), goal, horizon=2, samples=50, topk=6, iterations=6, seed=2, planner="icem"),
+        PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=30, topk=4, iterations=4, seed=3, planner="icem",
+                    options={"noise_beta": 1.0, "keep_elites": 1.0}),
+    ]
+    solo = [CEMPlanner(_slot_toy()).plan([p])[0] for p in problems]
+    model = _slot_toy()
+    batched = CEMPlanner(model).plan(problems)
+    for a, b in zip(solo, batched):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.total_cost == b.total_cost and a.iterations == b.iterations
+    assert model.rollout_calls == 6  # one call per iteration for all three problems
+
+
+@pytest.mark.parametrize(
+    "planner, options, match",
+    [
+        ("mppi", None, "planner must be one of cem, icem"),
+        ("icem", {"noise_beta": -1}, r"options.noise_beta must be in \[0, 4\]"),
+        ("icem", {"keep_elites": float("inf")}, "options.keep_elites must be a finite number"),
+        ("icem", {"population_decay": True}, "options.population_decay must be a finite number"),
+        ("icem", {"beta": 2.0}, "options.beta is not an option of planner 'icem'"),
+        ("cem", {"noise_beta": 2.0}, "it takes: no options"),
+        ("icem", [("noise_beta", 2.0)], "must be a map"),
+    ],
+)
+def test_bad_planners_and_options_raise_value_errors_naming_them(planner, options, match):
+    with pytest.raises(ValueError, match=match):
+        PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), planner=planner, options=options)
+
+
+def test_option_errors_carry_the_option_name():
+    with pytest.raises(OptionError) as info:
+        parse_options("icem", {"keep_elites": 3})
+    assert info.value.option == "keep_elites"
+
+
+def test_every_registered_planner_satisfies_the_protocol_and_plans():
+    for name, spec in PLANNERS.items():
+        planner = spec.planner_class(_slot_toy())
+        assert isinstance(planner, Planner)
+        problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=16, topk=4, iterations=2,
+                              planner=name)
+        plan = planner.plan([problem])[0]
+        assert plan.actions.shape == (3, 2) and plan.iterations == 2

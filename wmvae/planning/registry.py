@@ -1,0 +1,86 @@
+"""The planners by name: what the engine, the CLI and the sim runner choose from.
+
+Each entry names the class that plans its problems (one instance per served model; problems
+of planners that share a class are batched together) and the frozen dataclass of the
+planner's own settings, which a request passes as a map of numbers (``planner_options``).
+Adding a planner is one module (its options and, if the CEM family's sampling hooks do not
+fit, its class) and one line in :data:`PLANNERS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from wmvae.planning.cem import CEMPlanner
+from wmvae.planning.sampling import CEMOptions, ICEMOptions, OptionError
+
+DEFAULT_PLANNER = "cem"
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """One selectable planner."""
+
+    name: str
+    planner_class: type
+    """Built once per world model as ``planner_class(model, **kwargs)``; has start / step / plan."""
+    options: type
+    """Frozen dataclass of the planner's own settings (numbers), with defaults."""
+    summary: str
+
+
+PLANNERS: dict[str, PlannerSpec] = {
+    spec.name: spec
+    for spec in (
+        PlannerSpec("cem", CEMPlanner, CEMOptions, "cross-entropy method (Algorithm 1, DINO-WM's CEM)"),
+        PlannerSpec("icem", CEMPlanner, ICEMOptions, "iCEM: coloured noise, kept elites, a shrinking population"),
+    )
+}
+
+
+def planner_spec(name: str) -> PlannerSpec:
+    """The registry entry of planner ``name``; ValueError naming the choices otherwise."""
+    try:
+        return PLANNERS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {name!r}") from None
+
+
+def option_fields(name: str) -> dict[str, Any]:
+    """Planner ``name``'s options and their defaults."""
+    return {f.name: f.default for f in dataclasses.fields(planner_spec(name).options)}
+
+
+def parse_options(name: str, options: Mapping[str, Any] | Any | None) -> Any:
+    """Planner ``name``'s options from a map of numbers (None: the defaults), checked field by field.
+
+    Unknown names, non-numbers, fractional values of integer options and values out of range
+    raise ValueError naming the option.
+    """
+    spec = planner_spec(name)
+    if options is None:
+        return spec.options()
+    if isinstance(options, spec.options):
+        return options
+    if not isinstance(options, Mapping):
+        raise ValueError(f"options of planner {name!r} must be a map of names to numbers, got {type(options).__name__}")
+    defaults = option_fields(name)
+    unknown = sorted(str(k) for k in options if k not in defaults)
+    if unknown:
+        takes = ", ".join(defaults) or "no options"
+        raise OptionError(unknown[0], f"is not an option of planner {name!r} (it takes: {takes})")
+    values = {}
+    for key, value in options.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
+            raise OptionError(str(key), f"must be a finite number, got {value!r}")
+        if isinstance(defaults[key], int):
+            if float(value) != int(value):
+                raise OptionError(str(key), f"must be an integer, got {value!r}")
+            value = int(value)
+        values[key] = type(defaults[key])(value)
+    return spec.options(**values)  # its own range checks raise OptionError
