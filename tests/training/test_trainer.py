@@ -1,5 +1,6 @@
 """End-to-end training on tiny synthetic data: the CLI, resuming, the cache, loading, errors."""
 
+import argparse
 import json
 import shutil
 
@@ -12,6 +13,7 @@ from wmvae.checkpoint import load_checkpoint
 from wmvae.config import tiny_config
 from wmvae.encoders import DinoV2Encoder
 from wmvae.training import TrainConfig, train, train_preset
+from wmvae.training.cli import add_arguments, configs_from_args
 from wmvae.training.novelty import GROUPS
 from wmvae.training.trainer import decoder_loss, rollout_loss, transition_loss
 from wmvae.training.windows import gather_rollouts, gather_windows, window_starts
@@ -211,3 +213,30 @@ def test_finished_run_only_rewrites_reports_with_another_other_scene(first_run, 
     assert result.epochs_run == {"transition": [], "vae": [], "decoder": []}
     report = json.loads((run_dir / "novelty_report.json").read_text())
     assert report["other_scene_name"] == "other" and "other.h5" in report["other_scene_source"]
+
+
+def test_a_step_budget_decides_the_transition_epochs(tmp_path, tiny_h5):
+    tc = TrainConfig(epochs=20, steps=100)
+    assert tc.transition_epochs(54) == 2 and tc.transition_epochs(12) == 9
+    assert TrainConfig(epochs=20).transition_epochs(12) == 20
+    with pytest.raises(ValueError, match="steps must be >= 0"):
+        TrainConfig(steps=-1)
+    run_dir = tmp_path / "run"
+    argv = ["train", "--data", str(tiny_h5), "--out", str(run_dir), "--preset", "tiny", "--steps", "3", "--vae-epochs", "1",
+            "--decoder-epochs", "1", "--cache-dir", str(tmp_path / "latents"), "--progress", "false", "--threads", "1"]
+    assert cli.main(argv) == 0
+    transition = [r for r in _records(run_dir) if r["stage"] == "transition"]
+    per_epoch = transition[0]["steps"]
+    assert len(transition) == -(-3 // per_epoch) and transition[-1]["steps"] >= 3
+
+
+def test_epochs_given_alone_override_the_presets_step_budget(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = str(tmp_path / "new")
+    _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--preset", "cpu"]))
+    assert tc.steps == 1080
+    _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--preset", "cpu", "--epochs", "5"]))
+    assert tc.steps == 0 and tc.epochs == 5
+    _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--epochs", "5", "--steps", "50"]))
+    assert tc.steps == 50

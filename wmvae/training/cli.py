@@ -2,6 +2,7 @@
 
     wmvae train --data data/granular.h5 --out runs/granular --preset cpu --encoder.weights random
     wmvae train --data data/granular.h5 --out runs/granular --epochs 60     # resume and extend
+    wmvae train --data data/rope.h5 --out runs/rope --steps 2000             # a step budget, whatever the data size
 
 Every field of :class:`wmvae.training.config.TrainConfig` is an option (``--epochs``,
 ``--batch-size``, ``--lr``, ``--cache-dir``, ...), and so is every architecture field of the
@@ -14,6 +15,7 @@ Re-running into an existing RUN_DIR resumes each stage after its last finished e
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -61,6 +63,9 @@ def configs_from_args(args: argparse.Namespace) -> tuple[str, WorldModelConfig, 
         train_cfg = train_preset(preset)
     config = apply_overrides(config, args)
     train_cfg = apply_overrides(train_cfg, args)
+    if hasattr(args, "epochs") and not hasattr(args, "steps") and train_cfg.steps:
+        # --epochs given alone means epochs: the preset's step count would otherwise decide.
+        train_cfg = dataclasses.replace(train_cfg, steps=0)
     return preset, config, train_cfg
 
 

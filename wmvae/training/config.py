@@ -35,6 +35,11 @@ class TrainConfig:
 
     seed: int = doc("seed of the split, the initialisation, the batch order and dropout", 0)
     epochs: int = doc("epochs of the transition model (ViT predictor + action encoder)", 100)
+    steps: int = doc(
+        "optimiser steps of the transition model; when set it decides the epochs, ceil(steps / steps per "
+        "epoch), so that a schedule trains as long on 100 episodes as on 1,000 (0: --epochs decides)",
+        0,
+    )
     vae_epochs: int = doc("epochs of the novelty VAE (0: same as --epochs)", 0)
     decoder_epochs: int = doc("epochs of the visualisation decoder (0: same as --epochs)", 0)
     batch_size: int = doc("samples per optimisation step, in every stage", 32)
@@ -103,7 +108,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        for name in ("vae_epochs", "decoder_epochs", "threads", "warmup_steps"):
+        for name in ("vae_epochs", "decoder_epochs", "threads", "warmup_steps", "steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "vae_lr", "decoder_lr"):
@@ -118,6 +123,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be one of {PRECISIONS}, got {getattr(self, name)!r}")
         if not 0 < self.novelty_ood_low <= self.novelty_ood_high:
             raise ValueError("need 0 < novelty_ood_low <= novelty_ood_high")
+
+    def transition_epochs(self, steps_per_epoch: int) -> int:
+        """Epochs of the transition model: ``epochs``, or those that make ``steps`` when it is set."""
+        return math.ceil(self.steps / steps_per_epoch) if self.steps else self.epochs
 
     @property
     def stage_epochs(self) -> dict[str, int]:
@@ -141,11 +150,13 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # transition step is ~1.6x faster, the VAE's ~2x, and the losses after the same steps match
     # float32's to 0.1 % (transition, decoder) and 2 % (VAE). Fewer rollout windows keep
     # validation under a tenth of an epoch.
-    # The transition model: 20 epochs (1,080 steps at 100 x 20), a cosine schedule from 4x
-    # DINO-WM's rate. On the paper's Granular data the held-out loss flattens by then at 5e-4,
-    # and 2e-3 ends lower (docs/world-model.md).
+    # The transition model: 1,080 optimiser steps (20 epochs at Granular 100 x 20), a cosine
+    # schedule from 4x DINO-WM's rate. On the paper's Granular data the held-out loss flattens
+    # by then at 5e-4, and 2e-3 ends lower; five times the steps overfit (docs/world-model.md).
+    # Counted in steps, not epochs, so that Cloth's 100 x 5 (12 steps an epoch) is not
+    # undertrained and Rope's 1,000 x 20 (594 an epoch) fits the 2 cores' half hour.
     "cpu": dict(
-        epochs=20, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64,
+        epochs=20, steps=1080, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64,
         lr_schedule="cosine", warmup_steps=100, lr=2e-3,
     ),
     # The cpu sizes with DINO-WM's architecture and schedule (constant rate), for comparison.

@@ -488,6 +488,7 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
         }
 
     optimizer = torch.optim.AdamW(transition.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    epochs = tc.transition_epochs(math.ceil(len(train_idx) / tc.batch_size)) if tc.steps else epochs
     run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate)
 
 
