@@ -1,4 +1,4 @@
-"""Plan quality against compute: CEM and iCEM on reachable goals, in the model.
+"""Plan quality against compute: CEM, iCEM and MPPI on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
         [--episodes 24] [--weight 0] [--json OUT.json]
@@ -43,6 +43,8 @@ CONFIGS = [
     ("icem 64x5", "icem", 64, 8, 5, None),
     ("icem 32x4", "icem", 32, 4, 4, None),
     ("icem 64x5 white", "icem", 64, 8, 5, {"noise_beta": 0.0}),
+    ("mppi 100x10", "mppi", 100, 100, 10, None),
+    ("mppi 64x5 adaptive", "mppi", 64, 16, 5, {"adapt_std": 1}),
 ]
 
 

@@ -177,7 +177,7 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"warm_start": np.zeros((2, 3), np.float32)}, "warm_start"),
         ({"warm_start": np.full((2, 4), np.nan, np.float32)}, "warm_start"),
         ({"model": "rope"}, "model"),
-        ({"planner": "mppi"}, "planner"),
+        ({"planner": "gd"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),
         ({"planner": "icem", "planner_options": {"population_decay": float("nan")}}, "planner_options.population_decay"),
         ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options

@@ -127,7 +127,7 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"novelty_weight": float("nan")}, "novelty_weight"),
         ({"warm_start": _tensor(np.zeros((2, 7)))}, "warm_start"),
         ({"deadline_s": 1e9}, "deadline_s"),
-        ({"planner": "mppi"}, "planner"),
+        ({"planner": "gd"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
     ],
 )

@@ -1,5 +1,5 @@
 """Planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
-problems: CEM and iCEM (:data:`PLANNERS`), and a model-predictive-control helper.
+problems: CEM, iCEM and MPPI (:data:`PLANNERS`), and a model-predictive-control helper.
 
 The planner talks to the world model only through :class:`PlanningModel`; it knows nothing
 of HTTP or gRPC. The server's engine drives it one iteration at a time with
@@ -11,13 +11,14 @@ from wmvae.planning.mpc import MPCController, MPCStep, split_plan
 from wmvae.planning.problem import Plan, PlanProblem
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.registry import DEFAULT_PLANNER, PLANNERS, PlannerSpec, option_fields, parse_options, planner_spec
-from wmvae.planning.sampling import CEMOptions, ICEMOptions
+from wmvae.planning.sampling import CEMOptions, ICEMOptions, MPPIOptions
 
 __all__ = [
     "CEMOptions",
     "CEMPlanner",
     "DEFAULT_PLANNER",
     "ICEMOptions",
+    "MPPIOptions",
     "MPCController",
     "MPCStep",
     "PLANNERS",

@@ -10,9 +10,10 @@ One CEM iteration of a problem (Algorithm 1, after DINO-WM):
 3. cost (eq. 4): ``L = MSE(z_T, z_goal) + w * sum_{t=1..T} L_r(z_t)``;
 4. the ``topk`` lowest-cost samples (elites) refit the mean and the element-wise std.
 
-The same planner runs iCEM: a problem's ``options`` (:mod:`wmvae.planning.sampling`) decide
-how many samples it draws in each iteration, their noise and how many elites it keeps, so
-CEM and iCEM problems share one batched world-model call per step.
+The same planner runs iCEM and MPPI: a problem's ``options`` (:mod:`wmvae.planning.sampling`)
+decide how many samples it draws in each iteration, their noise, how many elites it keeps and
+how they are weighted in the refit, so problems of all three share one batched world-model
+call per step.
 
 Batching. :meth:`CEMPlanner.step` advances any number of :class:`PlanState` objects by one
 iteration with ONE batched ``rollout`` and ONE batched ``novelty`` call over the samples of
@@ -502,10 +503,17 @@ class CEMPlanner:
         new_mean = (x * wk).sum(dim=1) / k_f  # (P, T_max, A)
         # Unbiased element-wise variance as DINO-WM (torch.std); a single elite gives std 0.
         new_var = ((x - new_mean[:, None]).square() * wk).sum(dim=1) / (k_f - 1).clamp_min(1)
+        for p, s in enumerate(states):
+            weights = s.problem.options.elite_weights(costs.gather(1, by_index)[p, : k_list[p]])
+            if weights is not None:  # a weighted refit (MPPI) instead of the elites' plain mean
+                xp = x[p, : k_list[p]]
+                new_mean[p] = (weights[:, None, None] * xp).sum(dim=0)
+                new_var[p] = (weights[:, None, None] * (xp - new_mean[p]).square()).sum(dim=0)
         new_mean, new_std = new_mean.to(torch.float32), new_var.sqrt().to(torch.float32)
         for p, s in enumerate(states):
             t, k = t_list[p], k_list[p]
-            s.mean, s.std = new_mean[p, :t], new_std[p, :t]
+            s.mean = new_mean[p, :t]
+            s.std = new_std[p, :t] if s.problem.options.refit_std else s.std
             s.elite_indices, s.elite_costs = elite[p, :k], elite_costs[p, :k]
             keep = s.problem.options.kept_elites(k)
             s.kept_elites = cand[p, elite[p, :keep], :t].clone() if keep > 0 else None

@@ -6,7 +6,8 @@ iteration:
 
 - how many samples to draw (:meth:`CEMOptions.population`),
 - the noise they are drawn with (:meth:`CEMOptions.noise`),
-- how many of the previous iteration's elites re-enter the candidates (:meth:`CEMOptions.kept_elites`).
+- how many of the previous iteration's elites re-enter the candidates (:meth:`CEMOptions.kept_elites`),
+- how the elites refit the mean and std (:meth:`CEMOptions.elite_weights`, :attr:`CEMOptions.refit_std`).
 
 iCEM (Pinneri et al., "Sample-efficient cross-entropy method for real-time planning",
 CoRL 2020) draws temporally correlated ("coloured", power spectrum 1/f^beta) noise, keeps a
@@ -45,6 +46,15 @@ class CEMOptions:
     def population(self, samples: int, topk: int, iteration: int) -> int:
         """Samples to draw in ``iteration`` (0-based) of a problem asking for ``samples``."""
         return samples
+
+    @property
+    def refit_std(self) -> bool:
+        """Whether the elites refit the std (CEM) or it stays at its initial value (MPPI's default)."""
+        return True
+
+    def elite_weights(self, costs: Tensor) -> Tensor | None:
+        """Weights (K,) of the elites (in sample-index order, with these costs) in the refit; None: equal."""
+        return None
 
     def noise(self, samples: int, horizon: int, width: int, generator: torch.Generator) -> Tensor:
         """(S, T, A) unit-variance noise drawn on the CPU from ``generator``."""
@@ -86,6 +96,40 @@ class ICEMOptions(CEMOptions):
 
     def kept_elites(self, topk: int) -> int:
         return int(self.keep_elites * topk)
+
+
+@dataclass(frozen=True)
+class MPPIOptions(CEMOptions):
+    """MPPI (Williams et al., 2017): the mean is the average of the ``topk`` best samples
+    weighted by exp(-cost / lambda); set topk = samples for the classic all-sample average.
+
+    The temperature is relative to each iteration's spread of elite costs (lambda =
+    ``temperature`` x (max - min)), so one setting suits models whose costs differ in scale.
+    """
+
+    temperature: float = 0.1
+    """lambda as a fraction of the elites' cost range: small -> the best sample, large -> the plain mean."""
+    adapt_std: int = 0
+    """1: the weighted elites also refit the std (as CEM); 0: the noise keeps its initial std (classic MPPI)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.temperature) and 1e-4 <= self.temperature <= 100.0):
+            raise OptionError("temperature", f"must be in [1e-4, 100], got {self.temperature!r}")
+        if self.adapt_std not in (0, 1):
+            raise OptionError("adapt_std", f"must be 0 or 1, got {self.adapt_std!r}")
+
+    @property
+    def refit_std(self) -> bool:
+        return bool(self.adapt_std)
+
+    def elite_weights(self, costs: Tensor) -> Tensor:
+        finite = torch.isfinite(costs)
+        if not bool(finite.any()):
+            return torch.full_like(costs, 1.0 / costs.numel())
+        low = costs[finite].min()
+        spread = (costs[finite].max() - low).clamp_min(1e-12)
+        scaled = torch.where(finite, (costs - low) / (self.temperature * spread), torch.full_like(costs, math.inf))
+        return torch.softmax(-scaled, dim=0)  # a diverged (non-finite) elite gets weight 0
 
 
 def colored_noise(samples: int, horizon: int, width: int, beta: float, generator: torch.Generator) -> Tensor:

@@ -1,5 +1,5 @@
-"""iCEM and the planner registry: coloured noise, the shrinking population, kept elites,
-batching with CEM, option errors, and the Planner protocol."""
+"""iCEM, MPPI and the planner registry: coloured noise, the shrinking population, kept elites,
+weighted refits, batching with CEM, option errors, and the Planner protocol."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from wmvae.planning import PLANNERS, CEMPlanner, ICEMOptions, PlanProblem, parse_options
+from wmvae.planning import PLANNERS, CEMPlanner, ICEMOptions, MPPIOptions, PlanProblem, parse_options
 from wmvae.planning.protocol import Planner
 from wmvae.planning.sampling import OptionError, colored_noise
 
@@ -81,13 +81,38 @@ def test_kept_elites_join_the_next_iteration():
     assert state.cost_history[1] <= state.cost_history[0]
 
 
-def test_cem_and_icem_problems_in_one_batch_match_their_solo_runs():
+def test_mppi_weights_favour_low_costs_and_ignore_diverged_samples():
+    options = MPPIOptions(temperature=0.1)
+    w = options.elite_weights(torch.tensor([0.3, 0.1, 0.2, float("inf")], dtype=torch.float64))
+    assert float(w.sum()) == pytest.approx(1.0) and w[3] == 0 and w[1] > w[2] > w[0]
+    wide = MPPIOptions(temperature=100.0).elite_weights(torch.tensor([0.3, 0.1, 0.2], dtype=torch.float64))
+    torch.testing.assert_close(wide, torch.full((3,), 1 / 3, dtype=torch.float64), atol=0.01, rtol=0)
+    assert not options.refit_std and MPPIOptions(adapt_std=1).refit_std
+
+
+def test_mppi_reaches_the_optimum_and_keeps_its_std_unless_asked():
+    goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
+    planner = CEMPlanner(_slot_toy())
+    fixed = planner.start(PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=200, iterations=15,
+                                      seed=4, planner="mppi", init_std=0.5))
+    adaptive = planner.start(PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=50, iterations=15,
+                                         seed=4, planner="mppi", options={"adapt_std": 1}))
+    while not (fixed.done and adaptive.done):
+        planner.step([fixed, adaptive])
+    torch.testing.assert_close(fixed.std, torch.full((3, 2), 0.5))
+    assert float(adaptive.std.max()) < 0.5
+    for state in (fixed, adaptive):
+        np.testing.assert_allclose(state.result().actions, goal.numpy(), atol=0.1)
+
+
+def test_cem_icem_and_mppi_problems_in_one_batch_match_their_solo_runs():
     goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
     problems = [
         PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=40, topk=5, iterations=5, seed=1),
         PlanProblem(torch.zeros(1, 3, 2), goal, horizon=2, samples=50, topk=6, iterations=6, seed=2, planner="icem"),
         PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=30, topk=4, iterations=4, seed=3, planner="icem",
                     options={"noise_beta": 1.0, "keep_elites": 1.0}),
+        PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=30, topk=30, iterations=5, seed=4, planner="mppi"),
     ]
     solo = [CEMPlanner(_slot_toy()).plan([p])[0] for p in problems]
     model = _slot_toy()
@@ -95,13 +120,16 @@ def test_cem_and_icem_problems_in_one_batch_match_their_solo_runs():
     for a, b in zip(solo, batched):
         np.testing.assert_array_equal(a.actions, b.actions)
         assert a.total_cost == b.total_cost and a.iterations == b.iterations
-    assert model.rollout_calls == 6  # one call per iteration for all three problems
+    assert model.rollout_calls == 6  # one call per iteration for all four problems
 
 
 @pytest.mark.parametrize(
     "planner, options, match",
     [
-        ("mppi", None, "planner must be one of cem, icem"),
+        ("gd", None, "planner must be one of cem, icem, mppi"),
+        ("mppi", {"temperature": 0.0}, r"options.temperature must be in \[1e-4, 100\]"),
+        ("mppi", {"adapt_std": 0.5}, "options.adapt_std must be an integer"),
+        ("mppi", {"adapt_std": 2}, "options.adapt_std must be 0 or 1"),
         ("icem", {"noise_beta": -1}, r"options.noise_beta must be in \[0, 4\]"),
         ("icem", {"keep_elites": float("inf")}, "options.keep_elites must be a finite number"),
         ("icem", {"population_decay": True}, "options.population_decay must be a finite number"),
