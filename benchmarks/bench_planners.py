@@ -1,4 +1,4 @@
-"""Plan quality against compute: CEM, iCEM and MPPI on reachable goals, in the model.
+"""Plan quality against compute: CEM, iCEM, MPPI and gradient descent on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
         [--episodes 24] [--weight 0] [--json OUT.json]
@@ -8,7 +8,8 @@ frame s and the goal frame s + K (``--steps``), which the recorded actions reach
 Every planner configuration plans every problem (all problems batched in one planner, seed
 1000 + problem index) and is scored by the eq. 4 cost of its plan in the model. Compute is
 counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
-FLOPs are rows x horizon x the per-step cost, the same for every configuration here).
+FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
+gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3).
 
 The reference is DINO-WM's CEM (300 samples, top-30, 30 iterations). A configuration "reaches"
 it when its median cost is at most the reference's median cost. Printed and written: per
@@ -29,7 +30,7 @@ import torch
 
 from wmvae.checkpoint import load_checkpoint
 from wmvae.data import open_dataset
-from wmvae.planning import CEMPlanner, PlanProblem
+from wmvae.planning import PLANNERS, PlanProblem
 
 # (label, planner, samples, topk, iterations, options)
 CONFIGS = [
@@ -45,6 +46,8 @@ CONFIGS = [
     ("icem 64x5 white", "icem", 64, 8, 5, {"noise_beta": 0.0}),
     ("mppi 100x10", "mppi", 100, 100, 10, None),
     ("mppi 64x5 adaptive", "mppi", 64, 16, 5, {"adapt_std": 1}),
+    ("gd 8 restarts x 20", "gd", 8, 1, 20, None),
+    ("gd 4 restarts x 10", "gd", 4, 1, 10, None),
 ]
 
 
@@ -52,6 +55,14 @@ def bootstrap_median_ci(values: np.ndarray, rng: np.random.Generator, draws: int
     idx = rng.integers(0, len(values), size=(draws, len(values)))
     medians = np.median(values[idx], axis=1)
     return float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))
+
+
+def rows_per_plan(planner, plans, samples: int) -> float:
+    """Predictor rows per plan; a gradient step (forward + backward) counts as 3 rows per sequence."""
+    stats = getattr(planner, "stats", None)
+    if stats is not None:
+        return stats.rows / len(plans)
+    return 3.0 * samples * sum(plan.iterations for plan in plans) / len(plans)
 
 
 def load_problems(model, path: str, steps: int, starts: list[int], episodes: int):
@@ -97,7 +108,7 @@ def main() -> int:
     chosen = [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]
     results = {}
     for label, name, samples, topk, iterations, options in chosen:
-        planner = CEMPlanner(model)
+        planner = PLANNERS[name].planner_class(model)
         batch = [
             PlanProblem(z0, zg, horizon=args.steps, samples=samples, topk=topk, iterations=iterations,
                         novelty_weight=args.weight, seed=1000 + i, planner=name, options=options)
@@ -109,7 +120,7 @@ def main() -> int:
         results[label] = {
             "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
             "costs": [plan.total_cost for plan in plans],
-            "rows_per_plan": planner.stats.rows / len(problems),
+            "rows_per_plan": rows_per_plan(planner, plans, samples),
             "seconds": seconds,
         }
         print(f"{label}: median cost {np.median(results[label]['costs']):.5f}, "

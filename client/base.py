@@ -82,7 +82,7 @@ class PlanSettings:
     warm_start: np.ndarray | None = None
     """(T', 4) scene units, checked by :func:`check_actions`."""
     planner: str | None = None
-    """'cem', 'icem' or 'mppi' (None: the server's default, cem)."""
+    """'cem', 'icem', 'mppi' or 'gd' (None: the server's default, cem)."""
     planner_options: Mapping[str, float] | None = None
     """The planner's own settings by name, e.g. ``{"noise_beta": 2.0}`` for icem."""
 
@@ -131,7 +131,7 @@ class PlannerClient(abc.ABC):
 
         ``warm_start`` (T', 4) scene units seeds the sampling mean (e.g. the previous plan's
         unexecuted remainder); the server pads or truncates it to the horizon. ``planner``
-        ('cem', 'icem', 'mppi') and its ``planner_options`` are checked by the server. Settings left
+        ('cem', 'icem', 'mppi', 'gd') and its ``planner_options`` are checked by the server. Settings left
         None take the server's defaults.
         """
         if warm_start is not None:

@@ -126,7 +126,7 @@ def test_cem_icem_and_mppi_problems_in_one_batch_match_their_solo_runs():
 @pytest.mark.parametrize(
     "planner, options, match",
     [
-        ("gd", None, "planner must be one of cem, icem, mppi"),
+        ("bfgs", None, "planner must be one of cem, icem, mppi, gd"),
         ("mppi", {"temperature": 0.0}, r"options.temperature must be in \[1e-4, 100\]"),
         ("mppi", {"adapt_std": 0.5}, "options.adapt_std must be an integer"),
         ("mppi", {"adapt_std": 2}, "options.adapt_std must be 0 or 1"),

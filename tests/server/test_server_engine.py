@@ -11,6 +11,8 @@ import pytest
 from server.codec import Observation
 from server.requests import NoveltyInput, PlanInput, RolloutInput
 from server.errors import Cancelled, DeadlineExceeded, InvalidArgument, QueueFull, Unavailable
+from wmvae.planning import PLANNERS
+
 from server_testkit import SMALL_PLAN, histogram, hold, make_engine, wait_until
 
 pytestmark = pytest.mark.unit
@@ -34,8 +36,11 @@ def _histogram(engine, name: str) -> dict[str, float]:
     return histogram(engine.metrics.render().decode(), name)
 
 
-def _solo_then_batched(world_model, gate, requests: list[PlanInput]):
-    """Plan ``requests`` one at a time, then all together; returns (solo plans, batched plans, engine)."""
+def _solo_then_batched(world_model, gate, requests: list[PlanInput], exact: bool = True):
+    """Plan ``requests`` one at a time, then all together; returns (solo plans, batched plans, engine).
+
+    ``exact``: the same actions bit for bit (sampling planners, whose elite sets absorb the
+    last-bit differences of batched matmuls); else the same to 1e-4 (gradient steps carry them)."""
     engine = make_engine(world_model, gate=gate)
     try:
         solo = [engine.submit_plan(r).future.result(30).plan for r in requests]
@@ -50,8 +55,11 @@ def _solo_then_batched(world_model, gate, requests: list[PlanInput]):
     finally:
         engine.close(drain=False)
     for a, b in zip(solo, batched):
-        np.testing.assert_array_equal(a.actions, b.actions)
-        assert a.total_cost == b.total_cost
+        if exact:
+            np.testing.assert_array_equal(a.actions, b.actions)
+            assert a.total_cost == b.total_cost
+        else:
+            np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
     return solo, batched, engine
 
 
@@ -68,6 +76,13 @@ def test_cem_and_icem_plans_share_batches_and_match_their_solo_runs(world_model,
     requests_per_step = _histogram(engine, "wmvae_step_requests")
     assert requests_per_step["2.0"] < requests_per_step["_count"], "CEM and iCEM plans never shared a step"
     assert solo[1].iterations == solo[3].iterations == SMALL_PLAN["iterations"]
+
+
+def test_gradient_plans_run_beside_cem_plans_on_their_own_planner(world_model, gate):
+    requests = [_plan(0), _plan(1, planner="gd"), _plan(2, planner="gd")]
+    solo, _, engine = _solo_then_batched(world_model, gate, requests, exact=False)
+    assert [p.iterations for p in solo] == [SMALL_PLAN["iterations"]] * 3
+    assert type(engine.planners["test"][PLANNERS["gd"].planner_class]).__name__ == "GradientPlanner"
 
 
 def test_sample_budget_bounds_each_batch(world_model, gate):
@@ -177,7 +192,7 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"warm_start": np.zeros((2, 3), np.float32)}, "warm_start"),
         ({"warm_start": np.full((2, 4), np.nan, np.float32)}, "warm_start"),
         ({"model": "rope"}, "model"),
-        ({"planner": "gd"}, "planner"),
+        ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),
         ({"planner": "icem", "planner_options": {"population_decay": float("nan")}}, "planner_options.population_decay"),
         ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options

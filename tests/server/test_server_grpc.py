@@ -83,7 +83,7 @@ def test_same_plan_over_grpc_and_from_latents(stub, world_model):
     np.testing.assert_array_equal(a, b)
 
 
-def test_icem_is_selectable_per_request_and_deterministic(stub):
+def test_each_planner_is_selectable_per_request_and_deterministic(stub):
     rng = np.random.default_rng(0)
     z = rng.normal(size=(2, 16, 32)).astype(np.float32)
     fields = dict(start_latent=_tensor(z[0]), goal_latent=_tensor(z[1]), seed=5, **SMALL_PLAN)
@@ -93,6 +93,9 @@ def test_icem_is_selectable_per_request_and_deterministic(stub):
     cem = _array(stub.Plan(pb.PlanRequest(**fields), metadata=AUTH, timeout=TIMEOUT_S).actions)
     np.testing.assert_array_equal(a, b)
     assert a.shape == cem.shape == (3, 4) and not np.array_equal(a, cem)
+    for name in ("mppi", "gd"):
+        plan = stub.Plan(pb.PlanRequest(planner=name, **fields), metadata=AUTH, timeout=TIMEOUT_S)
+        assert _array(plan.actions).shape == (3, 4) and plan.iterations == SMALL_PLAN["iterations"]
 
 
 def test_health_and_reflection_need_no_token(channel):
@@ -127,7 +130,7 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"novelty_weight": float("nan")}, "novelty_weight"),
         ({"warm_start": _tensor(np.zeros((2, 7)))}, "warm_start"),
         ({"deadline_s": 1e9}, "deadline_s"),
-        ({"planner": "gd"}, "planner"),
+        ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
     ],
 )

@@ -131,7 +131,7 @@ NAN_LATENT = {"data": b64(np.full((16, 32), np.nan, "<f4").tobytes()), "shape": 
         ({"unknown_field": 1}, "unknown_field"),
         ({"warm_start": [[0.0, 0.0], [0.0]]}, "warm_start"),
         ({"deadline_s": -1}, "deadline_s"),
-        ({"planner": "gd"}, "planner"),
+        ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"keep_elites": 2}}, "planner_options.keep_elites"),
         ({"planner": "icem", "planner_options": {"keep_elites": "half"}}, "planner_options.keep_elites"),
         ({"planner": "icem", "planner_options": {"beta": 1}}, "planner_options.beta"),

@@ -1,5 +1,6 @@
 """Planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
-problems: CEM, iCEM and MPPI (:data:`PLANNERS`), and a model-predictive-control helper.
+problems: CEM, iCEM, MPPI and gradient descent (:data:`PLANNERS`), and a model-predictive-control
+helper.
 
 The planner talks to the world model only through :class:`PlanningModel`; it knows nothing
 of HTTP or gRPC. The server's engine drives it one iteration at a time with
@@ -7,6 +8,7 @@ of HTTP or gRPC. The server's engine drives it one iteration at a time with
 """
 
 from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
+from wmvae.planning.gradient import GDOptions, GDState, GradientPlanner
 from wmvae.planning.mpc import MPCController, MPCStep, split_plan
 from wmvae.planning.problem import Plan, PlanProblem
 from wmvae.planning.protocol import PlanningModel
@@ -17,6 +19,9 @@ __all__ = [
     "CEMOptions",
     "CEMPlanner",
     "DEFAULT_PLANNER",
+    "GDOptions",
+    "GDState",
+    "GradientPlanner",
     "ICEMOptions",
     "MPPIOptions",
     "MPCController",

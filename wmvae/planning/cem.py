@@ -50,13 +50,13 @@ from torch import Tensor
 
 from wmvae.planning.chunk_costs import ChunkCosts
 from wmvae.planning.problem import (
-    STOP_CANCELLED,
     STOP_ITERATIONS,
     STOP_PATIENCE,
     STOP_STD,
     Plan,
     PlanProblem,
 )
+from wmvae.planning.progress import PlanProgress
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import CEMOptions
 from wmvae.runtime import retain_freed_memory
@@ -98,34 +98,16 @@ class PlannerStats:
 
 
 @dataclass(eq=False)
-class PlanState:
+class PlanState(PlanProgress):
     """The CEM state of one problem between iterations (create with :meth:`CEMPlanner.start`).
 
     Tensors live on the planner's device; actions are normalised.
     """
 
-    problem: PlanProblem
-    mean: Tensor
+    mean: Tensor = field(kw_only=True)
     """(T, A) mean of the sampling distribution."""
-    std: Tensor
+    std: Tensor = field(kw_only=True)
     """(T, A) element-wise std of the sampling distribution."""
-    iteration: int = 0
-    """CEM iterations run so far."""
-    done: bool = False
-    stop_reason: str = ""
-    best_cost: float = math.inf
-    """Lowest eq. 4 cost evaluated so far (float64)."""
-    best_goal_cost: float = math.inf
-    best_novelty_cost: float = 0.0
-    best_actions: Tensor | None = None
-    """(T, A) the lowest-cost trajectory evaluated so far."""
-    best_latents: Tensor | None = field(default=None, repr=False)
-    """(T, N, D) its predicted latents."""
-    best_novelty: Tensor | None = None
-    """(T,) its raw per-step L_r (filled at result time when w = 0)."""
-    stale: int = 0
-    """Iterations in a row without an improvement above ``min_improvement``."""
-    cost_history: list[float] = field(default_factory=list)
     elite_indices: Tensor | None = None
     """(K,) sample indices of the last iteration's elites, lowest cost first."""
     elite_costs: Tensor | None = None
@@ -141,28 +123,12 @@ class PlanState:
     _high: Tensor | None = field(default=None, repr=False)
     _novelty_scale: float = field(default=1.0, repr=False)
     _generator: torch.Generator | None = field(default=None, repr=False)
-    _t_start: float = field(default=0.0, repr=False)
-    _t_end: float | None = field(default=None, repr=False)
-
-    @property
-    def horizon(self) -> int:
-        return self.problem.horizon
 
     @property
     def population(self) -> int:
         """Samples the next iteration draws (the problem's ``samples``, or fewer as iCEM shrinks)."""
         p = self.problem
         return p.options.population(p.samples, p.topk, self.iteration)
-
-    def cancel(self) -> None:
-        """Stop planning this problem; :meth:`result` then returns the best trajectory so far."""
-        if not self.done:
-            self._finish(STOP_CANCELLED)
-
-    def _finish(self, reason: str) -> None:
-        self.done = True
-        self.stop_reason = reason
-        self._t_end = time.perf_counter()
 
     def result(self) -> Plan:
         """The plan so far: the lowest-cost trajectory evaluated, in scene units and normalised."""

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from wmvae.planning.cem import CEMPlanner
+from wmvae.planning.gradient import GDOptions, GradientPlanner
 from wmvae.planning.sampling import CEMOptions, ICEMOptions, MPPIOptions, OptionError
 
 DEFAULT_PLANNER = "cem"
@@ -40,6 +41,7 @@ PLANNERS: dict[str, PlannerSpec] = {
         PlannerSpec("cem", CEMPlanner, CEMOptions, "cross-entropy method (Algorithm 1, DINO-WM's CEM)"),
         PlannerSpec("icem", CEMPlanner, ICEMOptions, "iCEM: coloured noise, kept elites, a shrinking population"),
         PlannerSpec("mppi", CEMPlanner, MPPIOptions, "MPPI: the mean of the samples weighted by exp(-cost / lambda)"),
+        PlannerSpec("gd", GradientPlanner, GDOptions, "gradient descent (Adam) on the actions through the rollout, samples = restarts"),
     )
 }
 

@@ -1,0 +1,102 @@
+"""The gradient-descent planner: the optimum of a linear toy, bounds, the novelty term's
+gradient, batching, chunked backward passes, stopping and errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wmvae.planning import PlanProblem
+from wmvae.planning.gradient import GradientPlanner
+
+from planning_toys import LinearToyModel, nearest_neighbour_novelty, upper_arc
+
+pytestmark = pytest.mark.unit
+
+GOAL = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
+
+
+def _slot_toy(**kwargs) -> LinearToyModel:
+    b = torch.zeros(3, 6, 2)
+    for t in range(3):
+        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
+    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5, **kwargs)
+
+
+def _problem(**kwargs) -> PlanProblem:
+    fields = dict(z_start=torch.zeros(1, 3, 2), z_goal=GOAL, horizon=3, samples=4, topk=2, iterations=80, seed=0,
+                  planner="gd", options={"lr": 0.1})
+    return PlanProblem(**{**fields, **kwargs})
+
+
+def test_reaches_the_unique_optimum_and_reports_it_as_eq4_costs():
+    plan = GradientPlanner(_slot_toy()).plan([_problem(iterations=150)])[0]
+    np.testing.assert_allclose(plan.actions, GOAL.numpy(), atol=0.01)
+    assert plan.total_cost == pytest.approx(plan.goal_cost) and plan.total_cost < 1e-4
+    assert plan.iterations == 150 and plan.stop_reason == "iterations" and len(plan.cost_history) == 150
+    assert plan.elite_costs.shape == (2,) and plan.elite_costs[0] <= plan.elite_costs[1]
+
+
+def test_actions_stay_within_the_bounds():
+    far = GOAL * 10  # beyond the bounds of 1.5
+    plan = GradientPlanner(_slot_toy()).plan([_problem(z_goal=far)])[0]
+    assert np.all(np.abs(plan.actions) <= 1.5 + 1e-6)
+    np.testing.assert_allclose(np.abs(plan.actions), 1.5, atol=1e-3)
+
+
+def test_the_novelty_gradient_bends_the_route():
+    start, goal = torch.zeros(1, 2), torch.tensor([[2.0, 0.0]])
+    model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-1.5, action_high=1.5,
+                           novelty_fn=nearest_neighbour_novelty(upper_arc()))
+    planner = GradientPlanner(model)
+
+    def midpoint_height(w: float) -> float:
+        problem = PlanProblem(start, goal, horizon=2, samples=8, topk=1, iterations=150, seed=1, novelty_weight=w,
+                              planner="gd", options={"lr": 0.05}, init_std=0.3)
+        return float(planner.plan([problem])[0].actions[0, 1])
+
+    assert midpoint_height(2.0) > midpoint_height(0.0) + 0.2
+
+
+@pytest.mark.parametrize("chunk", [None, 4])
+def test_batched_and_chunked_plans_match_solo_plans(chunk):
+    problems = [_problem(seed=s, samples=n, iterations=20) for s, n in ((0, 4), (1, 6), (2, 3))]
+    solo = [GradientPlanner(_slot_toy()).plan([p])[0] for p in problems]
+    model = _slot_toy()
+    batched = GradientPlanner(model, chunk=chunk).plan(problems)
+    for a, b in zip(solo, batched):
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
+    if chunk:
+        assert max(model.rollout_rows) <= 1  # chunk 4 / 4: one row per backward pass
+
+
+def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
+    plan = GradientPlanner(_slot_toy()).plan([_problem(iterations=500, patience=3, min_improvement=1e-3)])[0]
+    assert plan.stop_reason == "patience" and plan.iterations < 500
+    planner = GradientPlanner(_slot_toy())
+    state = planner.start(_problem())
+    planner.step([state])
+    state.cancel()
+    assert state.done and state.result().stop_reason == "cancelled" and state.result().iterations == 1
+
+
+def test_misuse_and_bad_options_raise_value_errors():
+    planner = GradientPlanner(_slot_toy())
+    with pytest.raises(ValueError, match="not planned by gradient descent"):
+        planner.start(_problem(planner="cem", options=None))
+    with pytest.raises(ValueError, match=r"options.lr must be in \(0, 10\]"):
+        _problem(options={"lr": 0.0})
+    with pytest.raises(RuntimeError, match="no gradient step"):
+        planner.start(_problem()).result()
+
+
+def test_tiny_world_model_plans_with_gradients(tiny_model):
+    n, d = tiny_model.latent_shape
+    g = torch.Generator().manual_seed(1)
+    z0, zg = torch.randn(1, n, d, generator=g), torch.randn(n, d, generator=g)
+    problem = PlanProblem(z0, zg, horizon=2, samples=3, topk=2, iterations=5, novelty_weight=0.5, seed=0, planner="gd")
+    plan = GradientPlanner(tiny_model).plan([problem])[0]
+    assert plan.actions.shape == (2, 4) and np.isfinite(plan.total_cost)
+    assert plan.cost_history[-1] <= plan.cost_history[0]
+    assert plan.novelty.shape == (2,) and plan.novelty_cost > 0

@@ -1,0 +1,225 @@
+"""Gradient descent on the action sequence through the differentiable rollout (``planner='gd'``).
+
+Each problem optimises ``samples`` action sequences at once (restarts): sequence 0 starts at
+the warm start (or the prior mean 0), the others at the warm start plus ``init_std`` Gaussian
+noise. Every iteration rolls all of them out with gradients, takes the eq. 4 cost of each,
+``MSE(z_T, z_goal) + w * sum_t L_r(z_t)``, and moves each sequence one Adam step down its
+own gradient, then clamps it to the action bounds (projected gradient descent). The plan is
+the lowest-cost sequence evaluated in any iteration, as for CEM.
+
+Batching. :meth:`GradientPlanner.step` stacks the sequences of every state into one rollout
+per chunk of rows; the rows are independent, so each chunk's cost is back-propagated on its
+own and a chunk's activations are freed before the next chunk runs.
+
+Shapes: ``R`` restarts (the problem's ``samples``), ``T`` horizon, ``A`` numbers in one
+model-step action, ``N`` patches, ``D`` latent channels.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
+from wmvae.planning.progress import PlanProgress
+from wmvae.planning.protocol import PlanningModel
+from wmvae.planning.sampling import OptionError
+
+# Backward passes keep the activations of a chunk: a quarter of the inference chunk's rows.
+BACKWARD_CHUNK_SHARE = 4
+
+
+@dataclass(frozen=True)
+class GDOptions:
+    """Adam on the normalised actions."""
+
+    lr: float = 0.1
+    """Adam step size, in normalised action units."""
+    beta1: float = 0.9
+    beta2: float = 0.999
+
+    def __post_init__(self) -> None:
+        checks = (("lr", 0.0 < self.lr <= 10.0, "in (0, 10]"), ("beta1", 0.0 <= self.beta1 < 1.0, "in [0, 1)"),
+                  ("beta2", 0.0 <= self.beta2 < 1.0, "in [0, 1)"))
+        for name, ok, wanted in checks:
+            if not (math.isfinite(getattr(self, name)) and ok):
+                raise OptionError(name, f"must be {wanted}, got {getattr(self, name)!r}")
+
+
+@dataclass(eq=False)
+class GDState(PlanProgress):
+    """One problem between gradient steps (create with :meth:`GradientPlanner.start`)."""
+
+    actions: Tensor = field(kw_only=True)
+    """(R, T, A) the current sequences, normalised."""
+    last_costs: Tensor | None = None
+    """(R,) eq. 4 cost of each sequence in the last iteration."""
+    _planner: "GradientPlanner | None" = field(default=None, repr=False)
+    _m: Tensor | None = field(default=None, repr=False)
+    _v: Tensor | None = field(default=None, repr=False)
+    _low: Tensor | None = field(default=None, repr=False)  # (A,) normalised bounds
+    _high: Tensor | None = field(default=None, repr=False)
+    _scene_low: Tensor | None = field(default=None, repr=False)
+    _scene_high: Tensor | None = field(default=None, repr=False)
+    _novelty_scale: float = field(default=1.0, repr=False)
+
+    def result(self) -> Plan:
+        if self.best_actions is None:
+            raise RuntimeError("no gradient step has run for this problem yet: call GradientPlanner.step first")
+        model = self._planner.model
+        with torch.no_grad():
+            if self.best_novelty is None:
+                self.best_novelty = model.novelty(self.best_latents[None])[0]
+            actions = torch.minimum(torch.maximum(model.denormalize_actions(self.best_actions), self._scene_low), self._scene_high)
+        k = min(self.problem.topk, self.last_costs.numel())
+        order = torch.sort(self.last_costs, stable=True).indices[:k]
+        end = self._t_end if self._t_end is not None else time.perf_counter()
+        return Plan(
+            actions=actions.float().cpu().numpy(),
+            actions_normalized=self.best_actions.float().cpu().numpy(),
+            total_cost=float(self.best_cost), goal_cost=float(self.best_goal_cost), novelty_cost=float(self.best_novelty_cost),
+            novelty=self.best_novelty.float().cpu().numpy(), iterations=self.iteration,
+            stop_reason=self.stop_reason or "running", wall_time_s=end - self._t_start, seed=self.problem.seed,
+            final_mean=self.actions[0].detach().float().cpu().numpy(), final_std=np.zeros_like(self.actions[0].cpu().numpy()),
+            elite_indices=order.cpu().numpy().astype(np.int64), elite_costs=self.last_costs[order].cpu().numpy().astype(np.float64),
+            cost_history=list(self.cost_history), predicted_latents=self.best_latents,
+        )
+
+
+class GradientPlanner:
+    """Projected Adam over action sequences through a differentiable :class:`PlanningModel`.
+
+    The problem's ``samples`` are the restarts, ``iterations`` the gradient steps, ``topk`` how
+    many of the last iteration's sequences the plan reports as elites, ``init_std`` the spread
+    of the restarts; ``patience`` / ``min_improvement`` stop early as for CEM. ``chunk`` bounds
+    the rows of one backward pass (the engine sets it from its memory budget).
+    """
+
+    def __init__(self, model: PlanningModel, *, device: torch.device | str | None = None, chunk: int | None = None) -> None:
+        self.model = model
+        self.device = torch.device(device) if device is not None else torch.device(model.device)
+        self.chunk = chunk
+
+    def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
+        states = [self.start(p) for p in problems]
+        while not all(s.done for s in states):
+            self.step(states)
+        return [s.result() for s in states]
+
+    def start(self, problem: PlanProblem) -> GDState:
+        if not isinstance(problem.options, GDOptions):
+            raise ValueError(f"PlanProblem.planner {problem.planner!r} is not planned by gradient descent")
+        problem.validate(self.model)
+        dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
+        low = problem.action_low if problem.action_low is not None else getattr(self.model, "action_low", None)
+        high = problem.action_high if problem.action_high is not None else getattr(self.model, "action_high", None)
+        if low is None or high is None:
+            low, high = torch.full((a,), -math.inf), torch.full((a,), math.inf)
+        low = torch.as_tensor(low, dtype=torch.float32).reshape(-1).to(dev)
+        high = torch.as_tensor(high, dtype=torch.float32).reshape(-1).to(dev)
+        low, high = low.repeat(a // low.numel()), high.repeat(a // high.numel())
+        with torch.no_grad():
+            nl, nh = self.model.normalize_actions(low).float(), self.model.normalize_actions(high).float()
+        norm_low, norm_high = torch.minimum(nl, nh), torch.maximum(nl, nh)
+        mean = torch.zeros(t, a, device=dev)
+        if problem.warm_start is not None:
+            warm = problem.warm_start[:t].to(dev)
+            mean[: warm.shape[0]] = warm
+        generator = torch.Generator(device="cpu").manual_seed(problem.seed)
+        noise = torch.randn(problem.samples, t, a, generator=generator).to(dev) * problem.init_std
+        noise[0] = 0.0  # restart 0 is the warm start itself
+        actions = torch.minimum(torch.maximum(mean + noise, norm_low), norm_high)
+        scale = float(self.model.novelty_train_mean) if problem.normalize_novelty else 1.0
+        return GDState(
+            problem=problem, actions=actions, _planner=self, _m=torch.zeros_like(actions), _v=torch.zeros_like(actions),
+            _low=norm_low, _high=norm_high, _scene_low=low, _scene_high=high, _novelty_scale=scale, _t_start=time.perf_counter(),
+        )
+
+    def step(self, states: Sequence[GDState]) -> None:
+        """One Adam step of every unfinished state; all their sequences share the rollouts."""
+        active = [s for s in states if not s.done]
+        for s in active:
+            if s._planner is not self:
+                raise ValueError("step() got a state that this planner did not start")
+        if not active:
+            return
+        rows = [(s, r) for s in active for r in range(s.problem.samples)]
+        chunk = max(1, (self.chunk or getattr(self.model, "inference_chunk", None) or len(rows)) // BACKWARD_CHUNK_SHARE)
+        costs: dict[int, list[Tensor]] = {id(s): [] for s in active}
+        grads: dict[int, list[Tensor]] = {id(s): [] for s in active}
+        for r0 in range(0, len(rows), chunk):
+            self._chunk(active, rows[r0 : r0 + chunk], costs, grads)
+        for s in active:
+            self._update(s, torch.cat(costs[id(s)]), torch.cat(grads[id(s)]))
+
+    def _chunk(self, active: list[GDState], rows: list[tuple[GDState, int]], costs: dict, grads: dict) -> None:
+        """Roll out ``rows`` with gradients, cost them (eq. 4) and collect d cost / d actions per state.
+
+        Rows of states with the same horizon go through the model in one call.
+        """
+        by_state: dict[int, list[int]] = {}
+        for s, r in rows:
+            by_state.setdefault(id(s), []).append(r)
+        groups: dict[int, list[GDState]] = {}
+        for s in active:
+            if id(s) in by_state:
+                groups.setdefault(s.problem.horizon, []).append(s)
+        dtype = getattr(self.model, "inference_dtype", torch.float32)
+        for states in groups.values():
+            picked = [by_state[id(s)] for s in states]
+            counts = [len(p) for p in picked]
+            x = torch.cat([s.actions[p] for s, p in zip(states, picked)]).detach().requires_grad_(True)  # (r, T, A)
+            z_hist = torch.cat([s.problem.z_start.to(self.device)[None].expand(n, *s.problem.z_start.shape)
+                                for s, n in zip(states, counts)])
+            z_goal = torch.cat([s.problem.z_goal.to(self.device)[None].expand(n, *s.problem.z_goal.shape)
+                                for s, n in zip(states, counts)])
+            w = torch.cat([torch.full((n,), s.problem.novelty_weight / s._novelty_scale, device=self.device)
+                           for s, n in zip(states, counts)])
+            autocast = torch.autocast(self.device.type, dtype=dtype) if dtype != torch.float32 else nullcontext()
+            with torch.enable_grad(), autocast:
+                z = self.model.rollout(z_hist, x)  # (r, T, N, D)
+                goal = (z[:, -1].float() - z_goal).pow(2).mean(dim=(1, 2))
+                novelty = self.model.novelty(z).float() if bool((w > 0).any()) else None  # (r, T)
+                total = goal + (w * novelty.sum(dim=1) if novelty is not None else 0.0)
+                (grad,) = torch.autograd.grad(total.sum(), x)
+            for s, part in zip(states, torch.arange(x.shape[0]).split(counts)):
+                i0, i1 = int(part[0]), int(part[-1]) + 1
+                costs[id(s)].append(torch.stack([total[i0:i1].detach(), goal[i0:i1].detach()], dim=1).double())
+                grads[id(s)].append(grad[i0:i1].detach())
+                nov = novelty[i0:i1].detach() if novelty is not None and s.problem.novelty_weight > 0 else None
+                self._track_best(s, total[i0:i1].detach().double(), goal[i0:i1].detach().double(), x[i0:i1].detach(),
+                                 z[i0:i1].detach().float(), nov)
+
+    def _track_best(self, s: GDState, total: Tensor, goal: Tensor, x: Tensor, z: Tensor, novelty: Tensor | None) -> None:
+        i = int(torch.argmin(total))
+        if float(total[i]) < s.best_cost or s.best_actions is None:
+            s.best_cost, s.best_goal_cost = float(total[i]), float(goal[i])
+            s.best_novelty_cost = s.best_cost - s.best_goal_cost
+            s.best_actions, s.best_latents = x[i].clone(), z[i].clone()
+            s.best_novelty = novelty[i].clone() if novelty is not None else None
+
+    def _update(self, s: GDState, costs: Tensor, grad: Tensor) -> None:
+        """One projected Adam step of ``s``'s sequences and its stopping rules."""
+        o, s.iteration = s.problem.options, s.iteration + 1
+        s._m = o.beta1 * s._m + (1 - o.beta1) * grad
+        s._v = o.beta2 * s._v + (1 - o.beta2) * grad.square()
+        m_hat = s._m / (1 - o.beta1**s.iteration)
+        v_hat = s._v / (1 - o.beta2**s.iteration)
+        step = torch.nan_to_num(o.lr * m_hat / (v_hat.sqrt() + 1e-8))  # a diverged sequence stays where it is
+        s.actions = torch.minimum(torch.maximum(s.actions - step, s._low), s._high)
+        s.last_costs = costs[:, 0]
+        best_now = float(costs[:, 0].min())
+        best_before = min(s.cost_history) if s.cost_history else math.inf
+        s.stale = 0 if best_now < best_before - s.problem.min_improvement else s.stale + 1
+        s.cost_history.append(best_now)
+        if s.iteration >= s.problem.iterations:
+            s._finish(STOP_ITERATIONS)
+        elif s.problem.patience is not None and s.stale >= s.problem.patience:
+            s._finish(STOP_PATIENCE)
