@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -79,6 +80,60 @@ def load_problems(model, path: str, steps: int, starts: list[int], episodes: int
     return problems
 
 
+def recorded_costs(model, problems, weight: float) -> list[float]:
+    """The eq. 4 cost of each problem's recorded actions, for scale."""
+    out = []
+    with torch.no_grad():
+        for z0, zg, actions in problems:
+            z = model.rollout(z0[None], actions[None])
+            cost = float((z[0, -1].float() - zg).pow(2).mean())
+            if weight > 0:
+                cost += weight * float(model.novelty(z)[0].sum())
+            out.append(cost)
+    return out
+
+
+def run_config(model, problems, steps: int, weight: float, config) -> dict:
+    """Plan every problem with one configuration, all batched in one planner."""
+    label, name, samples, topk, iterations, options = config
+    planner = PLANNERS[name].planner_class(model)
+    batch = [
+        PlanProblem(z0, zg, horizon=steps, samples=samples, topk=topk, iterations=iterations,
+                    novelty_weight=weight, seed=1000 + i, planner=name, options=options)
+        for i, (z0, zg, _) in enumerate(problems)
+    ]
+    t0 = time.perf_counter()
+    plans = planner.plan(batch)
+    return {
+        "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
+        "costs": [plan.total_cost for plan in plans], "rows_per_plan": rows_per_plan(planner, plans, samples),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def table(results: dict, recorded: list[float], header: str) -> list[str]:
+    """Markdown rows: median cost with its bootstrap CI, the ratio to the reference and the rows."""
+    ref_label = CONFIGS[0][0]
+    rng = np.random.default_rng(0)
+    ref = np.asarray(results[ref_label]["costs"]) if ref_label in results else None
+    lines = [
+        f"{header}; recorded actions: median cost {np.median(recorded):.5f}",
+        "",
+        "| planner | median cost [95% CI] | median cost / reference's | rows per plan | share of reference rows | reaches reference |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, r in results.items():
+        costs = np.asarray(r["costs"])
+        lo, hi = bootstrap_median_ci(costs, rng)
+        ratio = share = reaches = "-"
+        if ref is not None:
+            ratio = f"{np.median(costs / ref):.3f}"
+            share = f"{r['rows_per_plan'] / results[ref_label]['rows_per_plan']:.3f}"
+            reaches = "yes" if np.median(costs) <= np.median(ref) else "no"
+        lines.append(f"| {label} | {np.median(costs):.5f} [{lo:.5f}, {hi:.5f}] | {ratio} | {r['rows_per_plan']:.0f} | {share} | {reaches} |")
+    return lines
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir")
@@ -89,7 +144,7 @@ def main() -> int:
     p.add_argument("--weight", type=float, default=0.0, help="w of eq. 4 (the same for every configuration)")
     p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
     p.add_argument("--precision", default="auto")
-    p.add_argument("--json", default="")
+    p.add_argument("--json", default="", help="results file; configurations already in it are not rerun (resumable)")
     args = p.parse_args()
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
     model.set_inference_dtype(args.precision)
@@ -97,61 +152,24 @@ def main() -> int:
     problems = load_problems(model, args.data, args.steps, starts, args.episodes)
     if len(problems) < 20:
         raise SystemExit(f"only {len(problems)} problems from {args.data}: need >= 20 (more --episodes or --starts)")
-    with torch.no_grad():
-        recorded = []
-        for z0, zg, actions in problems:
-            z = model.rollout(z0[None], actions[None])
-            cost = float((z[0, -1].float() - zg).pow(2).mean())
-            if args.weight > 0:
-                cost += args.weight * float(model.novelty(z)[0].sum())
-            recorded.append(cost)
-    chosen = [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]
-    results = {}
-    for label, name, samples, topk, iterations, options in chosen:
-        planner = PLANNERS[name].planner_class(model)
-        batch = [
-            PlanProblem(z0, zg, horizon=args.steps, samples=samples, topk=topk, iterations=iterations,
-                        novelty_weight=args.weight, seed=1000 + i, planner=name, options=options)
-            for i, (z0, zg, _) in enumerate(problems)
-        ]
-        t0 = time.perf_counter()
-        plans = planner.plan(batch)
-        seconds = time.perf_counter() - t0
-        results[label] = {
-            "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
-            "costs": [plan.total_cost for plan in plans],
-            "rows_per_plan": rows_per_plan(planner, plans, samples),
-            "seconds": seconds,
-        }
-        print(f"{label}: median cost {np.median(results[label]['costs']):.5f}, "
-              f"{results[label]['rows_per_plan']:.0f} rows per plan, {seconds:.1f} s", flush=True)
-    ref_label = CONFIGS[0][0]
-    rng = np.random.default_rng(0)
-    ref = np.asarray(results[ref_label]["costs"]) if ref_label in results else None
-    lines = [
-        f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g}; "
-        f"recorded actions: median cost {np.median(recorded):.5f}",
-        "",
-        "| planner | median cost [95% CI] | median cost / reference's | rows per plan | share of reference rows | reaches reference |",
-        "|---|---|---|---|---|---|",
-    ]
-    for label, r in results.items():
-        costs = np.asarray(r["costs"])
-        lo, hi = bootstrap_median_ci(costs, rng)
-        if ref is not None:
-            ratio = f"{np.median(costs / ref):.3f}"
-            share = r["rows_per_plan"] / results[ref_label]["rows_per_plan"]
-            reaches = "yes" if np.median(costs) <= np.median(ref) else "no"
-            share_text = f"{share:.3f}"
-        else:
-            ratio = share_text = reaches = "-"
-        r.update(median_cost=float(np.median(costs)), median_ci=[lo, hi])
-        lines.append(f"| {label} | {np.median(costs):.5f} [{lo:.5f}, {hi:.5f}] | {ratio} | {r['rows_per_plan']:.0f} | {share_text} | {reaches} |")
-    print("\n".join(lines))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "problems": len(problems), "recorded_costs": recorded, "results": results,
-                       "table": lines}, f, indent=2)
+    key = {k: getattr(args, k) for k in ("run_dir", "data", "steps", "starts", "episodes", "weight", "precision")}
+    results: dict = {}
+    if args.json and Path(args.json).is_file():
+        old = json.loads(Path(args.json).read_text())
+        if old.get("key") == key:
+            results = old["results"]
+    recorded = recorded_costs(model, problems, args.weight)
+    header = f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g}"
+    for config in [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]:
+        if config[0] in results:
+            continue
+        results[config[0]] = r = run_config(model, problems, args.steps, args.weight, config)
+        print(f"{config[0]}: median cost {np.median(r['costs']):.5f}, {r['rows_per_plan']:.0f} rows per plan, "
+              f"{r['seconds']:.1f} s", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"key": key, "problems": len(problems), "recorded_costs": recorded,
+                                                   "results": results, "table": table(results, recorded, header)}, indent=2))
+    print("\n".join(table(results, recorded, header)))
     return 0
 
 
