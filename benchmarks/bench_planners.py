@@ -47,6 +47,8 @@ CONFIGS = [
     ("icem 64x5 white", "icem", 64, 8, 5, {"noise_beta": 0.0}),
     ("mppi 100x10", "mppi", 100, 100, 10, None),
     ("mppi 64x5 adaptive", "mppi", 64, 16, 5, {"adapt_std": 1}),
+    ("gd 16 restarts x 18", "gd", 16, 1, 18, None),
+    ("gd 8 restarts x 36", "gd", 8, 1, 36, None),
     ("gd 8 restarts x 20", "gd", 8, 1, 20, None),
     ("gd 4 restarts x 10", "gd", 4, 1, 10, None),
 ]
