@@ -7,10 +7,12 @@ The worker loops over *turns*. One turn:
 2. admits queued plan requests, first come first served, while the samples of the plans
    active on a model stay within ``max_batch_samples`` (one plan at a time with
    ``batching=False``), encodes the start and goal images of all newly admitted plans in
-   one encoder batch per model, and starts their CEM states;
+   one encoder batch per model, and starts their planner states (the planner each request
+   names, :data:`wmvae.planning.PLANNERS`);
 3. runs up to ``max_jobs_per_turn`` rollout / novelty jobs;
-4. runs ONE ``planner.step`` per model over every active plan of that model, i.e. one CEM
-   iteration of all of them in one batched world-model call;
+4. runs ONE ``planner.step`` per model and planner class over every active plan of that
+   model, i.e. one iteration of all of them in one batched world-model call (CEM, iCEM and
+   MPPI plans share one; gradient-descent plans have their own);
 5. settles the plans that finished.
 
 New plans therefore join between two iterations of the running ones instead of waiting
@@ -76,8 +78,8 @@ from server.requests import (
 )
 from server.settings import EngineSettings
 from wmvae.planning import DEFAULT_PLANNER, PLANNERS, PlanProblem, parse_options, planner_spec
-from wmvae.planning.sampling import OptionError
 from wmvae.planning.protocol import Planner, PlannerState
+from wmvae.planning.sampling import OptionError
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
@@ -673,7 +675,7 @@ class Engine:
         """One iteration of every active plan of model ``name``, then settle the finished ones.
 
         Plans are stepped per planner instance: one batched world-model call for each planner
-        class that has active plans (CEM and iCEM share one).
+        class that has active plans (CEM, iCEM and MPPI share one).
         """
         step_units = sum(j.units for j in active)
         groups: dict[int, list[_PlanJob]] = {}

@@ -469,8 +469,9 @@ class CEMPlanner:
         new_mean = (x * wk).sum(dim=1) / k_f  # (P, T_max, A)
         # Unbiased element-wise variance as DINO-WM (torch.std); a single elite gives std 0.
         new_var = ((x - new_mean[:, None]).square() * wk).sum(dim=1) / (k_f - 1).clamp_min(1)
+        index_costs = costs.gather(1, by_index)  # (P, K_max), the elites' costs in sample-index order
         for p, s in enumerate(states):
-            weights = s.problem.options.elite_weights(costs.gather(1, by_index)[p, : k_list[p]])
+            weights = s.problem.options.elite_weights(index_costs[p, : k_list[p]])
             if weights is not None:  # a weighted refit (MPPI) instead of the elites' plain mean
                 xp = x[p, : k_list[p]]
                 new_mean[p] = (weights[:, None, None] * xp).sum(dim=0)
