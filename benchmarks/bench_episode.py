@@ -59,7 +59,7 @@ def measure(url: str, clients: int, args: argparse.Namespace, settings: PlannerS
             baselines=False,  # throughput of MPC episodes only, as before the baselines existed
         )
         t0 = time.perf_counter()
-        report = run_bench(cfg)
+        run_bench(cfg)
         wall = time.perf_counter() - t0
         timing = json.loads((out / "summary.json").read_text())["timing"]
         return {"clients": clients, "wall_s": wall, **timing}

@@ -13,7 +13,6 @@ keeps its proper name, ``wmvae/v1/planner.proto``, for server reflection.
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 import tempfile
 from pathlib import Path

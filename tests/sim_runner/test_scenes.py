@@ -22,7 +22,7 @@ RIGID = ["granular", "rope"]
 def push_through_centre(scene) -> np.ndarray:
     """A push from outside the object straight through its centroid."""
     c = scene.particles[:, :2].mean(axis=0)
-    low, high = scene.action_low, scene.action_high
+    low = scene.action_low
     return np.array([low[0] + 0.01, c[1], c[0] + 0.1, c[1]])
 
 

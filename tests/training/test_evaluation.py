@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from wmvae import cli
-from wmvae.checkpoint import load_checkpoint
 from wmvae.config import tiny_config
 from wmvae.evaluation import EvalConfig, _bootstrap_skill, evaluate
 from wmvae.models.predictor import InferencePredictor

@@ -701,7 +701,7 @@ def _novelty_report(
             f"{tc.novelty_ood_low:g} to {tc.novelty_ood_high:g} per dimension",
             "other_scene": other_info["other_scene_source"],
             "rollout_id": f"last step of {horizon}-step open-loop rollouts from validation frames under their recorded actions",
-            "rollout_ood": f"last step of the same rollouts under out-of-distribution actions at every step",
+            "rollout_ood": "last step of the same rollouts under out-of-distribution actions at every step",
         },
         "rollout_steps": horizon,
         **other_info,
