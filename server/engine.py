@@ -45,9 +45,9 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from server import admission
+from server import admission, validation
 from server.budget import Estimate, MemoryEstimator, ModelShape, default_memory_budget
-from server.codec import Observation, check_count, check_matrix, decode_image, encode_png
+from server.codec import Observation, check_count, check_matrix, encode_png
 from server.errors import (
     Cancelled,
     DeadlineExceeded,
@@ -61,11 +61,7 @@ from server.metrics import Metrics
 from server.requests import (
     DEFAULT_HORIZON,
     DEFAULT_ITERATIONS,
-    DEFAULT_NOVELTY_WEIGHT,
     DEFAULT_SAMPLES,
-    DEFAULT_SEED,
-    DEFAULT_TOPK,
-    MAX_SEED,
     ModelInfo,
     NoveltyInput,
     NoveltyOutput,
@@ -77,9 +73,8 @@ from server.requests import (
     model_info,
 )
 from server.settings import EngineSettings
-from wmvae.planning import DEFAULT_PLANNER, PLANNERS, PlanProblem, parse_options, planner_spec
+from wmvae.planning import PLANNERS, PlanProblem, planner_spec
 from wmvae.planning.protocol import Planner, PlannerState
-from wmvae.planning.sampling import OptionError
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
@@ -320,7 +315,7 @@ class Engine:
         validation of :meth:`submit_plan`.
         """
         name = self.resolve_model(model)
-        values = [_int_or_none(v, d) for v, d in ((samples, DEFAULT_SAMPLES), (horizon, DEFAULT_HORIZON), (iterations, DEFAULT_ITERATIONS))]
+        values = [validation.int_or_none(v, d) for v, d in ((samples, DEFAULT_SAMPLES), (horizon, DEFAULT_HORIZON), (iterations, DEFAULT_ITERATIONS))]
         deadline = math.inf
         if isinstance(deadline_s, (int, float)) and not isinstance(deadline_s, bool) and 0 < deadline_s < math.inf:
             deadline = received_at + deadline_s
@@ -368,7 +363,7 @@ class Engine:
         """Validate a rollout request and queue it for the worker."""
         name = self.resolve_model(inp.model)
         model = self.models[name]
-        start = self._check_start(model, inp.start)
+        start = validation.check_start(model, inp.start, self.settings.limits)
         actions = check_matrix(inp.actions, "actions", model.step_action_dim, self.settings.limits.max_rollout_steps)
         steps = actions.shape[0]
         self.estimators[name].check(
@@ -399,7 +394,7 @@ class Engine:
             estimate = self.estimators[name].novelty(len(inp.images), images=True)
         self.estimators[name].check(estimate, self.plan_memory_budget, "latents" if inp.latents is not None else "images", "the novelty request")
         if inp.images:
-            payload = [self._prepare_image(model, obs) for obs in inp.images]
+            payload = [validation.prepare_image(model, obs, self.settings.limits) for obs in inp.images]
         run = functools.partial(self._run_novelty, name, payload, inp)
         return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
 
@@ -436,48 +431,13 @@ class Engine:
         if not self._accepting:
             raise Unavailable("the server is shutting down and takes no new requests", retry_after_s=1.0)
 
-    # --- validation ----------------------------------------------------------------------------
+    # --- validation (server.validation) ---------------------------------------------------------
     def _deadline(self, received_at: float, deadline_s: float | None) -> float:
-        if deadline_s is None:
-            return math.inf
-        limit = self.settings.limits.max_deadline_s
-        if not (math.isfinite(deadline_s) and 0 < deadline_s <= limit):
-            raise InvalidArgument("deadline_s", f"must be in (0, {limit:g}] seconds, got {deadline_s!r}")
-        return received_at + deadline_s
+        return validation.deadline_at(received_at, deadline_s, self.settings.limits)
 
     def _validate_plan(self, name: str, inp: PlanInput) -> _PlanJob:
-        model = self.models[name]
-        lim = self.settings.limits
-        max_samples = min(lim.max_samples, self.settings.max_batch_samples)
-        horizon = _int_in("horizon", inp.horizon, DEFAULT_HORIZON, 1, lim.max_horizon)
-        samples = _int_in("samples", inp.samples, DEFAULT_SAMPLES, 1, max_samples)
-        topk = _int_in("topk", inp.topk, min(DEFAULT_TOPK, samples), 1, samples)
-        iterations = _int_in("iterations", inp.iterations, DEFAULT_ITERATIONS, 1, lim.max_iterations)
-        seed = _int_in("seed", inp.seed, DEFAULT_SEED, 0, MAX_SEED)
-        w = DEFAULT_NOVELTY_WEIGHT if inp.novelty_weight is None else inp.novelty_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-            raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
-        planner = inp.planner or DEFAULT_PLANNER
-        try:
-            planner_spec(planner)
-        except ValueError as exc:
-            raise InvalidArgument("planner", str(exc)) from None
-        try:
-            options = parse_options(planner, inp.planner_options)
-        except OptionError as exc:
-            raise InvalidArgument(f"planner_options.{exc.option}", f"planner_{exc}") from None
-        except ValueError as exc:
-            raise InvalidArgument("planner_options", f"planner_{exc}") from None
-        start = self._check_start(model, inp.start)
-        goal = self._check_goal(model, inp.goal)
-        warm = None
-        if inp.warm_start is not None:
-            warm = check_matrix(inp.warm_start, "warm_start", model.step_action_dim, lim.max_horizon)
-        checked = PlanInput(
-            model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
-            novelty_weight=float(w), seed=seed, warm_start=warm, planner=planner, planner_options=options,
-            deadline_s=inp.deadline_s, received_at=inp.received_at,
-        )
+        checked = validation.checked_plan(name, self.models[name], inp, self.settings)
+        samples, horizon = checked.samples, checked.horizon
         estimate = self.estimators[name].plan(samples, horizon)
         self.estimators[name].check(
             estimate, self.plan_memory_budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps"
@@ -486,46 +446,6 @@ class Engine:
             ticket=Ticket(self, "plan"), model=name, inp=checked, samples=samples,
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
-
-    def _check_start(self, model: WorldModel, obs: Observation) -> Observation:
-        """A start observation: an image, or a latent (N, D) / (H, N, D) of this model."""
-        if obs.latent is None:
-            return self._prepare_image(model, obs)
-        n, d = model.latent_shape
-        h = model.history
-        shape = tuple(obs.latent.shape)
-        if shape == (n, d):
-            return obs
-        if shape != (h, n, d):
-            allowed = f"(N, D) = {[n, d]}" + (f" or (H, N, D) = {[h, n, d]}" if h > 1 else "")
-            raise InvalidArgument(f"{obs.field}.shape", f"must be {allowed} for this model, got {list(shape)}")
-        return obs
-
-    def _check_goal(self, model: WorldModel, obs: Observation) -> Observation:
-        if obs.latent is None:
-            return self._prepare_image(model, obs)
-        n, d = model.latent_shape
-        if tuple(obs.latent.shape) != (n, d):
-            raise InvalidArgument(f"{obs.field}.shape", f"must be (N, D) = {[n, d]} for this model, got {list(obs.latent.shape)}")
-        return obs
-
-    def _prepare_image(self, model: WorldModel, obs: Observation) -> Observation:
-        """Decode an image observation (header checked first) and resize it to the encoder's input."""
-        if obs.pixels is not None:
-            return obs
-        if obs.image is not None:
-            image = obs.image
-        elif obs.image_bytes is not None:
-            image = decode_image(obs.image_bytes, obs.field, self.settings.limits, int(model.config.encoder.image_size))
-        else:
-            raise InvalidArgument(obs.field, "must be an image or a latent")
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
-            raise InvalidArgument(obs.field, f"must be a uint8 RGB image (H, W, 3), got {image.dtype} {list(image.shape)}")
-        with torch.no_grad():
-            # The encoder's own preprocessing (crop, antialiased resize, normalisation): the
-            # same numbers as model.encode(image), computed here, not on the worker thread.
-            pixels = model.encoder.preprocess(image[None])[0]
-        return Observation(obs.field, pixels=pixels)
 
     # --- the worker ------------------------------------------------------------------------------
     def _wake(self) -> None:
@@ -793,22 +713,3 @@ class Engine:
             self._gauges_locked()
             self._cond.notify_all()
 
-
-def _int_or_none(value: Any, default: int) -> int | None:
-    """An int request value (``default`` when None), or None when it is not a plain int."""
-    if value is None:
-        return default
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        return None
-    return int(value)
-
-
-def _int_in(field_name: str, value: int | None, default: int, low: int, high: int) -> int:
-    """``value`` (``default`` when None) as an int in [low, high]; InvalidArgument otherwise."""
-    if value is None:
-        value = default
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise InvalidArgument(field_name, f"must be an integer, got {value!r}")
-    if not low <= value <= high:
-        raise InvalidArgument(field_name, f"must be in [{low}, {high}], got {value}")
-    return int(value)

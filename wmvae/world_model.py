@@ -252,6 +252,12 @@ class WorldModel(nn.Module):
         return self.encoder.encode_images(images).float()
 
     @torch.no_grad()
+    def preprocess(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """uint8 images (B, H_img, W_img, 3), any size -> the encoder's normalised input (B, 3, S, S);
+        ``encode_normalized(preprocess(x))`` is ``encode(x)``."""
+        return self.encoder.preprocess(images)
+
+    @torch.no_grad()
     def encode_normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised float images (B, 3, S, S) -> latents (B, N, D)."""
         return self.encoder.patch_tokens(x).float()
