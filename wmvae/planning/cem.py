@@ -56,7 +56,7 @@ from wmvae.planning.problem import (
     Plan,
     PlanProblem,
 )
-from wmvae.planning.progress import PlanProgress
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_mean
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import CEMOptions
 from wmvae.runtime import retain_freed_memory
@@ -134,16 +134,8 @@ class PlanState(PlanProgress):
         """The plan so far: the lowest-cost trajectory evaluated, in scene units and normalised."""
         if self.iteration == 0 or self.best_actions is None:
             raise RuntimeError("no CEM iteration has run for this problem yet: call CEMPlanner.step first")
-        planner = self._planner
-        assert planner is not None
-        with torch.no_grad():
-            if self.best_novelty is None:
-                # w = 0: the cost never needed the novelty, so it is computed once here for the
-                # returned trajectory alone (the same whatever was batched alongside).
-                self.best_novelty = planner.model.novelty(self.best_latents[None])[0]
-            actions = planner.model.denormalize_actions(self.best_actions)
-            # The scene's bounds, in scene units, after denormalising.
-            actions = torch.minimum(torch.maximum(actions, self._low), self._high)
+        assert self._planner is not None
+        actions = self._scene_actions(self._planner.model, self._low, self._high)
         end = self._t_end if self._t_end is not None else time.perf_counter()
         return Plan(
             actions=actions.detach().float().cpu().numpy(),
@@ -244,22 +236,13 @@ class CEMPlanner:
         dev = self.device
         a = int(self.model.step_action_dim)
         t = problem.horizon
-        low, high = self._bounds(problem)
-        with torch.no_grad():
-            # Per-dimension monotone normalisation (the facade z-scores): bounds map to bounds.
-            nl = self.model.normalize_actions(low).to(dev, torch.float32)
-            nh = self.model.normalize_actions(high).to(dev, torch.float32)
-        norm_low, norm_high = torch.minimum(nl, nh), torch.maximum(nl, nh)
+        low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
         if problem.clip_samples:
             sample_low, sample_high = norm_low, norm_high
         else:
             sample_low = torch.full((a,), -math.inf, device=dev)
             sample_high = torch.full((a,), math.inf, device=dev)
-        mean = torch.zeros(t, a, device=dev)
-        if problem.warm_start is not None:
-            warm = problem.warm_start[:t].to(dev)
-            mean[: warm.shape[0]] = warm  # shorter warm starts: the rest stays at the prior mean 0
-        mean = torch.minimum(torch.maximum(mean, sample_low), sample_high)
+        mean = torch.minimum(torch.maximum(initial_mean(problem, a, dev), sample_low), sample_high)
         std = torch.full((t, a), problem.init_std, device=dev)
         scale = float(self.model.novelty_train_mean) if problem.normalize_novelty else 1.0
         generator = torch.Generator(device="cpu")
@@ -314,24 +297,6 @@ class CEMPlanner:
                 self.stats.step_time_s += time.perf_counter() - t0
 
     # --- internals ---------------------------------------------------------------------------
-    def _bounds(self, problem: PlanProblem) -> tuple[Tensor, Tensor]:
-        """Scene-unit bounds (A,) of one model-step action: the problem's override or the model's."""
-        a = int(self.model.step_action_dim)
-        low = problem.action_low if problem.action_low is not None else getattr(self.model, "action_low", None)
-        high = problem.action_high if problem.action_high is not None else getattr(self.model, "action_high", None)
-        if low is None or high is None:
-            low, high = torch.full((a,), -math.inf), torch.full((a,), math.inf)
-        out = []
-        for name, b in (("action_low", low), ("action_high", high)):
-            b = torch.as_tensor(b, dtype=torch.float32).reshape(-1).to(self.device)
-            if b.numel() == 0 or a % b.numel() != 0:
-                raise ValueError(f"{name} must have A = {a} entries or a divisor of A, got {b.numel()}")
-            # Per environment action (action_dim,): one model step is frameskip of them.
-            out.append(b.repeat(a // b.numel()))
-        if bool(torch.isnan(out[0]).any() | torch.isnan(out[1]).any()) or bool((out[0] > out[1]).any()):
-            raise ValueError("action bounds must be ordered (low <= high) and not NaN")
-        return out[0], out[1]
-
     def _chunk_rows(self, rows: int) -> int:
         """Rows per world-model call in a step of ``rows`` trajectories."""
         chunk = self.chunk if self.chunk is not None else getattr(self.model, "inference_chunk", None)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_mean
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -73,11 +73,7 @@ class GDState(PlanProgress):
     def result(self) -> Plan:
         if self.best_actions is None:
             raise RuntimeError("no gradient step has run for this problem yet: call GradientPlanner.step first")
-        model = self._planner.model
-        with torch.no_grad():
-            if self.best_novelty is None:
-                self.best_novelty = model.novelty(self.best_latents[None])[0]
-            actions = torch.minimum(torch.maximum(model.denormalize_actions(self.best_actions), self._scene_low), self._scene_high)
+        actions = self._scene_actions(self._planner.model, self._scene_low, self._scene_high)
         k = min(self.problem.topk, self.last_costs.numel())
         order = torch.sort(self.last_costs, stable=True).indices[:k]
         end = self._t_end if self._t_end is not None else time.perf_counter()
@@ -118,20 +114,8 @@ class GradientPlanner:
             raise ValueError(f"PlanProblem.planner {problem.planner!r} is not planned by gradient descent")
         problem.validate(self.model)
         dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
-        low = problem.action_low if problem.action_low is not None else getattr(self.model, "action_low", None)
-        high = problem.action_high if problem.action_high is not None else getattr(self.model, "action_high", None)
-        if low is None or high is None:
-            low, high = torch.full((a,), -math.inf), torch.full((a,), math.inf)
-        low = torch.as_tensor(low, dtype=torch.float32).reshape(-1).to(dev)
-        high = torch.as_tensor(high, dtype=torch.float32).reshape(-1).to(dev)
-        low, high = low.repeat(a // low.numel()), high.repeat(a // high.numel())
-        with torch.no_grad():
-            nl, nh = self.model.normalize_actions(low).float(), self.model.normalize_actions(high).float()
-        norm_low, norm_high = torch.minimum(nl, nh), torch.maximum(nl, nh)
-        mean = torch.zeros(t, a, device=dev)
-        if problem.warm_start is not None:
-            warm = problem.warm_start[:t].to(dev)
-            mean[: warm.shape[0]] = warm
+        low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
+        mean = initial_mean(problem, a, dev)
         generator = torch.Generator(device="cpu").manual_seed(problem.seed)
         noise = torch.randn(problem.samples, t, a, generator=generator).to(dev) * problem.init_std
         noise[0] = 0.0  # restart 0 is the warm start itself

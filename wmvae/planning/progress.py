@@ -1,15 +1,56 @@
 """What every planner's per-problem state records between iterations: the best plan so far,
-the iteration count and why it stopped (:class:`PlanProgress`)."""
+the iteration count and why it stopped (:class:`PlanProgress`), and the set-up every planner
+shares: a problem's action bounds and its initial mean (:func:`action_bounds`,
+:func:`initial_mean`)."""
 
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
+import torch
 from torch import Tensor
 
 from wmvae.planning.problem import STOP_CANCELLED, PlanProblem
+
+if TYPE_CHECKING:
+    from wmvae.planning.protocol import PlanningModel
+
+
+def action_bounds(model: "PlanningModel", problem: PlanProblem, device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(low, high) in scene units and (low, high) normalised, each (A,), of one model-step action:
+    the problem's override or the model's, tiled ``frameskip`` times; unbounded without either."""
+    a = int(model.step_action_dim)
+    low = problem.action_low if problem.action_low is not None else getattr(model, "action_low", None)
+    high = problem.action_high if problem.action_high is not None else getattr(model, "action_high", None)
+    if low is None or high is None:
+        low, high = torch.full((a,), -math.inf), torch.full((a,), math.inf)
+    out = []
+    for name, b in (("action_low", low), ("action_high", high)):
+        b = torch.as_tensor(b, dtype=torch.float32).reshape(-1).to(device)
+        if b.numel() == 0 or a % b.numel() != 0:
+            raise ValueError(f"{name} must have A = {a} entries or a divisor of A, got {b.numel()}")
+        # Per environment action (action_dim,): one model step is frameskip of them.
+        out.append(b.repeat(a // b.numel()))
+    low, high = out
+    if bool(torch.isnan(low).any() | torch.isnan(high).any()) or bool((low > high).any()):
+        raise ValueError("action bounds must be ordered (low <= high) and not NaN")
+    with torch.no_grad():
+        # Per-dimension monotone normalisation (the facade z-scores): bounds map to bounds.
+        nl = model.normalize_actions(low).to(device, torch.float32)
+        nh = model.normalize_actions(high).to(device, torch.float32)
+    return low, high, torch.minimum(nl, nh), torch.maximum(nl, nh)
+
+
+def initial_mean(problem: PlanProblem, width: int, device: torch.device) -> Tensor:
+    """(T, A) the warm start, padded after its end (or truncated) with the prior mean 0."""
+    mean = torch.zeros(problem.horizon, width, device=device)
+    if problem.warm_start is not None:
+        warm = problem.warm_start[: problem.horizon].to(device)
+        mean[: warm.shape[0]] = warm
+    return mean
 
 
 @dataclass(eq=False)
@@ -46,6 +87,16 @@ class PlanProgress:
         """Stop planning this problem; ``result()`` then returns the best trajectory so far."""
         if not self.done:
             self._finish(STOP_CANCELLED)
+
+    def _scene_actions(self, model: "PlanningModel", low: Tensor, high: Tensor) -> Tensor:
+        """(T, A) the best trajectory in scene units within [low, high]; fills ``best_novelty``.
+
+        With w = 0 the cost never needed the novelty, so it is computed once here for the
+        returned trajectory alone (the same whatever was batched alongside)."""
+        with torch.no_grad():
+            if self.best_novelty is None:
+                self.best_novelty = model.novelty(self.best_latents[None])[0]
+            return torch.minimum(torch.maximum(model.denormalize_actions(self.best_actions), low), high)
 
     def _finish(self, reason: str) -> None:
         self.done = True
