@@ -85,6 +85,11 @@ def check_goal_data(dataset: Dataset, scenes: tuple[str, ...], episodes: int, st
         )
     if episodes > dataset.num_episodes:
         raise ValueError(f"--episodes {episodes} exceeds the {dataset.num_episodes} episodes in {path}")
+    if "augment" in dataset.params:
+        raise ValueError(
+            f"{path} is an augmented data set (`wmvae augment`): its mirrored episodes cannot be re-simulated "
+            "from their seeds; take goals from a collected held-out data set"
+        )
     recorded = recorded_scene_config(dataset)
     for key, value in scene_kwargs.items():
         # Compare as JSON reads them back: the recording's tuples are lists.

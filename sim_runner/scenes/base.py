@@ -204,6 +204,9 @@ class Scene:
     fresh_process_per_episode: ClassVar[bool] = False
     # "push" (the end-effector sweeps the table from start to end) or "pick_and_place".
     action_kind: ClassVar[str] = "push"
+    # True where an observation is a function of the particles alone (identical bodies whose
+    # look does not depend on their orientation), so ``render_particles`` draws any state.
+    renders_from_particles: ClassVar[bool] = False
 
     def __init__(self, config: Any = None, **overrides: Any) -> None:
         self.config = make_config(self.config_cls, config, **overrides)
@@ -330,6 +333,13 @@ class Scene:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ helpers
+    def render_particles(self, particles: np.ndarray) -> np.ndarray:
+        """The view (H, W, 3) uint8 of the object with its particles at ``particles`` (P, 3).
+
+        Only for scenes with ``renders_from_particles``; the scene's own state is unchanged.
+        """
+        raise NotImplementedError(f"{self.name}: an observation is not a function of the particles alone")
+
     def _require_reset(self) -> None:
         if self._cid < 0:
             raise RuntimeError(f"{type(self).__name__} is closed")

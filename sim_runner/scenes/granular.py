@@ -51,6 +51,7 @@ class GranularScene(RigidScene):
     name = "granular"
     config_cls = GranularConfig
     workspace = Workspace(-0.30, 0.30, -0.30, 0.30)
+    renders_from_particles = True  # identical spheres of one colour
 
     @property
     def num_particles(self) -> int:
@@ -85,6 +86,13 @@ class GranularScene(RigidScene):
                 linearDamping=c.linear_damping,
                 angularDamping=c.angular_damping,
             )
+
+    def render_particles(self, particles: np.ndarray) -> np.ndarray:
+        self._require_reset()
+        particles = np.asarray(particles, dtype=np.float64)
+        if particles.shape != (len(self._ids), 3):
+            raise ValueError(f"particles must have shape ({len(self._ids)}, 3), got {particles.shape}")
+        return self._render_teleported(particles, [[0, 0, 0, 1]] * len(particles))
 
     def sample_goal(self, seed: int) -> Goal:
         """The current heap shrunk by U(goal_scale) about its centroid and shifted, rendered.

@@ -58,6 +58,18 @@ class TrainingData:
             self._sha256 = self.dataset.content_sha256()
         return self._sha256
 
+    @property
+    def episode_groups(self) -> np.ndarray | None:
+        """(E,) the recorded episode each episode derives from, for data sets from ``wmvae augment``
+        (episode i and its mirror E0 + i share group i); None for a collected data set."""
+        augment = self.dataset.params.get("augment")
+        if not isinstance(augment, dict):
+            return None
+        source = int(augment.get("source_episodes", 0))
+        if source < 1 or self.num_episodes % source:
+            raise ValueError(f"data set {self.path}: params['augment'] names {source} source episodes for {self.num_episodes}")
+        return np.arange(self.num_episodes) % source
+
     def frame(self, episode: int, t: int) -> np.ndarray:
         """uint8 (H, W, 3): one frame, read alone."""
         return self.dataset.frame(int(episode), int(t))

@@ -382,7 +382,7 @@ def train(
                 f"rollout_loss_steps={tc.rollout_loss_steps} needs episodes of more than {frames} frames "
                 f"(at most {fit} model steps fit after {config.history} history frames)"
             )
-        split = split_episodes(data.num_episodes, tc.val_fraction, tc.seed)
+        split = split_episodes(data.num_episodes, tc.val_fraction, tc.seed, groups=data.episode_groups)
         mean, std = action_stats(data.actions, split.train, config.frameskip)
         model.set_action_stats(mean.to(device), std.to(device))
         if data.action_low is not None and data.action_high is not None:

@@ -25,16 +25,32 @@ class EpisodeSplit:
     val: np.ndarray
 
 
-def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> EpisodeSplit:
+def split_episodes(num_episodes: int, val_fraction: float, seed: int, groups: np.ndarray | None = None) -> EpisodeSplit:
     """Seeded split by trajectory: ``round(E * val_fraction)`` validation episodes, at least one.
 
     Splitting by episode (not by frame) keeps validation frames out of every training window.
+    ``groups`` (E,) int, optional: episodes of one group (a recorded episode and its mirror
+    image) fall on the same side. The groups are split as the episodes would be, and only the
+    first episode of a validation group validates (the others are left out of both sides), so
+    that a data set and its augmented copy validate on the same recorded episodes.
     """
-    if num_episodes < 2:
-        raise ValueError(f"need at least 2 episodes (one to train on, one to validate on), got {num_episodes}")
-    n_val = min(max(1, int(round(num_episodes * val_fraction))), num_episodes - 1)
-    order = np.random.default_rng(seed).permutation(num_episodes)
-    return EpisodeSplit(train=np.sort(order[n_val:]), val=np.sort(order[:n_val]))
+    if groups is None:
+        if num_episodes < 2:
+            raise ValueError(f"need at least 2 episodes (one to train on, one to validate on), got {num_episodes}")
+        n_val = min(max(1, int(round(num_episodes * val_fraction))), num_episodes - 1)
+        order = np.random.default_rng(seed).permutation(num_episodes)
+        return EpisodeSplit(train=np.sort(order[n_val:]), val=np.sort(order[:n_val]))
+    groups = np.asarray(groups)
+    if groups.shape != (num_episodes,):
+        raise ValueError(f"groups must have one entry per episode ({num_episodes}), got shape {groups.shape}")
+    names, index = np.unique(groups, return_inverse=True)
+    by_group = split_episodes(len(names), val_fraction, seed)
+    in_val = np.isin(index, by_group.val)
+    _, first = np.unique(index, return_index=True)
+    leads = np.zeros(num_episodes, dtype=bool)
+    leads[first] = True
+    episodes = np.arange(num_episodes)
+    return EpisodeSplit(train=episodes[~in_val], val=episodes[in_val & leads])
 
 
 def step_actions(actions: np.ndarray, frameskip: int) -> np.ndarray:
