@@ -106,3 +106,38 @@ def test_bad_options_are_clear_errors():
         EvalConfig(candidates=1)
     with pytest.raises(ValueError, match="horizon"):
         EvalConfig(horizon=0)
+
+
+def test_the_report_measures_novelty_per_family_and_step(trained, tmp_path):
+    run_dir, _, heldout, cache = trained
+    report = evaluate(run_dir, heldout, tmp_path, EvalConfig(horizon=3, candidates=4, transitions=4, strips=0, cache_dir=str(cache), bootstrap=50))
+    nov = report.novelty
+    assert nov is not None and nov["steps"] == 3 and nov["windows"] == report.windows
+    assert set(nov["families"]) == {"miss", "inside", "sweep", "beyond"}
+    for fam in nov["families"].values():
+        assert len(fam["auroc"]) == 3 and all(0.0 <= v <= 1.0 for v in fam["auroc"])
+        assert all(lo <= hi for lo, hi in fam["auroc_ci"])
+    assert nov["min_auroc"] == min(min(f["auroc"]) for f in nov["families"].values())
+    assert report.targets["novelty_min_auroc"]["target"] == 0.9
+    assert "Novelty AUROC" in (tmp_path / "eval.md").read_text()
+    # Without a VAE the section is skipped, not an error.
+    assert evaluate(run_dir, heldout, tmp_path / "off", EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache), novelty=False)).novelty is None
+
+
+def test_ood_families_are_what_they_say():
+    from wmvae.evaluation.novelty import MISS_CLEARANCE_M, PUSH_LENGTH_M, _segment_distance, family_actions
+
+    rng = np.random.default_rng(0)
+    low, high = np.array([-0.3, -0.3, -0.3, -0.3]), np.array([0.3, 0.3, 0.3, 0.3])
+    heap = rng.uniform(-0.1, 0.1, size=(200, 2))
+    miss = family_actions("miss", heap, 32, low, high, rng)
+    assert np.all(_segment_distance(miss[:, :2], miss[:, 2:], heap) >= MISS_CLEARANCE_M)
+    inside = family_actions("inside", heap, 32, low, high, rng)
+    assert np.all(np.min(np.linalg.norm(inside[:, None, :2] - heap[None], axis=-1), axis=1) < 1e-9)
+    assert np.all(np.linalg.norm(inside[:, 2:] - inside[:, :2], axis=1) <= PUSH_LENGTH_M[1] + 1e-9)
+    sweep = family_actions("sweep", heap, 32, low, high, rng)
+    assert np.all(np.linalg.norm(sweep[:, 2:] - sweep[:, :2], axis=1) > 0.5)  # edge to edge, not a short push
+    for acts in (miss, inside, sweep):
+        assert np.all(acts >= low - 1e-9) and np.all(acts <= high + 1e-9)
+    with pytest.raises(ValueError, match="unknown out-of-distribution family"):
+        family_actions("teleport", heap, 1, low, high, rng)

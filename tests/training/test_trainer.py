@@ -240,3 +240,29 @@ def test_epochs_given_alone_override_the_presets_step_budget(tmp_path):
     assert tc.steps == 0 and tc.epochs == 5
     _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--epochs", "5", "--steps", "50"]))
     assert tc.steps == 50
+
+
+def test_the_vae_can_also_learn_the_models_own_predictions(tmp_path, tiny_h5, monkeypatch):
+    from wmvae.training import trainer as trainer_mod
+
+    with pytest.raises(ValueError, match="vae_targets must be one of"):
+        TrainConfig(vae_targets="predicted-only")
+    seen = {}
+    real = trainer_mod._predicted_latents
+
+    def spy(model, latents, acts, episodes, count, horizon, seed):
+        out = real(model, latents, acts, episodes, count, horizon, seed)
+        seen.update(count=count, shape=tuple(out.shape), episodes=set(episodes.tolist()))
+        return out
+
+    monkeypatch.setattr(trainer_mod, "_predicted_latents", spy)
+    tc = TrainConfig(epochs=1, batch_size=8, rollout_horizon=2, novelty_samples=8, val_rollouts=4, progress=False,
+                     cache_dir=str(tmp_path / "latents"), threads=1, vae_targets="encoded+predicted")
+    result = train(tiny_h5, tmp_path / "run", tiny_config(), tc)
+    info = json.loads((tmp_path / "run" / "training" / "run.json").read_text())
+    train_eps = info["split"]["train"]
+    assert seen["count"] == len(train_eps) * 4  # as many predictions as encoded training frames (4 frames each)
+    assert seen["shape"][0] == seen["count"] and seen["episodes"] == set(train_eps)  # from training windows only
+    assert result.config.novelty_train_mean > 0
+    vae = [r for r in _records(tmp_path / "run") if r["stage"] == "vae"]
+    assert vae and vae[0]["samples_per_second"] > 0

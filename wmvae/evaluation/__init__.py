@@ -10,6 +10,10 @@ episodes the model never saw (collected with another seed), this measures:
 - **action identifiability**: for one-step transitions, the rank of the recorded action among
   ``candidates`` actions (the recorded one and actions of other held-out transitions) by the
   model's cost ``MSE(pred(z_t, a), z_{t+1})``, and the share ranked in the top 10 %;
+- **novelty of predictions** (:mod:`wmvae.evaluation.novelty`): the AUROC, per step, between
+  the VAE's scores of rollouts under the recorded actions and under out-of-distribution
+  actions of four families (pushes that miss, pushes from inside the object, long sweeps,
+  actions beyond the range), with 95 % bootstrap intervals over episodes;
 - **decoded strips**: the frames, their decoded latents and the decoded open-loop predictions.
 
 Outputs in OUT (default RUN_DIR/eval-<data stem>/): ``eval.json``, ``eval.md``,
@@ -30,6 +34,7 @@ import numpy as np
 import torch
 
 from wmvae.checkpoint import load_checkpoint
+from wmvae.evaluation.novelty import rollout_novelty
 from wmvae.training.cache import cached_latents
 from wmvae.training.data import open_training_data
 from wmvae.training.report import _pyplot, _savefig, finite_or_none, save_strip
@@ -43,6 +48,8 @@ SKILL_PNG = "skill.png"
 CHUNK = 256
 # What a model that plans should reach (the targets of the project's world-model work).
 TARGETS = {"skill_1": 0.5, "skill_5": 0.3, "top10_share": 0.95}
+NOVELTY_TARGET = 0.9
+"""The smallest AUROC, over families and steps, of a novelty score that keeps plans in distribution."""
 
 
 @dataclass
@@ -63,6 +70,8 @@ class EvalConfig:
     precision: str = "float32"
     """Inference precision of the predictor (float32, bfloat16 or auto)."""
     cache_dir: str = ""
+    novelty: bool = True
+    """Measure the novelty AUROC of rollouts (needs the run's VAE)."""
 
     def __post_init__(self) -> None:
         for name in ("horizon", "candidates", "transitions", "bootstrap"):
@@ -101,6 +110,8 @@ class EvalReport:
     same_data_as_training: bool
     files: dict[str, str] = field(default_factory=dict)
     targets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    novelty: dict[str, Any] | None = None
+    """:func:`wmvae.evaluation.novelty.rollout_novelty`'s report; None without a VAE."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -134,7 +145,9 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
     run_dir = Path(run_dir)
     # The decoder only draws the strips: a run without one (stopped early) is still evaluated.
     decoder_ok = (run_dir / "decoder.safetensors").is_file()
-    model = load_checkpoint(run_dir, parts=("transition", "decoder") if decoder_ok else ("transition",))
+    vae_ok = cfg.novelty and (run_dir / "vae.safetensors").is_file()
+    parts = ("transition",) + (("vae",) if vae_ok else ()) + (("decoder",) if decoder_ok else ())
+    model = load_checkpoint(run_dir, parts=parts)
     model.set_inference_dtype(cfg.precision)
     mcfg = model.config
     h, f = mcfg.history, mcfg.frameskip
@@ -188,6 +201,15 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
             ranks[i] = 1 + int((costs[1:] < costs[0]).sum())
         top = max(1, int(math.floor(0.1 * c)))
 
+        # --- novelty of the predictions -------------------------------------------------------
+        novelty = None
+        if vae_ok:
+            particles = np.asarray(data.dataset.particles)
+            start_particles = particles[index[:, 0], index[:, 1] + (h - 1) * f]  # (W, P, 3) at the last history frame
+            novelty = rollout_novelty(
+                model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap, chunked=_chunked
+            )
+
         # --- decoded strips ------------------------------------------------------------------
         files = {"json": EVAL_JSON, "markdown": EVAL_MD, "skill": SKILL_PNG}
         if decoder_ok:
@@ -215,7 +237,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
         skill=[float(v) for v in skill], skill_ci=[[float(lo), float(hi)] for lo, hi in ci],
         skill_1_moving_half=float(skill_moving), rank_candidates=int(c), rank_transitions=int(m),
         rank_median=float(np.median(ranks)), rank_mean=float(ranks.mean()), top10_share=float((ranks <= top).mean()),
-        top10_chance=top / c, same_data_as_training=same_data, files=files,
+        top10_chance=top / c, same_data_as_training=same_data, files=files, novelty=novelty,
     )
     report.targets = _targets(report)
     _write(report, out)
@@ -226,9 +248,13 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
 def _targets(r: EvalReport) -> dict[str, dict[str, Any]]:
     """Each target against what was measured; the 5-step one only where the episodes allow 5 steps."""
     measured = {"skill_1": r.skill[0], "skill_5": r.skill[4] if len(r.skill) >= 5 else None, "top10_share": r.top10_share}
+    targets = dict(TARGETS)
+    if r.novelty is not None:
+        measured["novelty_min_auroc"] = r.novelty["min_auroc"]
+        targets["novelty_min_auroc"] = NOVELTY_TARGET
     return {
         k: {"target": v, "measured": measured[k], "met": measured[k] is not None and bool(measured[k] >= v)}
-        for k, v in TARGETS.items()
+        for k, v in targets.items()
     }
 
 
@@ -245,6 +271,14 @@ def summary_lines(r: EvalReport) -> list[str]:
         f"  recorded action among {r.rank_candidates} candidates ({r.rank_transitions} transitions): median rank "
         f"{r.rank_median:g}, top 10 % in {100 * r.top10_share:.0f} % (chance {100 * r.top10_chance:.0f} %)"
     )
+    if r.novelty is not None:
+        lines.append(
+            f"  novelty AUROC, rollouts under out-of-distribution vs recorded actions, steps 1..{r.novelty['steps']} "
+            "(sum: eq. 4's sum over the steps):"
+        )
+        for family, v in r.novelty["families"].items():
+            steps = " ".join(f"{x:.2f}" for x in v["auroc"])
+            lines.append(f"    {family:<7} {steps}   sum {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}]")
     met = ", ".join(
         f"{k} {v['measured']:.3f} {'>=' if v['met'] else '<'} {v['target']}" if v["measured"] is not None
         else f"{k} n/a (episodes allow {r.horizon} steps)"
@@ -269,6 +303,18 @@ def _write(r: EvalReport, out: Path) -> None:
     for k, (s, (lo, hi)) in enumerate(zip(r.skill, r.skill_ci), start=1):
         rows.append(f"| {k} | {s:.3f} | [{lo:.3f}, {hi:.3f}] | {r.mse_model[k - 1]:.4g} | {r.mse_copy[k - 1]:.4g} |")
     body = ["# World-model evaluation", "", "```", *summary_lines(r), "```", "", *rows, ""]
+    if r.novelty is not None:
+        steps = r.novelty["steps"]
+        body += [
+            f"Novelty AUROC (out-of-distribution family vs recorded actions; {r.novelty['windows']} windows, 95% CI over episodes):",
+            "",
+            "| family | " + " | ".join(f"step {k}" for k in range(1, steps + 1)) + " | sum |",
+            "|---|" + "---|" * (steps + 1),
+        ]
+        for family, v in r.novelty["families"].items():
+            cells = [f"{x:.2f} [{lo:.2f}, {hi:.2f}]" for x, (lo, hi) in zip(v["auroc"], v["auroc_ci"])]
+            body.append(f"| {family} | " + " | ".join(cells) + f" | {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}] |")
+        body.append("")
     body += [f"![skill per horizon]({SKILL_PNG})", ""] + [f"![{k}]({v})" for k, v in r.files.items() if k.startswith("strip_")]
     atomic(out / EVAL_MD, "\n".join(body) + "\n")
 

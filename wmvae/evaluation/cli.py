@@ -27,12 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=PRECISIONS, default=d.precision, help="predictor precision (default float32)")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the candidate actions and the bootstrap")
     parser.add_argument("--cache-dir", default="", help="latent cache directory (default: as wmvae train)")
+    parser.add_argument("--no-novelty", action="store_true", help="skip the novelty AUROC of rollouts")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(
         horizon=args.horizon, candidates=args.candidates, transitions=args.transitions, strips=args.strips,
-        seed=args.seed, precision=args.precision, cache_dir=args.cache_dir,
+        seed=args.seed, precision=args.precision, cache_dir=args.cache_dir, novelty=not args.no_novelty,
     )
     report = evaluate(args.run_dir, args.data, args.out, cfg)
     print("\n".join(summary_lines(report)))

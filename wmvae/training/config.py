@@ -16,6 +16,7 @@ from typing import Any
 from wmvae.config import PRECISIONS, doc
 
 LR_SCHEDULES = ("constant", "cosine")
+VAE_TARGETS = ("encoded", "encoded+predicted")
 
 
 def lr_factor(schedule: str, step: int, total_steps: int, warmup_steps: int) -> float:
@@ -46,6 +47,12 @@ class TrainConfig:
     lr: float = doc("AdamW learning rate of the predictor and action encoder (DINO-WM: 5e-4)", 5e-4)
     weight_decay: float = doc("AdamW weight decay of the predictor (PyTorch's default, as DINO-WM)", 0.01)
     vae_lr: float = doc("Adam learning rate of the novelty VAE", 1e-3)
+    vae_targets: str = doc(
+        "what the novelty VAE learns to reconstruct: 'encoded' (the paper: encoded training frames) or "
+        "'encoded+predicted' (those and as many of the world model's own open-loop predictions, steps "
+        "1..rollout_horizon, from training windows under their recorded actions)",
+        "encoded",
+    )
     decoder_lr: float = doc("Adam learning rate of the decoder (DINO-WM: 3e-4)", 3e-4)
     lr_schedule: str = doc(
         "learning-rate schedule of every stage: constant (DINO-WM) or cosine (linear warm-up, then cosine "
@@ -121,6 +128,8 @@ class TrainConfig:
         for name in ("precision", "encode_precision"):
             if getattr(self, name) not in PRECISIONS:
                 raise ValueError(f"{name} must be one of {PRECISIONS}, got {getattr(self, name)!r}")
+        if self.vae_targets not in VAE_TARGETS:
+            raise ValueError(f"vae_targets must be one of {', '.join(VAE_TARGETS)}, got {self.vae_targets!r}")
         if not 0 < self.novelty_ood_low <= self.novelty_ood_high:
             raise ValueError("need 0 < novelty_ood_low <= novelty_ood_high")
 

@@ -424,7 +424,7 @@ def train(
         run = _Run(data, run_dir, model, tc, device, precision)
         epochs = tc.stage_epochs
         _train_transition(run, latents, acts, split, epochs["transition"])
-        _train_vae(run, latents, split, epochs["vae"], info)
+        _train_vae(run, latents, acts, split, epochs["vae"], info)
         images = _Targets(data, model)
         _train_decoder(run, latents, images, split, epochs["decoder"])
         save_config(config, run_dir)
@@ -492,12 +492,38 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
     run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate)
 
 
-def _train_vae(run: _Run, latents: torch.Tensor, split: EpisodeSplit, epochs: int, info: dict[str, Any]) -> None:
+@torch.no_grad()
+def _predicted_latents(model: WorldModel, latents: torch.Tensor, acts: torch.Tensor, episodes: np.ndarray, count: int, horizon: int, seed: int) -> torch.Tensor:
+    """(count, N, D): open-loop predictions of the trained transition model under the recorded
+    actions, from windows of ``episodes``, each at a step drawn uniformly from 1..horizon."""
+    cfg = model.config
+    h, f = cfg.history, cfg.frameskip
+    horizon = min(horizon, max_rollout_steps(latents.shape[1], h, f))
+    windows = window_starts(episodes, latents.shape[1], h, f, extra_steps=horizon - 1)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(windows), size=count)
+    step = torch.as_tensor(rng.integers(0, horizon, size=count))
+
+    def chunk(s: slice) -> torch.Tensor:
+        zh, past, a, _ = gather_rollouts(latents, acts, windows[pick[s]], h, f, horizon)
+        return model.rollout(zh, a, past)[torch.arange(len(zh)), step[s]].float()
+
+    return _batched(chunk, count).to(latents.device)
+
+
+def _train_vae(run: _Run, latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit, epochs: int, info: dict[str, Any]) -> None:
     model, tc = run.model, run.tc
     n, d = model.latent_shape
-    train_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
+    encoded_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
     val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)
     vae = model.vae
+    train_z = encoded_z
+    if tc.vae_targets == "encoded+predicted":
+        # The planner scores predictions, which an MSE-trained predictor smooths: teach the VAE
+        # what in-distribution predictions look like, so that only unfamiliar ones score high.
+        model.transition.eval()
+        predicted = _predicted_latents(model, latents, acts, split.train, len(encoded_z), tc.rollout_horizon, _stage_seed(tc.seed, "vae"))
+        train_z = torch.cat([encoded_z, predicted])
 
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
         return vae.loss(train_z[idx.to(train_z.device)])
@@ -509,8 +535,8 @@ def _train_vae(run: _Run, latents: torch.Tensor, split: EpisodeSplit, epochs: in
 
     optimizer = torch.optim.Adam(vae.parameters(), lr=tc.vae_lr)
     run.fit("vae", vae, optimizer, epochs, len(train_z), step, validate, on_start=lambda: vae.set_input_stats(train_z))
-    with torch.no_grad():
-        train_score = _batched(lambda s: vae.score(train_z[s]).float(), len(train_z)).mean()
+    with torch.no_grad():  # on the encoded frames, whatever the targets: the scale of a real state
+        train_score = _batched(lambda s: vae.score(encoded_z[s]).float(), len(encoded_z)).mean()
     model.config.novelty_train_mean = float(train_score)
     info["novelty_train_mean"] = model.config.novelty_train_mean
     write_run_info(run.run_dir, info)

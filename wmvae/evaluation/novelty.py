@@ -1,0 +1,150 @@
+"""Does the novelty score flag predictions under actions the model never saw? (``wmvae eval``)
+
+From every held-out window, the world model rolls out K steps under the recorded actions and
+under actions of each out-of-distribution family, and the VAE scores every predicted latent
+(eq. 3). The AUROC at step k is P(score under the family > score under the recorded actions)
+over all pairs of windows (0.5: the score cannot tell them apart; the planner needs ~1), with a
+95 % bootstrap interval over episodes. ``sum`` is the same for the sum over steps 1..K, the
+quantity eq. 4 adds to the goal cost.
+
+The families, as a user meets them (scene units, from the particles of the window's start
+frame and the data set's action bounds; each model step's ``frameskip`` actions all from the
+family):
+
+- ``miss``: pushes of the data's lengths whose whole path stays at least ``MISS_CLEARANCE_M``
+  from every particle (they move nothing);
+- ``inside``: pushes that start on a particle, inside the object;
+- ``sweep``: long straight sweeps from one side of the workspace to the other through the
+  object's centre (another policy than the data's short pushes);
+- ``beyond``: normalised actions of magnitude 5 to 10 per dimension, outside the action range
+  (the probe of the training report; a planner clamped to the bounds never sends them).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from wmvae.training.novelty import auroc, ood_actions
+
+FAMILIES = ("miss", "inside", "sweep", "beyond")
+MISS_CLEARANCE_M = 0.04
+"""Pusher radius (0.02 m) + a sphere's (0.01 m) + a 0.01 m margin."""
+PUSH_LENGTH_M = (0.06, 0.2)
+"""The lengths of the data's random pushes (``sim_runner.policy``), for ``miss`` and ``inside``."""
+MISS_TRIES = 64
+
+
+def _segment_distance(start: np.ndarray, end: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Smallest distance from each of the segments (C, 2) -> (C, 2) to the points (P, 2): (C,)."""
+    d = end - start  # (C, 2)
+    rel = points[None] - start[:, None]  # (C, P, 2)
+    t = np.clip((rel * d[:, None]).sum(-1) / np.maximum((d * d).sum(-1), 1e-12)[:, None], 0.0, 1.0)
+    nearest = start[:, None] + t[..., None] * d[:, None]
+    return np.linalg.norm(points[None] - nearest, axis=-1).min(axis=1)
+
+
+def _push_from(start: np.ndarray, rng: np.random.Generator, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(C, 4) pushes of the data's lengths in random directions from ``start`` (C, 2), kept in bounds."""
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=len(start))
+    length = rng.uniform(*PUSH_LENGTH_M, size=len(start))
+    end = np.clip(start + length[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1), low[2:], high[2:])
+    return np.concatenate([start, end], axis=1)
+
+
+def family_actions(
+    family: str, particles_xy: np.ndarray, count: int, low: np.ndarray, high: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """(count, 4) scene-unit actions (x_start, y_start, x_end, y_end) of ``family`` for one state.
+
+    ``particles_xy`` (P, 2): the object's particles in the table plane; ``low`` / ``high`` (4,):
+    the action bounds. ``beyond`` is not a scene-unit family (see :func:`rollout_novelty`).
+    """
+    if family == "miss":
+        out = np.empty((count, 4))
+        for i in range(count):
+            start = rng.uniform(low[:2], high[:2], size=(MISS_TRIES, 2))
+            cand = _push_from(start, rng, low, high)
+            dist = _segment_distance(cand[:, :2], cand[:, 2:], particles_xy)
+            out[i] = cand[int(np.argmax(dist >= MISS_CLEARANCE_M)) if (dist >= MISS_CLEARANCE_M).any() else int(np.argmax(dist))]
+        return out
+    if family == "inside":
+        start = particles_xy[rng.integers(0, len(particles_xy), size=count)]
+        return _push_from(np.clip(start, low[:2], high[:2]), rng, low, high)
+    if family == "sweep":
+        centre = particles_xy.mean(axis=0)
+        angle = rng.uniform(0.0, 2.0 * np.pi, size=count)
+        u = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        reach = float(np.linalg.norm(high[:2] - low[:2]))  # beyond the far side: clipped to it
+        start = np.clip(centre - reach * u, low[:2], high[:2])
+        end = np.clip(centre + reach * u, low[2:], high[2:])
+        return np.concatenate([start, end], axis=1)
+    raise ValueError(f"unknown out-of-distribution family {family!r}; known: {', '.join(FAMILIES)}")
+
+
+def _bootstrap_auroc(neg: np.ndarray, pos: np.ndarray, episode_of: np.ndarray, draws: int, rng: np.random.Generator) -> list[float]:
+    """95 % interval of auroc(neg, pos) resampling whole episodes (neg, pos, episode_of: (W,))."""
+    episodes = np.unique(episode_of)
+    members = [np.flatnonzero(episode_of == e) for e in episodes]
+    values = []
+    for _ in range(draws):
+        pick = np.concatenate([members[j] for j in rng.integers(0, len(episodes), size=len(episodes))])
+        values.append(auroc(neg[pick], pos[pick]))
+    return [float(np.quantile(values, 0.025)), float(np.quantile(values, 0.975))]
+
+
+@torch.no_grad()
+def rollout_novelty(
+    model: Any,
+    zh: torch.Tensor,
+    past: torch.Tensor,
+    recorded: torch.Tensor,
+    start_particles: np.ndarray,
+    episode_of: np.ndarray,
+    *,
+    families: tuple[str, ...] = FAMILIES,
+    seed: int = 0,
+    bootstrap: int = 1000,
+    chunked: Callable[[Callable[[slice], torch.Tensor], int], torch.Tensor],
+) -> dict[str, Any]:
+    """AUROC per family and step of the novelty of K-step rollouts; see the module docstring.
+
+    zh (W, H, N, D) history latents, past (W, H-1, A) normalised past actions, recorded
+    (W, K, A) normalised recorded actions of W windows; start_particles (W, P, 3) metres;
+    episode_of (W,) the episode of each window, for the intervals.
+    """
+    cfg = model.config
+    w, k, a = recorded.shape
+    f = cfg.frameskip
+    low = np.asarray(cfg.action_low, dtype=np.float64)
+    high = np.asarray(cfg.action_high, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+
+    def scores(actions: torch.Tensor) -> np.ndarray:  # (W, K, A) normalised -> (W, K)
+        z = chunked(lambda s: model.rollout(zh[s], actions[s], past[s]).float(), w)
+        return chunked(lambda s: model.novelty(z[s]).float(), w).numpy().astype(np.float64)
+
+    reference = scores(recorded)
+    report: dict[str, Any] = {"windows": int(w), "steps": int(k), "families": {}}
+    for family in families:
+        if family == "beyond":
+            actions = torch.as_tensor(ood_actions((w, k, a), 5.0, 10.0, rng), dtype=torch.float32)
+        else:
+            env = np.stack([family_actions(family, start_particles[i, :, :2], k * f, low, high, rng) for i in range(w)])
+            actions = model.normalize_actions(torch.as_tensor(env.reshape(w, k, f * 4), dtype=torch.float32))
+        ood = scores(actions)
+        per_step = [auroc(reference[:, j], ood[:, j]) for j in range(k)]
+        ci = [_bootstrap_auroc(reference[:, j], ood[:, j], episode_of, bootstrap, rng) for j in range(k)]
+        total = auroc(reference.sum(1), ood.sum(1))
+        report["families"][family] = {
+            "auroc": [float(v) for v in per_step],
+            "auroc_ci": ci,
+            "auroc_sum": float(total),
+            "auroc_sum_ci": _bootstrap_auroc(reference.sum(1), ood.sum(1), episode_of, bootstrap, rng),
+            "mean_score": [float(v) for v in ood.mean(0)],
+        }
+    report["recorded_mean_score"] = [float(v) for v in reference.mean(0)]
+    report["min_auroc"] = float(min(min(v["auroc"]) for v in report["families"].values())) if families else float("nan")
+    return report
