@@ -279,7 +279,8 @@ def test_bad_goal_options_are_clear_errors(heldout, tmp_path, capsys, args, mess
 
 
 def test_verdict_says_plainly_whether_mpc_beats_doing_nothing():
-    from sim_runner.bench import BenchReport, baseline_stats, cell_stats, verdict_lines
+    from sim_runner.bench import BenchReport, verdict_lines
+    from sim_runner.tables import baseline_stats, cell_stats
 
     initial = [0.010, 0.012, 0.014, 0.016]
     good = cell_stats("granular", 0.0, [0.004, 0.005, 0.006, 0.007], initial)
