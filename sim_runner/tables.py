@@ -14,42 +14,37 @@ import numpy as np
 from sim_runner.episode import CD_UNITS_PER_METRE, NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, GoalSource, PlannerSettings, cd_ratio
 
 
+@dataclass(kw_only=True)
+class CDStats:
+    """Chamfer distance statistics of a set of episodes, metres; ``ratio_*``: final / start CD."""
+
+    n: int
+    mean: float
+    std: float
+    ci_low: float
+    ci_high: float
+    initial_mean: float
+    ratio_n: int = 0
+    ratio_mean: float = math.nan
+    ratio_std: float = math.nan
+    ratio_ci_low: float = math.nan
+    ratio_ci_high: float = math.nan
+
+
 @dataclass
-class CellStats:
-    """Chamfer distance statistics of one (scene, w) cell, metres; ``ratio_*``: final / start CD."""
+class CellStats(CDStats):
+    """The statistics of one (scene, w) cell."""
 
     scene: str
     w: float
-    n: int
-    mean: float
-    std: float
-    ci_low: float
-    ci_high: float
-    initial_mean: float
-    ratio_n: int = 0
-    ratio_mean: float = math.nan
-    ratio_std: float = math.nan
-    ratio_ci_low: float = math.nan
-    ratio_ci_high: float = math.nan
 
 
 @dataclass
-class BaselineStats:
-    """The statistics of one baseline on one scene (as :class:`CellStats`, a method instead of w)."""
+class BaselineStats(CDStats):
+    """The statistics of one baseline on one scene (a method instead of w)."""
 
     method: str
     scene: str
-    n: int
-    mean: float
-    std: float
-    ci_low: float
-    ci_high: float
-    initial_mean: float
-    ratio_n: int = 0
-    ratio_mean: float = math.nan
-    ratio_std: float = math.nan
-    ratio_ci_low: float = math.nan
-    ratio_ci_high: float = math.nan
 
 
 # ---------------------------------------------------------------------- statistics
