@@ -11,7 +11,8 @@
                                              DEMO/bench/               (resumable)
 
 and prints the evaluation's summary, the benchmark's table, whether the planner beats doing
-nothing, and the paths of its figures. ``--goals teleport`` benchmarks on the paper's
+nothing, the paths of its figures and of the results page (DEMO/bench/report/index.html,
+``wmvae report``). ``--goals teleport`` benchmarks on the paper's
 teleported goals instead. The encoder is the official
 DINOv2 ViT-S/14 when its weights are on this machine (the torch hub cache, or
 ``--encoder-weights PATH``); otherwise a seeded random-init encoder, which every table
@@ -275,11 +276,15 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
         )
         report = run_bench(bench)
         seconds["bench"] = time.perf_counter() - t2
+    from sim_runner.report_page import write_page
+
+    page = write_page(bench_dir, list(runs.values()))
     seconds["total"] = time.perf_counter() - t0
     print_report(report)
     print("stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
     for scene in cfg.scenes:
         print(f"  data     {data[scene]}\n  held-out {heldout[scene]}\n  run      {runs[scene]}")
+    print(f"results page (offline HTML): {page}")
     return DemoReport(data, runs, bench_dir, weights, seconds)
 
 

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("wmvae.evaluation.cli", "the world model's health check on held-out episodes: skill per horizon, action ranks"),
     "serve": ("server.cli", "serve /plan, /rollout and /novelty over HTTP and gRPC"),
     "bench": ("sim_runner.bench", "run MPC episodes against a server for every (scene, w): the paper's tables"),
+    "report": ("sim_runner.report_page", "one offline HTML page of a benchmark: tables, paired statistics, plots, episodes, models"),
     "demo": ("sim_runner.demo", "the main job end to end, offline: collect, train, serve, benchmark"),
     "quickstart": ("sim_runner.quickstart", "build an untrained world model, encode an image, roll out random actions"),
 }
