@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import importlib.util
 import json
 import logging
 import math
@@ -109,6 +110,7 @@ class BenchConfig:
     scene_kwargs: tuple[tuple[str, Any], ...] = ()
     figures: bool = True
     gif: bool = False
+    video: bool = False
     timeout_s: float = 600.0
     retries: int = 5
     wait_s: float = 0.0
@@ -259,10 +261,12 @@ class ResultsWriter:
 
 
 # ---------------------------------------------------------------------- running
-def _isolated_episode(url: str, client_kwargs: dict, spec: EpisodeSpec, out: str, figures: bool, gif: bool, label: str) -> dict:
+def _isolated_episode(
+    url: str, client_kwargs: dict, spec: EpisodeSpec, out: str, figures: bool, gif: bool, video: bool, label: str
+) -> dict:
     """Run one episode in this (fresh) process: for scenes that replay exactly only there."""
     with client.connect(url, **client_kwargs) as planner:
-        return run_episode(planner, spec, out_dir=Path(out), figures=figures, gif=gif, encoder_label=label).to_dict()
+        return run_episode(planner, spec, out_dir=Path(out), figures=figures, gif=gif, video=video, encoder_label=label).to_dict()
 
 
 def _isolated_baseline(spec: BaselineSpec) -> dict:
@@ -390,9 +394,9 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
             if _needs_fresh_process(spec.scene):
                 ctx = multiprocessing.get_context("spawn")
                 with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                    record = pool.submit(_isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out), cfg.figures, cfg.gif, label).result()
+                    record = pool.submit(_isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out), cfg.figures, cfg.gif, cfg.video, label).result()
             else:
-                record = run_episode(planner, spec, out_dir=cfg.out, figures=cfg.figures, gif=cfg.gif, encoder_label=label).to_dict()
+                record = run_episode(planner, spec, out_dir=cfg.out, figures=cfg.figures, gif=cfg.gif, video=cfg.video, encoder_label=label).to_dict()
             writer.append(record)
             with lock:
                 progress["n"] += 1
@@ -613,6 +617,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-figures", action="store_true", help="skip the per-episode strips (saves one rollout call per plan)")
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF per episode")
+    parser.add_argument("--video", action="store_true", help="also write a WebM video per episode (needs the video extra: opencv-python-headless)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds one request may take (default 600)")
     parser.add_argument("--retries", type=int, default=5, help="attempts per request on 429 / 503 / connection failures (default 5)")
     parser.add_argument("--wait", type=float, default=0.0, help="seconds to wait for a starting server to become ready (default 0: fail at once)")
@@ -639,6 +644,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.clients < 1:
         raise ValueError(f"--clients must be >= 1, got {args.clients}")
+    if args.video and importlib.util.find_spec("cv2") is None:
+        raise ValueError('--video needs opencv-python-headless: pip install -e ".[video]"')
     try:
         parse_options(args.planner, dict(args.planner_option))
     except ValueError as exc:
@@ -655,7 +662,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig(
         server=args.server, out=args.out, scenes=tuple(args.scenes), weights=tuple(args.weights), episodes=args.episodes,
         seed=args.seed, clients=args.clients, settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
-        gif=args.gif, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
+        gif=args.gif, video=args.video, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
         goals=args.goals, goal_data=tuple(args.goal_data), goal_steps=args.goal_steps, baselines=args.baselines,
     )
 

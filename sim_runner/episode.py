@@ -387,6 +387,7 @@ def run_episode(
     out_dir: Path | None = None,
     figures: bool = True,
     gif: bool = False,
+    video: bool = False,
     encoder_label: str = "",
     scene: Any = None,
 ) -> EpisodeResult:
@@ -470,7 +471,7 @@ def run_episode(
         )
         if out_dir is not None:
             t2 = time.perf_counter()
-            _save(planner, result, frames, plan_starts, goal.image, Path(out_dir), figures=figures, gif=gif, model=model)
+            _save(planner, result, frames, plan_starts, goal.image, Path(out_dir), figures=figures, gif=gif, model=model, video=video)
             timings.figure_s = time.perf_counter() - t2
         result.finished_at = time.time()
         if out_dir is not None:
@@ -503,6 +504,7 @@ def _save(
     figures: bool,
     gif: bool,
     model: str,
+    video: bool = False,
 ) -> None:
     # Paths in the record are relative to out_dir, so that a results folder can be moved.
     rel = Path("episodes") / episode_stem(result.spec)
@@ -511,7 +513,7 @@ def _save(
     result.files["json"] = str(rel.with_suffix(".json"))
     if not figures:
         return
-    from sim_runner.figures import episode_gif, episode_strip
+    from sim_runner.figures import episode_gif, episode_strip, episode_video
 
     # Fig. 6's bottom row: what the model predicted for the executed actions, each plan's
     # prediction starting from the observation that plan was made from.
@@ -536,6 +538,9 @@ def _save(
     if gif:
         episode_gif(frames, predicted, goal_image, stem.with_suffix(".gif"))
         result.files["gif"] = str(rel.with_suffix(".gif"))
+    if video:
+        episode_video(frames, predicted, goal_image, stem.with_suffix(".webm"))
+        result.files["video"] = str(rel.with_suffix(".webm"))
 
 
 # ---------------------------------------------------------------------- baselines

@@ -67,10 +67,10 @@ def episode_strip(
     return canvas
 
 
-def episode_gif(
-    true_frames: Sequence[np.ndarray], predicted_frames: Sequence[np.ndarray | None], goal: np.ndarray, path: Path, *, tile: int = TILE, ms: int = 600
-) -> Path:
-    """An animation: each frame shows the true state, the prediction and the goal side by side."""
+def _side_by_side(
+    true_frames: Sequence[np.ndarray], predicted_frames: Sequence[np.ndarray | None], goal: np.ndarray, tile: int
+) -> list[Image.Image]:
+    """One canvas per step: the true state, the prediction and the goal side by side."""
     frames = []
     for t in range(len(true_frames)):
         canvas = Image.new("RGB", (3 * tile + 4 * PAD, tile + 2 * PAD + LABEL_H), BACKGROUND)
@@ -81,7 +81,46 @@ def episode_gif(
             canvas.paste(_tile(image, tile), (x, PAD))
             draw.text((x + 2, tile + PAD + 1), f"{name} t={t}" if c < 2 else name, fill=(0, 0, 0))
         frames.append(canvas)
+    return frames
+
+
+def episode_gif(
+    true_frames: Sequence[np.ndarray], predicted_frames: Sequence[np.ndarray | None], goal: np.ndarray, path: Path, *, tile: int = TILE, ms: int = 600
+) -> Path:
+    """An animation: each frame shows the true state, the prediction and the goal side by side."""
+    frames = _side_by_side(true_frames, predicted_frames, goal, tile)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms, loop=0)
+    return path
+
+
+VIDEO_FPS = 10
+VIDEO_HOLD_S = 0.6
+"""Seconds each step is shown (the GIF's 600 ms)."""
+
+
+def episode_video(
+    true_frames: Sequence[np.ndarray], predicted_frames: Sequence[np.ndarray | None], goal: np.ndarray, path: Path, *, tile: int = TILE
+) -> Path:
+    """The GIF's side-by-side frames as a WebM (VP9) video, which browsers play; needs
+    opencv-python-headless (``pip install -e ".[video]"``). Its pip wheels cannot encode
+    H.264, so MP4 / H.264 is out; VP9 in WebM is what they can write and Chromium plays."""
+    try:
+        import cv2
+    except ImportError:
+        raise RuntimeError('episode videos need opencv-python-headless: pip install -e ".[video]"') from None
+    frames = _side_by_side(true_frames, predicted_frames, goal, tile)
+    width, height = frames[0].size
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP90"), VIDEO_FPS, (width, height))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV cannot write a VP9 WebM video to {path}")
+    try:
+        hold = max(1, round(VIDEO_FPS * VIDEO_HOLD_S))
+        for frame in frames:
+            bgr = np.asarray(frame)[:, :, ::-1]  # OpenCV's channel order
+            for _ in range(hold):
+                writer.write(np.ascontiguousarray(bgr))
+    finally:
+        writer.release()
     return path
 
 

@@ -7,14 +7,14 @@ The page holds, from what ``wmvae bench`` wrote into BENCH_DIR: Tables I and III
 timing (``table.md``); the paired statistics (each w > 0 against w = 0 on the same episodes,
 and MPC against no action: the mean paired difference of final / start CD with its 95 %
 t-interval and the Wilcoxon signed-rank p-value); the CD-against-w plots; every episode's
-strip (Fig. 6) and, where the bench ran with ``--gif``, its animation (true frames, decoded
-predictions, goal). For each ``--eval RUN_DIR``: the training curves, the validation rollout,
+strip (Fig. 6) and, where the bench ran with ``--video`` (or ``--gif``), its video (true
+frames, decoded predictions, goal). For each ``--eval RUN_DIR``: the training curves, the validation rollout,
 the novelty histograms, and the ``wmvae eval`` reports found in the run (skill per horizon,
 novelty AUROC, strips). The encoders' weights source heads the page, as it heads the tables.
 
 Assets are copied into OUT/assets/; the page loads nothing from the network. A small inline
-script marks, once the page has loaded, whether every image did (``data-images-ok``), for
-the headless-browser test.
+script marks, once the page has loaded, whether every image and video did
+(``data-images-ok``), for the headless-browser test.
 """
 
 from __future__ import annotations
@@ -221,8 +221,14 @@ def _episodes_html(bench: Path, assets: _Assets) -> str:
     for png in strips:
         label = f"{png.parent.parent.name} {png.parent.name} {png.stem}"
         parts.append(_figure(assets.add(png, "episode"), label))
-        gif = png.with_suffix(".gif")
-        if gif.is_file():
+        gif, video = png.with_suffix(".gif"), png.with_suffix(".webm")
+        if video.is_file():
+            src = html.escape(assets.add(video, "episode"))
+            parts.append(
+                f'<figure><video src="{src}" controls muted loop preload="auto"></video>'
+                f"<figcaption>{html.escape(label)}: video (true frames | decoded predictions | goal)</figcaption></figure>"
+            )
+        elif gif.is_file():
             parts.append(_figure(assets.add(gif, "episode"), f"{label}: animation (true frames | decoded predictions | goal)"))
     return "\n".join(parts)
 
@@ -241,9 +247,18 @@ figcaption { font-size: 0.8rem; color: #555; }
 CHECK_SCRIPT = """
 window.addEventListener("load", function () {
   var imgs = Array.prototype.slice.call(document.images);
-  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
-  document.body.setAttribute("data-images", String(imgs.length));
-  document.body.setAttribute("data-images-ok", bad.length === 0 ? "yes" : "no: " + bad.map(function (i) { return i.getAttribute("src"); }).join(","));
+  var vids = Array.prototype.slice.call(document.getElementsByTagName("video"));
+  var tries = 0;
+  function check() {
+    var pending = vids.filter(function (v) { return v.readyState < 1 && !v.error; });
+    if (pending.length && tries++ < 50) { setTimeout(check, 100); return; }
+    var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).map(function (i) { return i.getAttribute("src"); })
+      .concat(vids.filter(function (v) { return v.readyState < 1 || v.error || !(v.duration > 0); }).map(function (v) { return v.getAttribute("src"); }));
+    document.body.setAttribute("data-images", String(imgs.length));
+    document.body.setAttribute("data-videos", String(vids.length));
+    document.body.setAttribute("data-images-ok", bad.length === 0 ? "yes" : "no: " + bad.join(","));
+  }
+  check();
 });
 """
 

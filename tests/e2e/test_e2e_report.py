@@ -21,7 +21,7 @@ def page(live_server, tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     bench = root / "bench"
     args = ["bench", "--server", live_server["http"], "--scenes", "granular", "--weights", "0,0.25", "--episodes", "2",
-            "--seed", "1", "--out", str(bench), "--gif", *TINY, *SCENE]
+            "--seed", "1", "--out", str(bench), "--video", *TINY, *SCENE]
     assert main(args) == 0
     assert main(["report", str(bench), "--eval", live_server["checkpoint"], "--out", str(root / "page")]) == 0
     return bench, root / "page"
@@ -33,7 +33,7 @@ def test_the_page_holds_tables_paired_statistics_plots_and_episodes(page):
     assert "RANDOM-INIT" in text and "Table III" in text and "<table>" in text
     assert "w = 0.25 - w = 0" in text and "MPC w = 0 - no action" in text and "Wilcoxon" in text
     assets = sorted(p.name for p in (out / "assets").iterdir())
-    assert sum(a.endswith(".gif") for a in assets) == 4 and sum("episode" in a and a.endswith(".png") for a in assets) == 4
+    assert sum(a.endswith(".webm") for a in assets) == 4 and sum("episode" in a and a.endswith(".png") for a in assets) == 4
     assert any(a.startswith("plot_cd_vs_w") for a in assets)
     assert "http://" not in text and "https://" not in text  # nothing from the network
     for src in __import__("re").findall(r'src="([^"]+)"', text):
@@ -68,7 +68,7 @@ def test_every_image_loads_in_headless_chromium(page, tmp_path):
            "--virtual-time-budget=5000", "--enable-logging=stderr", "--v=0"]
     url = (out / "index.html").as_uri()
     dom = subprocess.run([*cmd, "--dump-dom", url], capture_output=True, text=True, timeout=120)
-    assert 'data-images-ok="yes"' in dom.stdout, dom.stdout[-2000:]
+    assert 'data-images-ok="yes"' in dom.stdout and 'data-videos="4"' in dom.stdout, dom.stdout[-2000:]
     assert "Uncaught" not in dom.stderr and "CONSOLE" not in dom.stderr.replace("CONSOLE(0)", ""), dom.stderr[-2000:]
     shot = tmp_path / "page.png"
     subprocess.run([*cmd, "--window-size=1280,2400", f"--screenshot={shot}", url], capture_output=True, timeout=120)
