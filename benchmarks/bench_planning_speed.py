@@ -240,6 +240,8 @@ def run_mpc(args: argparse.Namespace) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--matmul-size", type=int, default=4096,
+                        help="n of the reference n^3 matmuls (bf16 without AMX / AVX512-BF16 is emulated: slow at 4096)")
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--topk", type=int, default=8)
     parser.add_argument("--horizon", type=int, default=5)
@@ -290,9 +292,10 @@ def main() -> None:
         f"MLP {model.config.predictor.mlp_dim}, token dim {model.transition.token_dim}, N={n}, D={d}, H={model.history}; "
         f"samples {args.samples}, top-k {args.topk}, horizon {args.horizon}, iterations {args.iterations}"
     )
-    mm = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
+    n_mm = args.matmul_size
+    mm = {"float32": matmul_gflops(torch.float32, n=n_mm), "bfloat16": matmul_gflops(torch.bfloat16, n=n_mm)}
     out["matmul_gflops"] = mm
-    print(f"matmul 4096^3: float32 {mm['float32']:.0f} GFLOP/s, bfloat16 {mm['bfloat16']:.0f} GFLOP/s")
+    print(f"matmul {n_mm}^3: float32 {mm['float32']:.0f} GFLOP/s, bfloat16 {mm['bfloat16']:.0f} GFLOP/s")
 
     # --- 2. levers, one CEM iteration of one problem each -------------------------------------
     one = make_problems(model, 1, args, 1)

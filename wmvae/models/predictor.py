@@ -243,13 +243,20 @@ def sliding_rollout(
     return torch.stack(predictions, dim=1)
 
 
-def fused_linear_available(device: torch.device | str) -> bool:
-    """True where oneDNN's fused linear (bias + GELU / residual add in the matmul) runs: CPU builds with mkldnn."""
-    return (
+def fused_linear_available(device: torch.device | str, dtype: torch.dtype = torch.float32) -> bool:
+    """True where oneDNN's fused linear (bias + GELU / residual add in the matmul) runs in
+    ``dtype``: CPU builds with mkldnn, and for bfloat16 a CPU whose oneDNN has bf16 kernels
+    (AVX512-BF16 / AMX; without them the fused bf16 primitive cannot be created)."""
+    if not (
         torch.device(device).type == "cpu"
         and torch.backends.mkldnn.is_available()
         and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-    )
+    ):
+        return False
+    if dtype == torch.bfloat16:
+        probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        return bool(probe()) if probe is not None else False
+    return True
 
 
 PAD_MULTIPLE = 32
@@ -298,7 +305,8 @@ class InferencePredictor:
         self.num_patches, self.latent_dim, self.token_dim = model.num_patches, model.latent_dim, model.token_dim
         self.heads = model.cfg.heads
         device = model.pos_embedding.device
-        self.fused = fused_linear_available(device) if fused is None else bool(fused and fused_linear_available(device))
+        available = fused_linear_available(device, dtype)
+        self.fused = available if fused is None else bool(fused and available)
         dim = self.token_dim
         self.width = padded_width(dim) if (self.fused if pad is None else pad) else dim
         """P, the width of the residual stream (token_dim, or padded)."""
