@@ -24,7 +24,7 @@ def test_three_ids_are_registered():
     assert gymnasium.registry["wmvae/Granular-v0"].max_episode_steps == 20
 
 
-@pytest.mark.parametrize("scene, params", [("granular", SMALL), ("rope", {"image_size": 48}), ("cloth", {"image_size": 48})])
+@pytest.mark.parametrize("scene, params", [("granular", SMALL), ("rope", {"image_size": 48}), ("cloth", {"image_size": 32, "settle_steps": 40, "grid": 8})])
 def test_gymnasiums_checker_passes(scene, params):
     env = SceneEnv(scene, render_mode="rgb_array", **params)
     try:
@@ -34,7 +34,7 @@ def test_gymnasiums_checker_passes(scene, params):
 
 
 def test_made_by_id_with_scene_options():
-    env = gymnasium.make("wmvae/Cloth-v0", image_size=48)
+    env = gymnasium.make("wmvae/Cloth-v0", image_size=32, settle_steps=40, grid=8)
     try:
         obs, info = env.reset(seed=0)
         assert env.observation_space.contains(obs) and info["cd"] >= 0
