@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_runner.tables import mean_ci
+
 PAGE = "index.html"
 ASSETS = "assets"
 RUN_FIGURES = ("curves.png", "val_rollout.png", "novelty_hist.png")
@@ -80,17 +82,6 @@ def markdown_to_html(text: str) -> str:
     return "\n".join(out)
 
 
-def _t_interval(values: np.ndarray) -> tuple[float, float, float]:
-    from scipy import stats
-
-    n = len(values)
-    mean = float(values.mean())
-    if n < 2:
-        return mean, math.nan, math.nan
-    half = float(stats.t.ppf(0.975, n - 1) * values.std(ddof=1) / math.sqrt(n))
-    return mean, mean - half, mean + half
-
-
 def paired_statistics(records: list[dict]) -> list[dict[str, Any]]:
     """Per scene: each w > 0 against w = 0, and each w against no action, on the episodes both have.
 
@@ -114,7 +105,7 @@ def paired_statistics(records: list[dict]) -> list[dict[str, Any]]:
         common = sorted(set(a) & set(b))
         diff = np.array([a[e] - b[e] for e in common], dtype=np.float64)
         diff = diff[np.isfinite(diff)]
-        mean, lo, hi = _t_interval(diff) if len(diff) else (math.nan, math.nan, math.nan)
+        _, mean, _, lo, hi = mean_ci(diff)
         p = math.nan
         if len(diff) >= 2 and np.any(diff != 0):
             p = float(stats.wilcoxon(diff).pvalue)
