@@ -77,9 +77,9 @@ class SceneEnv(gymnasium.Env):
         self._image = image
         return {"image": image, "particles": np.asarray(particles, dtype=np.float32)}
 
-    def _info(self, particles: np.ndarray, **extra: Any) -> dict[str, Any]:
+    def _info(self, particles: np.ndarray, cd: float | None = None, **extra: Any) -> dict[str, Any]:
         assert self.goal is not None
-        cd = float(chamfer_distance(particles, self.goal.particles))
+        cd = float(chamfer_distance(particles, self.goal.particles)) if cd is None else float(cd)
         # Copies: gymnasium's users keep the info dicts they are given.
         return {"cd": cd, "goal_image": self.goal.image.copy(), "goal_particles": self.goal.particles.copy(), **extra}
 
@@ -115,9 +115,9 @@ class SceneEnv(gymnasium.Env):
     def step(self, action: Any) -> tuple[dict, float, bool, bool, dict]:
         if self.goal is None:
             raise RuntimeError("call reset() before step()")
-        image, _, _, _, info = self.scene.step(action)
+        image, reward, _, _, info = self.scene.step(action)  # the scene's reward: -CD to the goal set at reset
         particles = info["particles"]
-        out = self._info(particles, clipped=bool(info["clipped"]), action=info["action"])
+        out = self._info(particles, cd=-reward, clipped=bool(info["clipped"]), action=info["action"])
         return self._obs(image, particles), -out["cd"], out["cd"] < self.success_cd, False, out
 
     def render(self) -> np.ndarray | None:
