@@ -31,7 +31,7 @@ import numpy as np
 
 from sim_runner.goals import recorded_scene_config
 from sim_runner.scenes import Scene, make_scene
-from wmvae.data import DatasetError, DatasetSpec, DatasetWriter, open_dataset
+from wmvae.data import DatasetError, DatasetSpec, open_dataset, write_data_set
 
 CHECK_EPISODES = 4
 """Recorded episodes whose every frame is re-rendered from its particles before writing."""
@@ -66,8 +66,6 @@ def rerender_error(scene: Scene, images: np.ndarray, particles: np.ndarray) -> f
 
 def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True) -> Path:
     """Write ``out``: the episodes of ``src_path`` and their mirror images; see the module docstring."""
-    from tqdm import tqdm
-
     src = open_dataset(src_path)
     try:
         if "augment" in src.params:
@@ -116,27 +114,16 @@ def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True
                 seeds=[int(s) for s in src.seeds] * 2,
                 params=params,
             )
-            writer = DatasetWriter(out, spec)
-            try:
-                if writer.finished:
-                    print(f"{out} is already complete ({2 * e} episodes); nothing to do", file=sys.stderr)
-                    return writer.path
-                pending = writer.pending
-                bar = tqdm(total=2 * e, initial=2 * e - len(pending), unit="episode", disable=not progress, file=sys.stderr)
-                for index in pending:
-                    source = index % e
-                    actions, particles = np.asarray(src.actions[source]), np.asarray(src.particles[source])
-                    if index < e:
-                        images = src.episode_images(source)
-                    else:
-                        actions, particles = mirror_episode(actions, particles, x0)
-                        images = rerender(scene, particles)
-                    writer.write_episode(index, images, actions, particles, seed=int(src.seeds[source]))
-                    bar.update(1)
-                bar.close()
-                return writer.finalize()
-            finally:
-                writer.close()
+
+            def episode(index: int) -> tuple:
+                source = index % e
+                actions, particles = np.asarray(src.actions[source]), np.asarray(src.particles[source])
+                if index < e:
+                    return src.episode_images(source), actions, particles, int(src.seeds[source])
+                actions, particles = mirror_episode(actions, particles, x0)
+                return rerender(scene, particles), actions, particles, int(src.seeds[source])
+
+            return write_data_set(out, spec, episode, progress=progress)
         finally:
             scene.close()
     finally:

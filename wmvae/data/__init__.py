@@ -9,6 +9,7 @@ from wmvae.data.dataset import (
     DatasetSpec,
     DatasetWriter,
     open_dataset,
+    write_data_set,
 )
 
 __all__ = [
@@ -20,4 +21,5 @@ __all__ = [
     "DatasetSpec",
     "DatasetWriter",
     "open_dataset",
+    "write_data_set",
 ]

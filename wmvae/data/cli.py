@@ -1,7 +1,9 @@
-"""The ``data`` subcommand: ``data info FILE.h5`` prints and validates a data set.
+"""The ``data`` subcommand: ``data info FILE.h5`` prints and validates a data set;
+``data merge A.h5 B.h5 ... --out C.h5`` concatenates collections of one scene.
 
-Exit status 0 when the file is a complete, valid data set; 1 (with the reason on stderr)
-when it is missing, incomplete, truncated or malformed.
+``info`` exits 0 when the file is a complete, valid data set; 1 (with the reason on stderr)
+when it is missing, incomplete, truncated or malformed. ``merge`` exits 1 with the reason when
+a source is unreadable or does not match the others (see :mod:`wmvae.data.merge`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     info.add_argument("file", help="the HDF5 data set")
     info.add_argument("--no-hash", action="store_true", help="skip the content hash (and the full read it needs)")
     info.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    merge = sub.add_parser("merge", help="one data set from several collections of the same scene (resumable)")
+    merge.add_argument("files", nargs="+", help="the HDF5 data sets, in the order their episodes are copied")
+    merge.add_argument("--out", required=True, help="the merged data set to write")
+    merge.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -78,6 +84,19 @@ def _info(args: argparse.Namespace) -> int:
     return 0 if not problems else 1
 
 
+def _merge(args: argparse.Namespace) -> int:
+    from wmvae.data.merge import merge_data_sets
+
+    try:
+        path = merge_data_sets(args.files, args.out, progress=not args.no_progress)
+    except (DatasetError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    with open_dataset(path) as ds:
+        print(f"{path}: {ds.num_episodes} episodes x {ds.num_frames} frames from {len(args.files)} data sets")
+    return 0
+
+
 def _fmt(values: list) -> str:
     return "[" + ", ".join(f"{v:+.3f}" for v in values) + "]"
 
@@ -86,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``data``; returns the exit status."""
     if args.data_command == "info":
         return _info(args)
+    if args.data_command == "merge":
+        return _merge(args)
     raise ValueError(f"unknown data action {args.data_command!r}")
 
 

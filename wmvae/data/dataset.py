@@ -32,9 +32,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import h5py
 import numpy as np
@@ -257,6 +258,32 @@ class DatasetWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+EpisodeSource = Callable[[int], "tuple[np.ndarray, np.ndarray, np.ndarray, int]"]
+"""Episode index -> (images (T, H, W, 3), actions (T-1, 4), particles (T, P, 3), reset seed)."""
+
+
+def write_data_set(path: str | os.PathLike, spec: DatasetSpec, episode: EpisodeSource, progress: bool = True) -> Path:
+    """Write (or resume, or confirm) the data set ``spec`` at ``path``, one ``episode(i)`` per
+    pending index, in one process; returns the final path."""
+    from tqdm import tqdm
+
+    writer = DatasetWriter(path, spec)
+    try:
+        if writer.finished:
+            print(f"{path} is already complete ({spec.episodes} episodes); nothing to do", file=sys.stderr)
+            return writer.path
+        pending = writer.pending
+        bar = tqdm(total=spec.episodes, initial=spec.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
+        for index in pending:
+            images, actions, particles, seed = episode(index)
+            writer.write_episode(index, images, actions, particles, seed=seed)
+            bar.update(1)
+        bar.close()
+        return writer.finalize()
+    finally:
+        writer.close()
 
 
 class Dataset:
