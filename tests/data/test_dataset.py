@@ -253,3 +253,9 @@ def test_partial_held_by_another_writer_is_not_touched(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_writer_creates_the_output_folder(tmp_path):
+    path = write_all(tmp_path / "new" / "folder" / "d.h5")
+    with open_dataset(path) as ds:
+        assert ds.num_episodes == E

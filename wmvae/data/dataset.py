@@ -139,6 +139,7 @@ class DatasetWriter:
         s = self.spec
         h, w = s.image_size
         e, t, p = s.episodes, s.frames, s.num_particles
+        self.partial.parent.mkdir(parents=True, exist_ok=True)  # `--out data/x.h5` on a fresh checkout
         f = h5py.File(self.partial, "w")
         opts = {"compression": compression}
         if compression == "gzip":
