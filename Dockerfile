@@ -6,12 +6,24 @@
 # CUDA: --build-arg BASE_IMAGE=nvidia/cuda:12.4.1-runtime-ubuntu22.04 \
 #       --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu124
 # (a base image without Python gets python3 from apt below). See server/README.md.
+#
+# Behind a private package index (or offline, from a wheel folder): pass pip's own settings as
+# build args, --build-arg PIP_INDEX_URL=... / PIP_EXTRA_INDEX_URL / PIP_FIND_LINKS / PIP_CERT /
+# PIP_CONSTRAINT, and --build-arg TORCH_INDEX= (empty) to take torch from those indexes too.
+# scripts/check_image.sh does this from the build machine's pip configuration.
 
 ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE}
 
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# pip reads these from the environment of each RUN; unset unless given (build args only, not
+# kept in the image).
+ARG PIP_INDEX_URL
+ARG PIP_EXTRA_INDEX_URL
+ARG PIP_FIND_LINKS
+ARG PIP_CERT
+ARG PIP_CONSTRAINT
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -29,7 +41,8 @@ RUN if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensure
 
 # torch first, from the chosen index, so that the project's loose torch>=2.3 does not pull
 # another build; its own layer, so that code changes do not reinstall it.
-RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"
+RUN if [ -n "${TORCH_INDEX}" ]; then pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"; \
+    else pip install "torch==${TORCH_VERSION}"; fi
 
 WORKDIR /app
 COPY pyproject.toml README.md ./

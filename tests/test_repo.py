@@ -41,3 +41,15 @@ def test_core_package_imports_no_other_project_package():
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             bad += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n.split(".")[0] in ("sim_runner", "server", "client")]
     assert not bad, bad
+
+
+def test_image_check_script_passes_only_build_args_the_dockerfile_declares():
+    """scripts/check_image.sh builds the image with pip's settings as build args (a documented
+    command, not a CI step): each must be an ARG of the Dockerfile, and the script must parse."""
+    script = ROOT / "scripts" / "check_image.sh"
+    assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    declared = set(re.findall(r"^ARG (\w+)", dockerfile, re.M))
+    text = script.read_text()
+    passed = {"BASE_IMAGE", "TORCH_INDEX"} | {f"PIP_{n.upper().replace('-', '_')}" for n in re.search(r"for name in ([a-z -]+); do", text).group(1).split()}
+    assert passed <= declared, f"passed but not declared in the Dockerfile: {sorted(passed - declared)}"
