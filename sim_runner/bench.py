@@ -610,6 +610,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=d.iterations, help=f"CEM iterations per plan (default {d.iterations})")
     parser.add_argument("--actions-per-plan", type=int, default=d.actions_per_plan, help=f"actions executed per plan before re-planning (default {d.actions_per_plan})")
     parser.add_argument("--budget", type=int, default=d.budget, help=f"actions per episode (default {d.budget})")
+    parser.add_argument("--shrink-horizon", action="store_true",
+                        help="plan only as far as the budget left (horizon min(--horizon, actions left)); default: fixed, as DINO-WM")
     parser.add_argument("--image-size", type=int, default=None, help="render the scenes at this size (default: the scene's; match the training data)")
     parser.add_argument(
         "--scene-param", type=_param, action="append", default=[], metavar="KEY=VALUE",
@@ -652,7 +654,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
     settings = PlannerSettings(
         horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
-        actions_per_plan=args.actions_per_plan, budget=args.budget, planner=args.planner,
+        actions_per_plan=args.actions_per_plan, budget=args.budget, planner=args.planner, shrink_horizon=args.shrink_horizon,
         planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
     )
     params = dict(args.scene_param)

@@ -67,24 +67,32 @@ class PlannerSettings:
     """The server's planner: 'cem', 'icem', 'mppi' or 'gd' (wmvae.planning.PLANNERS)."""
     planner_options: tuple[tuple[str, float], ...] = ()
     """That planner's own settings, as sorted (name, value) pairs so that the settings hash."""
+    shrink_horizon: bool = False
+    """Plan only as far as the budget left: horizon min(horizon, budget - executed). With a
+    fixed horizon (DINO-WM) the last plans aim at a goal they have no actions left to reach."""
 
     @property
     def key_payload(self) -> dict[str, Any]:
-        """The settings that decide the results; CEM without options keys as before planners were selectable."""
+        """The settings that decide the results; CEM without options, and a fixed horizon, key as
+        before planners and horizon modes were selectable."""
         out = asdict(self)
         if self.planner == "cem" and not self.planner_options:
             del out["planner"], out["planner_options"]
         else:
             out["planner_options"] = [list(kv) for kv in self.planner_options]
+        if not self.shrink_horizon:
+            del out["shrink_horizon"]
         return out
+
+    def horizon_at(self, executed: int) -> int:
+        """The horizon of the plan made after ``executed`` actions (model steps) of the budget."""
+        return min(self.horizon, self.budget - executed) if self.shrink_horizon else self.horizon
 
     def describe(self) -> str:
         """One line for tables: the planner, its budget and options."""
         options = "".join(f", {k} {v:g}" for k, v in self.planner_options)
-        return (
-            f"{self.planner.upper()}: horizon {self.horizon}, {self.samples} samples, top-{self.topk}, "
-            f"{self.iterations} iterations{options}"
-        )
+        horizon = f"horizon {self.horizon}" + (" (shrinking to the budget left)" if self.shrink_horizon else "")
+        return f"{self.planner.upper()}: {horizon}, {self.samples} samples, top-{self.topk}, {self.iterations} iterations{options}"
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):
@@ -424,10 +432,11 @@ def run_episode(
         warm: np.ndarray | None = None
         while len(cds) < s.budget:
             k = min(s.actions_per_plan, s.budget - len(cds))
+            horizon = s.horizon_at(len(cds))
             plan_seed = (plan_seed0 + len(plans)) % (2**31)
             plan = planner.plan(
-                obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=s.horizon, samples=s.samples,
-                topk=s.topk, iterations=s.iterations, seed=plan_seed, warm_start=warm,
+                obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=horizon, samples=s.samples,
+                topk=s.topk, iterations=s.iterations, seed=plan_seed, warm_start=None if warm is None else warm[:horizon],
                 planner=s.planner, planner_options=dict(s.planner_options) or None,
             )
             timings.plan_round_trip_s += plan.timings.round_trip_s

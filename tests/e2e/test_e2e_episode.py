@@ -89,3 +89,19 @@ def test_each_plan_is_warm_started_from_the_previous_plans_remainder(fast_scene)
     assert [p.executed for p in result.plans] == [2, 1] and len(result.actions) == 3
     assert all(c.novelty_weight == 0.5 and c.horizon == 4 for c in planner.calls)
     assert result.timings.transport_s == pytest.approx(2 * 0.005)
+
+
+def test_a_shrinking_horizon_plans_only_as_far_as_the_budget_left(fast_scene):
+    planner = RecordingPlanner()
+    settings = PlannerSettings(horizon=3, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=3, shrink_horizon=True)
+    result = run_episode(planner, EpisodeSpec("granular", 0.0, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
+    assert [c.horizon for c in planner.calls] == [3, 2, 1]
+    # Each warm start is the previous plan's remainder, cut to the new horizon.
+    assert planner.calls[0].warm_start is None
+    for i in (1, 2):
+        np.testing.assert_allclose(planner.calls[i].warm_start, np.asarray(result.plans[i - 1].actions, np.float32)[1:][: 3 - i])
+    assert len(result.actions) == 3
+    # The fixed horizon (DINO-WM) keys as it did before the option existed; the shrinking one apart.
+    fixed = PlannerSettings(horizon=3, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=3)
+    assert "shrink_horizon" not in fixed.key_payload and settings.key_payload["shrink_horizon"] is True
+    assert "shrinking" in settings.describe() and "shrinking" not in fixed.describe()
