@@ -171,5 +171,5 @@ def load_checkpoint(
     for part in parts:
         _load_part(model, run_dir, part)
     if model.encoder_random_init:
-        log.warning("checkpoint %s uses a RANDOM-INIT encoder (%s), not pretrained DINOv2", run_dir, config.encoder_weights_source)
+        log.warning("checkpoint %s uses a RANDOM-INIT encoder (%s), not a pretrained %s", run_dir, config.encoder_weights_source, config.encoder.name)
     return model.to(device or "cpu").eval()

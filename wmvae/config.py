@@ -29,13 +29,17 @@ def doc(help_text: str, default: Any = dataclasses.MISSING, **kwargs: Any) -> An
 class EncoderConfig:
     """The frozen image encoder (DINOv2 ViT family)."""
 
-    name: str = doc("encoder architecture: dinov2_vit{s,b,l,g}14[_reg4], or dinov2_tiny for tests", "dinov2_vits14")
+    name: str = doc(
+        "encoder architecture: dinov2_vit{s,b,l,g}14[_reg4], dinov2_tiny for tests, or resnet18 (the paper's "
+        "backbone ablation: layer4 features as the patch grid)",
+        "dinov2_vits14",
+    )
     weights: str = doc(
         "where the weights come from: a .pth/.safetensors path, 'official' (torch hub cache, then "
         "download when online), or 'random' (seeded random init, offline only: not a real DINOv2)",
         "official",
     )
-    image_size: int = doc("images are resized to this many pixels square before encoding (multiple of 14)", 224)
+    image_size: int = doc("images are resized to this many pixels square before encoding (DINOv2: a multiple of 14)", 224)
     seed: int = doc("seed of the random-init encoder when weights='random'", 0)
     layers: int = doc(
         "read the patch tokens after this many transformer blocks (-1: all of them, the official "
@@ -45,7 +49,12 @@ class EncoderConfig:
     )
 
     def __post_init__(self) -> None:
-        if self.image_size <= 0 or self.image_size % 14 != 0:
+        if self.name.startswith("resnet"):
+            if self.image_size < 32:
+                raise ValueError(f"encoder.image_size must be >= 32 for {self.name}, got {self.image_size}")
+            if self.layers != -1:
+                raise ValueError(f"encoder.layers applies to DINOv2 encoders; {self.name} is read at layer4 (layers -1)")
+        elif self.image_size <= 0 or self.image_size % 14 != 0:
             raise ValueError(f"encoder.image_size must be a positive multiple of 14, got {self.image_size}")
         if self.layers < -1:
             raise ValueError(f"encoder.layers must be -1 (all) or >= 0, got {self.layers}")
@@ -89,13 +98,20 @@ class PredictorConfig:
 
 @dataclass
 class VAEConfig:
-    """The convolutional VAE over the patch grid (the novelty detector, eq. 3)."""
+    """The novelty detector's VAE (eq. 3): convolutional over the patch grid, or fully connected
+    over the flattened latent (the paper's choice for its ResNet backbone)."""
 
-    hidden_channels: list = doc("channels of the conv encoder stages (each stage after the first halves the grid)", [256, 128])
-    latent_channels: int = doc("channels of the Gaussian latent map", 32)
+    kind: str = doc("'conv' (over the patch grid) or 'fc' (fully connected, over the flattened latent)", "conv")
+    hidden_channels: list = doc(
+        "conv: channels of the encoder stages (each stage after the first halves the grid); fc: widths of the hidden layers",
+        [256, 128],
+    )
+    latent_channels: int = doc("conv: channels of the Gaussian latent map; fc: size of the Gaussian latent vector", 32)
     beta: float = doc("weight of the KL term in the training loss", 1e-3)
 
     def __post_init__(self) -> None:
+        if self.kind not in ("conv", "fc"):
+            raise ValueError(f"vae.kind must be 'conv' or 'fc', got {self.kind!r}")
         if not self.hidden_channels or any(c <= 0 for c in self.hidden_channels):
             raise ValueError(f"vae.hidden_channels must be a non-empty list of positive ints, got {self.hidden_channels}")
         if self.latent_channels <= 0 or self.beta < 0:

@@ -1,6 +1,7 @@
 """Named world models: ``tiny`` (tests, seconds), ``cpu`` (2-core laptop, minutes),
-``cpu-dinowm`` (the cpu sizes with DINO-WM's architecture) and ``paper`` (DINO-WM exactly, a
-GPU). Training schedules for each live in :mod:`wmvae.training.config`.
+``cpu-dinowm`` (the cpu sizes with DINO-WM's architecture), ``cpu-resnet`` (the cpu sizes on
+a ResNet-18 backbone with a fully connected VAE: the paper's Table II ablation) and ``paper``
+(DINO-WM exactly, a GPU). Training schedules for each live in :mod:`wmvae.training.config`.
 
 ``cpu`` differs from DINO-WM in one measured way (docs/world-model.md): the predictor
 outputs the change of the latent (``predict_delta``). With DINO-WM's next-latent output a
@@ -36,6 +37,16 @@ def world_model_preset(name: str, *, scene: str = "granular", encoder_weights: s
             vae=VAEConfig(hidden_channels=[128, 64], latent_channels=16),
             decoder=DecoderConfig(channels=64, residual_blocks=2, residual_channels=32, upsamples=4),
         )
+    if name == "cpu-resnet":
+        # The paper's backbone ablation (Table II) at the cpu sizes: ResNet-18 layer4 features of
+        # 112 px images (4 x 4 tokens of 512) for the same predictor, and a fully connected VAE.
+        return WorldModelConfig(
+            scene=scene,
+            encoder=EncoderConfig(name="resnet18", weights=encoder_weights, image_size=112),
+            predictor=PredictorConfig(depth=4, heads=8, dim_head=32, mlp_dim=768, predict_delta=True),
+            vae=VAEConfig(kind="fc", hidden_channels=[512, 128], latent_channels=32),
+            decoder=DecoderConfig(channels=64, residual_blocks=2, residual_channels=32, upsamples=5),
+        )
     if name == "paper":
         # DINO-WM: ViT-S/14 on 196 px -> 14 x 14 = 196 patches, predictor depth 6, 16 heads x 64.
         return WorldModelConfig(
@@ -48,4 +59,4 @@ def world_model_preset(name: str, *, scene: str = "granular", encoder_weights: s
     raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
 
 
-PRESETS = ("tiny", "cpu", "cpu-dinowm", "paper")
+PRESETS = ("tiny", "cpu", "cpu-dinowm", "cpu-resnet", "paper")

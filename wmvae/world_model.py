@@ -29,7 +29,7 @@ from wmvae import encoders
 from wmvae.config import PRECISIONS, WorldModelConfig
 from wmvae.models.decoder import ImageDecoder, to_uint8_images
 from wmvae.models.predictor import InferencePredictor, TransitionModel
-from wmvae.models.vae import NoveltyVAE
+from wmvae.models.vae import VAEBase, build_vae
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ class WorldModel(nn.Module):
         self.encoder = encoder
         a = config.step_action_dim
         self.transition = TransitionModel(latent_shape, a, config.history, config.predictor)
-        self.vae = NoveltyVAE(latent_shape, config.vae)
+        self.vae = build_vae(latent_shape, config.vae)
         self.decoder = ImageDecoder(latent_shape[1], config.encoder.image_size, config.decoder)
         mean = torch.tensor(config.action_mean or [0.0] * a, dtype=torch.float32)
         std = torch.tensor(config.action_std or [1.0] * a, dtype=torch.float32)
@@ -131,7 +131,7 @@ class WorldModel(nn.Module):
         """oneDNN fused linear in the inference copy (None: where available)."""
         self.pad_width: bool | None = None
         """Padded residual stream in the inference copy (None: where the fused linear runs)."""
-        self._fast: tuple[InferencePredictor, NoveltyVAE] | None = None
+        self._fast: tuple[InferencePredictor, VAEBase] | None = None
 
     @classmethod
     def build(cls, config: WorldModelConfig, device: torch.device | str | None = None, encoder: nn.Module | None = None) -> "WorldModel":
@@ -224,7 +224,7 @@ class WorldModel(nn.Module):
     def _use_fast(self) -> bool:
         return self.inference_dtype != torch.float32 and not self.training and not torch.is_grad_enabled()
 
-    def _fast_modules(self) -> tuple[InferencePredictor, NoveltyVAE]:
+    def _fast_modules(self) -> tuple[InferencePredictor, VAEBase]:
         if self._fast is None:
             vae = copy.deepcopy(self.vae).to(self.inference_dtype).eval()
             vae.requires_grad_(False)
@@ -237,7 +237,7 @@ class WorldModel(nn.Module):
         size = self.inference_chunk or batch
         return [slice(i, min(i + size, batch)) for i in range(0, batch, size)]
 
-    def _novelty_fast(self, vae: NoveltyVAE, z: torch.Tensor) -> torch.Tensor:
+    def _novelty_fast(self, vae: VAEBase, z: torch.Tensor) -> torch.Tensor:
         """L_r of (B, T, N, D) latents in the VAE copy's dtype; the MSE is taken in float32."""
         lead = z.shape[:-2]
         flat = z.reshape(-1, *self.latent_shape)

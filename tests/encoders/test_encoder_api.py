@@ -28,7 +28,11 @@ def test_frozen_and_eval(tiny: enc.DinoV2Encoder) -> None:
     assert not tiny.training and not any(m.training for m in tiny.modules())
     # Frozen weights, but gradients still reach the input (e.g. for attribution).
     x = torch.randn(1, 3, 28, 28, requires_grad=True)
-    tiny.patch_tokens(x).sum().backward()
+    tokens = tiny.patch_tokens(x)
+    # A weighted sum: the plain sum (or the squared norm) of LayerNorm outputs with a unit scale
+    # is constant in the input, so its gradient is zero up to rounding.
+    weights = torch.randn(tokens.shape, generator=torch.Generator().manual_seed(0))
+    (tokens * weights).sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
     assert all(p.grad is None for p in tiny.parameters())
 

@@ -2,7 +2,9 @@
 
 The DINOv2 ViT family (``dinov2_vit{s,b,l,g}14`` and their ``_reg4`` variants with four
 register tokens, plus the project-only ``dinov2_tiny`` for tests) written in the project,
-with state-dict keys and shapes equal to the official checkpoints so those load strictly.
+with state-dict keys and shapes equal to the official checkpoints so those load strictly;
+and ``resnet18`` (:mod:`wmvae.encoders.resnet`), the paper's backbone ablation, loaded by the
+same :func:`load`.
 
 Example::
 
@@ -28,9 +30,11 @@ from .api import (
     dinov2_vits14,
     dinov2_vits14_reg4,
     load,
+    load_resnet,
 )
 from .architectures import ARCHITECTURES, EncoderArch, get_arch, list_encoders, official_state_dict_shapes
 from .model import IMAGE_MEAN, IMAGE_STD, DinoV2Encoder
+from .resnet import RESNETS, ResNetEncoder
 from .weights import EncoderWeightsMismatch, EncoderWeightsNotFound, hub_cache_path, state_dict_sha256
 
 __all__ = [
@@ -55,6 +59,9 @@ __all__ = [
     "hub_cache_path",
     "list_encoders",
     "load",
+    "load_resnet",
+    "RESNETS",
+    "ResNetEncoder",
     "official_state_dict_shapes",
     "state_dict_sha256",
 ]

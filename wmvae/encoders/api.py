@@ -16,6 +16,7 @@ from torch import nn
 
 from .architectures import get_arch
 from .model import DinoV2Encoder
+from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNETS, ResNetEncoder
 from .weights import (
     EncoderWeightsNotFound,
     check_state_dict,
@@ -115,17 +116,19 @@ def _from_state_dict(
     device: torch.device | str | None,
     dtype: torch.dtype,
 ) -> DinoV2Encoder:
-    model = _empty(name, image_size)
+    return _finish(_adopt(_empty(name, image_size), state_dict, name=name, source=source), device=device, dtype=dtype)
+
+
+def _adopt(model: nn.Module, state_dict: dict[str, torch.Tensor], *, name: str, source: str) -> nn.Module:
+    """Fill a meta-device ``model`` with ``state_dict`` (keys and shapes checked) and record its provenance."""
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     check_state_dict(state_dict, expected, name=name, source=source)
     # The hash identifies the weights as stored, before any cast to the runtime dtype.
     sha = state_dict_sha256(state_dict)
     # assign=True adopts the loaded tensors instead of copying into meta tensors (no second copy).
     model.load_state_dict(state_dict, strict=True, assign=True)
-    model.weights_source = source
-    model.weights_sha256 = sha
-    model.is_random = False
-    return _finish(model, device=device, dtype=dtype)
+    model.weights_source, model.weights_sha256, model.is_random = source, sha, False
+    return model
 
 
 def load(
@@ -150,6 +153,8 @@ def load(
     ``image_size`` is the square side :meth:`DinoV2Encoder.encode_images` resizes to; it must be
     a multiple of the patch size (14).
     """
+    if name in RESNETS:
+        return load_resnet(name, weights=weights, image_size=image_size, seed=seed, device=device, dtype=dtype)
     arch = get_arch(name)
     _check_dtype(dtype)
     if image_size <= 0 or image_size % arch.patch_size != 0:
@@ -159,17 +164,58 @@ def load(
     if isinstance(weights, str) and weights == "official":
         state_dict, source = resolve_official(arch)
     elif isinstance(weights, (str, os.PathLike)):
-        path = Path(weights).expanduser()
-        if not path.is_file():
-            raise EncoderWeightsNotFound(
-                f"encoder weights file not found: {path} "
-                "(weights must be 'official', 'random', or the path of a .pth / .safetensors state dict)"
-            )
-        path = path.resolve()
-        state_dict, source = read_state_dict(path), str(path)
+        state_dict, source = _weights_file(weights)
     else:
         raise ValueError(f"weights must be 'official', 'random' or a file path, got {weights!r}")
     return _from_state_dict(name, state_dict, source=source, image_size=image_size, device=device, dtype=dtype)
+
+
+def _weights_file(weights: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str]:
+    """The state dict and source of a weights file (``weights`` other than 'official' / 'random')."""
+    path = Path(weights).expanduser()
+    if not path.is_file():
+        raise EncoderWeightsNotFound(
+            f"encoder weights file not found: {path} "
+            "(weights must be 'official', 'random', or the path of a .pth / .safetensors state dict)"
+        )
+    path = path.resolve()
+    return read_state_dict(path), str(path)
+
+
+def load_resnet(
+    name: str,
+    *,
+    weights: str | os.PathLike = "official",
+    image_size: int = 224,
+    seed: int = 0,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> ResNetEncoder:
+    """A frozen ResNet encoder (the paper's backbone ablation); ``weights`` as for :func:`load`:
+    'official' is torchvision's ImageNet checkpoint (hub cache, else download), 'random' a
+    seeded init (NOT pretrained), else a state-dict file with torchvision's keys."""
+    _check_dtype(dtype)
+    arch = RESNETS[name]
+    with torch.device("meta"):
+        model = ResNetEncoder(arch, image_size=image_size)
+    if isinstance(weights, str) and weights == "random":
+        model = model.to_empty(device="cpu")
+        model.init_random(torch.Generator(device="cpu").manual_seed(int(seed)))
+        model.weights_source, model.is_random = f"random(seed={seed})", True
+        model.weights_sha256 = state_dict_sha256(model.state_dict())
+        logger.warning("encoder %s uses RANDOM weights (seed=%d): this is NOT a pretrained ResNet", name, seed)
+    else:
+        if isinstance(weights, str) and weights == "official":
+            state_dict, source = resolve_official(arch)
+        elif isinstance(weights, (str, os.PathLike)):
+            state_dict, source = _weights_file(weights)
+        else:
+            raise ValueError(f"weights must be 'official', 'random' or a file path, got {weights!r}")
+        _adopt(model, state_dict, name=name, source=source)
+    # Non-persistent buffers: neither loaded nor initialised above (the model was built on "meta").
+    model.pixel_mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    model.pixel_std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return model.to(device=torch.device(device) if device is not None else torch.device("cpu"), dtype=dtype).freeze()
 
 
 def _builder(name: str):

@@ -232,16 +232,7 @@ class DinoV2Encoder(nn.Module):
         crop); then bilinear resize with antialiasing, scale to [0, 1], normalise with mean 0.5
         and std 0.5.
         """
-        images = _as_uint8_images(images)
-        x = images.to(self.device).permute(0, 3, 1, 2).to(torch.float32)
-        h, w = x.shape[-2:]
-        if h != w:
-            side = min(h, w)
-            top, left = (h - side) // 2, (w - side) // 2
-            x = x[:, :, top : top + side, left : left + side]
-        if x.shape[-1] != self.image_size:
-            size = (self.image_size, self.image_size)
-            x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+        x = crop_and_resize(images, self.image_size, self.device)
         x = (x / 255.0 - IMAGE_MEAN) / IMAGE_STD
         return x.to(self.dtype)
 
@@ -259,6 +250,21 @@ class DinoV2Encoder(nn.Module):
             return torch.zeros(0, self.num_patches, self.embed_dim, device=self.device)
         out = [self.patch_tokens(self.preprocess(chunk)).float() for chunk in images.split(batch_size)]
         return torch.cat(out, dim=0)
+
+
+def crop_and_resize(images: np.ndarray | Tensor, image_size: int, device: torch.device) -> Tensor:
+    """uint8 ``(B, H, W, 3)`` -> float32 ``(B, 3, S, S)`` in grey levels on ``device``: the centre
+    square (DINO-WM's resize + centre crop), then bilinear resize with antialiasing to S."""
+    images = _as_uint8_images(images)
+    x = images.to(device).permute(0, 3, 1, 2).to(torch.float32)
+    h, w = x.shape[-2:]
+    if h != w:
+        side = min(h, w)
+        top, left = (h - side) // 2, (w - side) // 2
+        x = x[:, :, top : top + side, left : left + side]
+    if x.shape[-1] != image_size:
+        x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", antialias=True, align_corners=False)
+    return x
 
 
 def _as_uint8_images(images: np.ndarray | Tensor) -> Tensor:

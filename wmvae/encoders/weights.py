@@ -159,6 +159,6 @@ def resolve_official(arch: EncoderArch) -> tuple[dict[str, torch.Tensor], str]:
             f"(1) an explicit weights file: none given (pass weights='<file.pth|file.safetensors>'); "
             f"(2) the torch hub cache: {cached} (not found; set TORCH_HOME to use another cache); "
             f"(3) download: {url} (failed: {type(exc).__name__}: {exc}). "
-            "For offline work without a checkpoint use weights='random' (a seeded random init, not a real DINOv2)."
+            "For offline work without a checkpoint use weights='random' (a seeded random init, not pretrained)."
         ) from exc
     return read_state_dict(cached), f"download: {url}"

@@ -2,6 +2,6 @@
 
 from wmvae.models.decoder import ImageDecoder
 from wmvae.models.predictor import TransitionModel
-from wmvae.models.vae import NoveltyVAE
+from wmvae.models.vae import FCNoveltyVAE, NoveltyVAE, VAEBase, build_vae
 
-__all__ = ["ImageDecoder", "NoveltyVAE", "TransitionModel"]
+__all__ = ["FCNoveltyVAE", "ImageDecoder", "NoveltyVAE", "TransitionModel", "VAEBase", "build_vae"]

@@ -173,6 +173,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # DINO-WM's schedule, for a GPU.
     "paper": dict(epochs=100, batch_size=32),
 }
+# The ResNet-18 ablation trains like the cpu preset.
+TRAIN_PRESETS["cpu-resnet"] = dict(TRAIN_PRESETS["cpu"])
 
 
 def train_preset(name: str) -> TrainConfig:

@@ -373,7 +373,7 @@ def train(
                 f"was started with ({previous.get('encoder_weights_source')}); use a new --out"
             )
         if model.encoder_random_init:
-            log.warning("training on a RANDOM-INIT encoder (%s): not pretrained DINOv2; recorded in the checkpoint", config.encoder_weights_source)
+            log.warning("training on a RANDOM-INIT encoder (%s): not a pretrained %s; recorded in the checkpoint", config.encoder_weights_source, config.encoder.name)
 
         frames = data.num_frames
         fit = max_rollout_steps(frames, config.history, config.frameskip)
