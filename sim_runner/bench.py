@@ -59,19 +59,8 @@ import numpy as np
 import client
 from client import ClientError, PlannerClient, RetryPolicy
 from client.results import ModelInfo
-from sim_runner.episode import (
-    CD_UNITS_PER_METRE,
-    GOAL_MODES,
-    NO_ACTION,
-    RANDOM_POLICY,
-    RECORDED_ACTIONS,
-    BaselineSpec,
-    EpisodeSpec,
-    GoalSource,
-    PlannerSettings,
-    run_baseline,
-    run_episode,
-)
+from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, BaselineSpec, run_baseline
+from sim_runner.episode import CD_UNITS_PER_METRE, GOAL_MODES, EpisodeSpec, GoalSource, PlannerSettings, run_episode
 from sim_runner.tables import (
     BaselineStats,
     CellStats,

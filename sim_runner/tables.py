@@ -11,7 +11,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from sim_runner.episode import CD_UNITS_PER_METRE, NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, GoalSource, PlannerSettings, cd_ratio
+from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS
+from sim_runner.episode import CD_UNITS_PER_METRE, GoalSource, PlannerSettings, cd_ratio
 
 
 @dataclass(kw_only=True)
