@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_runner.episode import EpisodeSpec, GoalSource, cd_ratio, make_scene, start_and_goal
+from sim_runner.episode import EpisodeSpec, GoalSource, cd_ratio, make_scene, outcome_fields, start_and_goal
 
 NO_ACTION = "no action"
 RANDOM_POLICY = "random policy"
@@ -113,13 +113,7 @@ class BaselineResult:
             "key": self.spec.key,
             "kind": "baseline",
             **self.spec.to_dict(),
-            "reset_seed": self.reset_seed,
-            "goal_seed": self.goal_seed,
-            "start_deviation": self.start_deviation,
-            "initial_cd": self.initial_cd,
-            "final_cd": self.final_cd,
-            "cd_ratio": self.cd_ratio,
-            "cd_per_step": self.cd_per_step,
+            **outcome_fields(self),
             "actions": self.actions,
             "clipped_actions": self.clipped_actions,
             "timings": {"wall_s": self.wall_s},

@@ -298,13 +298,7 @@ class EpisodeResult:
             "key": self.key,
             "kind": "mpc",
             **self.spec.to_dict(),
-            "reset_seed": self.reset_seed,
-            "goal_seed": self.goal_seed,
-            "start_deviation": self.start_deviation,
-            "initial_cd": self.initial_cd,
-            "final_cd": self.final_cd,
-            "cd_ratio": self.cd_ratio,
-            "cd_per_step": self.cd_per_step,
+            **outcome_fields(self),
             "predicted_novelty": self.predicted_novelty,
             "actions": self.actions,
             "clipped_actions": self.clipped_actions,
@@ -337,6 +331,15 @@ def _plan_record(step: int, executed: int, seed: int, plan: PlanResult) -> PlanR
         server_timings=dict(t.server),
         actions=plan.actions.astype(float).tolist(),
     )
+
+
+OUTCOME_FIELDS = ("reset_seed", "goal_seed", "start_deviation", "initial_cd", "final_cd", "cd_ratio", "cd_per_step")
+"""What every results.jsonl row says of its start, goal and outcome, MPC and baseline alike."""
+
+
+def outcome_fields(result: Any) -> dict[str, Any]:
+    """The :data:`OUTCOME_FIELDS` of an episode or baseline result, in that order."""
+    return {name: getattr(result, name) for name in OUTCOME_FIELDS}
 
 
 def cd_ratio(final_cd: float, initial_cd: float) -> float:
