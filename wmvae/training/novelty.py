@@ -31,14 +31,23 @@ rollouts (every step's action out of distribution), as the planner sums L_r over
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 from scipy.stats import rankdata
 
+from wmvae.training.data import open_training_data
 from wmvae.training.report import _pyplot, _savefig, finite_or_none
+from wmvae.training.windows import EVAL_CHUNK, EpisodeSplit, batched, gather_rollouts, max_rollout_steps, subsample, window_starts
+
+if TYPE_CHECKING:
+    from wmvae.training.config import TrainConfig
+    from wmvae.training.data import TrainingData
+    from wmvae.world_model import WorldModel
 
 REPORT_FILE = "novelty_report.json"
 HIST_FILE = "novelty_hist.png"
@@ -173,3 +182,98 @@ def write_report(run_dir: str | Path, groups: dict[str, np.ndarray], info: dict[
         title += "\n(random-init encoder, not pretrained DINOv2)"
     plot_histogram(groups, run_dir / HIST_FILE, title=title)
     return report
+
+
+@torch.no_grad()
+def novelty_report(
+    model: "WorldModel", tc: "TrainConfig", data: "TrainingData", run_dir: Path,
+    latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit,
+) -> dict[str, Any]:
+    """Score the six groups (validation latents, one-step predictions under recorded and OOD
+    actions, another scene, and the last step of open-loop rollouts under recorded and OOD
+    actions) with the trained VAE and write the report (:func:`write_report`).
+
+    latents: (E, T, N, D) of the whole data set; acts: (E, T-1, a) normalised actions."""
+    cfg = model.config
+    h, f = cfg.history, cfg.frameskip
+    n, d = model.latent_shape
+    k = tc.novelty_samples
+    rng = np.random.default_rng(tc.seed + 17)
+    frames = latents.shape[1]
+
+    def score(z: torch.Tensor) -> np.ndarray:
+        return batched(lambda s: model.novelty(z[s]).float(), len(z)).cpu().numpy()
+
+    val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)
+    val_sel = subsample(len(val_z), k)
+    windows = window_starts(split.val, frames, h, f)
+    windows = windows[subsample(len(windows), k)]
+    zh, past, a, _ = gather_rollouts(latents, acts, windows, h, f, 1)
+    pred_id = batched(lambda s: model.rollout(zh[s], a[s], past[s])[:, 0], len(windows))
+    ood = torch.as_tensor(ood_actions(tuple(a.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a.device)
+    pred_ood = batched(lambda s: model.rollout(zh[s], ood[s], past[s])[:, 0], len(windows))
+    # The planner scores every step of a horizon-K rollout: compare the last step of open-loop
+    # rollouts under the recorded and under out-of-distribution actions too.
+    horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
+    long = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
+    long = long[subsample(len(long), k)]
+    zh_k, past_k, a_k, _ = gather_rollouts(latents, acts, long, h, f, horizon)
+    ood_k = torch.as_tensor(ood_actions(tuple(a_k.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a_k.device)
+    roll_id = batched(lambda s: model.rollout(zh_k[s], a_k[s], past_k[s])[:, -1], len(long))
+    roll_ood = batched(lambda s: model.rollout(zh_k[s], ood_k[s], past_k[s])[:, -1], len(long))
+
+    other_info: dict[str, Any]
+    if tc.novelty_other_data:
+        with open_training_data(tc.novelty_other_data) as other:
+            per_episode = max(1, math.ceil(k / other.num_episodes))
+            imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
+            other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
+        kinds = None
+    else:
+        # No second scene given: images no training frame looks like, made from validation frames.
+        e_of = split.val[val_sel // frames]
+        t_of = val_sel % frames
+        raw = np.stack([data.frame(int(e), int(t)) for e, t in zip(e_of, t_of)])
+        imgs, kinds = synthetic_other_scene(raw, model.encoder.grid, tc.seed)
+        other_info = {
+            "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
+            "other_scene_name": "synthetic",
+        }
+    other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
+    groups = {
+        "validation": score(val_z[torch.as_tensor(val_sel, device=val_z.device)]),
+        "predicted_id": score(pred_id),
+        "predicted_ood": score(pred_ood),
+        "other_scene": score(other_z.to(latents.device)),
+        "rollout_id": score(roll_id),
+        "rollout_ood": score(roll_ood),
+    }
+    ood_scene = model.denormalize_actions(ood).reshape(-1, cfg.frameskip, cfg.action_dim)
+    info: dict[str, Any] = {
+        "scene": cfg.scene,
+        "novelty_train_mean": cfg.novelty_train_mean,
+        "encoder": str(getattr(model.encoder, "readout_name", cfg.encoder.name)),
+        "encoder_weights_source": cfg.encoder_weights_source,
+        "encoder_is_random": model.encoder_random_init,
+        "ood_normalised_magnitude": [tc.novelty_ood_low, tc.novelty_ood_high],
+        "ood_actions_scene_units": {
+            "min": [round(float(v), 4) for v in ood_scene.amin(dim=(0, 1))],
+            "max": [round(float(v), 4) for v in ood_scene.amax(dim=(0, 1))],
+        },
+        "action_low": cfg.action_low,
+        "action_high": cfg.action_high,
+        "groups_described": {
+            "validation": "encoded frames of the validation episodes",
+            "predicted_id": "one-step predictions from validation frames under their recorded actions",
+            "predicted_ood": "one-step predictions from the same frames under actions of normalised magnitude "
+            f"{tc.novelty_ood_low:g} to {tc.novelty_ood_high:g} per dimension",
+            "other_scene": other_info["other_scene_source"],
+            "rollout_id": f"last step of {horizon}-step open-loop rollouts from validation frames under their recorded actions",
+            "rollout_ood": "last step of the same rollouts under out-of-distribution actions at every step",
+        },
+        "rollout_steps": horizon,
+        **other_info,
+    }
+    if kinds is not None:
+        info["other_scene_kinds"] = kinds
+    return write_report(run_dir, groups, info)

@@ -50,11 +50,13 @@ from wmvae.training.state import StageState, load_stage, read_run_info, save_sta
 from wmvae.training.windows import (
     EpisodeSplit,
     action_stats,
+    batched,
     gather_rollouts,
     gather_windows,
     max_rollout_steps,
     split_episodes,
     step_actions,
+    subsample,
     window_starts,
 )
 from wmvae.world_model import WorldModel, resolve_precision
@@ -79,7 +81,6 @@ DERIVED_FIELDS = (
 )
 # Changing these on resume would change the split, and with it the action statistics.
 RESUME_FIXED_TRAIN_FIELDS = ("seed", "val_fraction")
-EVAL_CHUNK = 64
 PLOT_EVERY_SECONDS = 60.0
 
 
@@ -143,17 +144,6 @@ def _stage_seed(seed: int, stage: str) -> int:
     # Each stage starts from its own seed, so a stage's result does not depend on how many
     # random numbers an earlier stage (or an earlier, interrupted run) drew.
     return (int(seed) * 1_000_003 + 7919 * (STAGES.index(stage) + 1)) % (2**63 - 1)
-
-
-def _batched(fn: Callable[[slice], torch.Tensor], n: int, chunk: int = EVAL_CHUNK) -> torch.Tensor:
-    return torch.cat([fn(slice(i, min(i + chunk, n))) for i in range(0, n, chunk)])
-
-
-def _subsample(n: int, k: int) -> np.ndarray:
-    """``min(n, k)`` evenly spaced indices of ``range(n)``: deterministic, spread over episodes."""
-    if n <= k:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
 
 
 class _Run:
@@ -431,7 +421,7 @@ def train(
 
         horizon = min(tc.rollout_horizon, max_rollout_steps(frames, config.history, config.frameskip))
         _write_strip(run, latents, acts, images, split, horizon)
-        novelty = _novelty_report(run, latents, acts, images, split)
+        novelty = novelty_mod.novelty_report(run.model, run.tc, run.data, run.run_dir, latents, acts, split)
         plot_curves(run.metrics.records(), run_dir / CURVES_FILE)
 
     final = {}
@@ -460,7 +450,7 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
     val_idx = window_starts(split.val, frames, h, f)
     horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
     roll_idx = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
-    roll_idx = roll_idx[_subsample(len(roll_idx), tc.val_rollouts)]
+    roll_idx = roll_idx[subsample(len(roll_idx), tc.val_rollouts)]
     transition = model.transition
 
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -479,8 +469,8 @@ def _train_transition(run: _Run, latents: torch.Tensor, acts: torch.Tensor, spli
             zh, past, a, target = gather_rollouts(latents, acts, roll_idx[s], h, f, horizon)
             return (model.rollout(zh, a, past).float() - target).pow(2).mean(dim=(2, 3))  # (B, K)
 
-        one = _batched(one_step, len(val_idx)).mean()
-        roll = _batched(rollout, len(roll_idx)).mean(0)
+        one = batched(one_step, len(val_idx)).mean()
+        roll = batched(rollout, len(roll_idx)).mean(0)
         return {
             "val_one_step_mse": float(one),
             "val_rollout_mse": [round(float(v), 6) for v in roll],
@@ -508,7 +498,7 @@ def _predicted_latents(model: WorldModel, latents: torch.Tensor, acts: torch.Ten
         zh, past, a, _ = gather_rollouts(latents, acts, windows[pick[s]], h, f, horizon)
         return model.rollout(zh, a, past)[torch.arange(len(zh)), step[s]].float()
 
-    return _batched(chunk, count).to(latents.device)
+    return batched(chunk, count).to(latents.device)
 
 
 def _train_vae(run: _Run, latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit, epochs: int, info: dict[str, Any]) -> None:
@@ -529,14 +519,14 @@ def _train_vae(run: _Run, latents: torch.Tensor, acts: torch.Tensor, split: Epis
         return vae.loss(train_z[idx.to(train_z.device)])
 
     def validate() -> dict[str, Any]:
-        recon = _batched(lambda s: vae.loss(val_z[s])["recon"].reshape(1).float(), len(val_z)).mean()
-        score = _batched(lambda s: vae.score(val_z[s]).float(), len(val_z)).mean()
+        recon = batched(lambda s: vae.loss(val_z[s])["recon"].reshape(1).float(), len(val_z)).mean()
+        score = batched(lambda s: vae.score(val_z[s]).float(), len(val_z)).mean()
         return {"val_recon": float(recon), "val_score": float(score)}
 
     optimizer = torch.optim.Adam(vae.parameters(), lr=tc.vae_lr)
     run.fit("vae", vae, optimizer, epochs, len(train_z), step, validate, on_start=lambda: vae.set_input_stats(train_z))
     with torch.no_grad():  # on the encoded frames, whatever the targets: the scale of a real state
-        train_score = _batched(lambda s: vae.score(encoded_z[s]).float(), len(encoded_z)).mean()
+        train_score = batched(lambda s: vae.score(encoded_z[s]).float(), len(encoded_z)).mean()
     model.config.novelty_train_mean = float(train_score)
     info["novelty_train_mean"] = model.config.novelty_train_mean
     write_run_info(run.run_dir, info)
@@ -607,7 +597,7 @@ def _train_decoder(run: _Run, latents: torch.Tensor, targets: _Targets, split: E
         model.decoder.eval()
         return
     train_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
-    val_sel = _subsample(len(split.val) * latents.shape[1], 256)
+    val_sel = subsample(len(split.val) * latents.shape[1], 256)
     val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)[torch.as_tensor(val_sel, device=latents.device)]
     train_x = targets.stack(split.train)
     val_x = targets.stack(split.val)[torch.as_tensor(val_sel)]
@@ -617,7 +607,7 @@ def _train_decoder(run: _Run, latents: torch.Tensor, targets: _Targets, split: E
         return {"loss": decoder_loss(decoder, train_z[idx.to(train_z.device)], train_x[idx])}
 
     def validate() -> dict[str, Any]:
-        mse = _batched(lambda s: (decoder(val_z[s]).float() - _normalise(val_x[s], device)).pow(2).mean(dim=(1, 2, 3)), len(val_z))
+        mse = batched(lambda s: (decoder(val_z[s]).float() - _normalise(val_x[s], device)).pow(2).mean(dim=(1, 2, 3)), len(val_z))
         return {"val_pixel_mse": float(mse.mean())}
 
     optimizer = torch.optim.Adam(decoder.parameters(), lr=tc.decoder_lr)
@@ -646,95 +636,6 @@ def _write_strip(run: _Run, latents: torch.Tensor, acts: torch.Tensor, targets: 
         history=h,
         title=f"validation episode {e}: open-loop rollout of {horizon} model steps (frameskip {f})",
     )
-
-
-@torch.no_grad()
-def _novelty_report(
-    run: _Run, latents: torch.Tensor, acts: torch.Tensor, targets: _Targets, split: EpisodeSplit
-) -> dict[str, Any]:
-    model, tc, cfg = run.model, run.tc, run.model.config
-    h, f = cfg.history, cfg.frameskip
-    n, d = model.latent_shape
-    k = tc.novelty_samples
-    rng = np.random.default_rng(tc.seed + 17)
-    frames = latents.shape[1]
-
-    def score(z: torch.Tensor) -> np.ndarray:
-        return _batched(lambda s: model.novelty(z[s]).float(), len(z)).cpu().numpy()
-
-    val_z = latents[torch.as_tensor(split.val, device=latents.device)].reshape(-1, n, d)
-    val_sel = _subsample(len(val_z), k)
-    windows = window_starts(split.val, frames, h, f)
-    windows = windows[_subsample(len(windows), k)]
-    zh, past, a, _ = gather_rollouts(latents, acts, windows, h, f, 1)
-    pred_id = _batched(lambda s: model.rollout(zh[s], a[s], past[s])[:, 0], len(windows))
-    ood = torch.as_tensor(novelty_mod.ood_actions(tuple(a.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a.device)
-    pred_ood = _batched(lambda s: model.rollout(zh[s], ood[s], past[s])[:, 0], len(windows))
-    # The planner scores every step of a horizon-K rollout: compare the last step of open-loop
-    # rollouts under the recorded and under out-of-distribution actions too.
-    horizon = min(tc.rollout_horizon, max_rollout_steps(frames, h, f))
-    long = window_starts(split.val, frames, h, f, extra_steps=horizon - 1)
-    long = long[_subsample(len(long), k)]
-    zh_k, past_k, a_k, _ = gather_rollouts(latents, acts, long, h, f, horizon)
-    ood_k = torch.as_tensor(novelty_mod.ood_actions(tuple(a_k.shape), tc.novelty_ood_low, tc.novelty_ood_high, rng), device=a_k.device)
-    roll_id = _batched(lambda s: model.rollout(zh_k[s], a_k[s], past_k[s])[:, -1], len(long))
-    roll_ood = _batched(lambda s: model.rollout(zh_k[s], ood_k[s], past_k[s])[:, -1], len(long))
-
-    other_info: dict[str, Any]
-    if tc.novelty_other_data:
-        with open_training_data(tc.novelty_other_data) as other:
-            per_episode = max(1, math.ceil(k / other.num_episodes))
-            imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
-            other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
-        kinds = None
-    else:
-        # No second scene given: images no training frame looks like, made from validation frames.
-        e_of = split.val[val_sel // frames]
-        t_of = val_sel % frames
-        raw = np.stack([run.data.frame(int(e), int(t)) for e, t in zip(e_of, t_of)])
-        imgs, kinds = novelty_mod.synthetic_other_scene(raw, model.encoder.grid, tc.seed)
-        other_info = {
-            "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
-            "other_scene_name": "synthetic",
-        }
-    other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
-    groups = {
-        "validation": score(val_z[torch.as_tensor(val_sel, device=val_z.device)]),
-        "predicted_id": score(pred_id),
-        "predicted_ood": score(pred_ood),
-        "other_scene": score(other_z.to(latents.device)),
-        "rollout_id": score(roll_id),
-        "rollout_ood": score(roll_ood),
-    }
-    ood_scene = model.denormalize_actions(ood).reshape(-1, cfg.frameskip, cfg.action_dim)
-    info: dict[str, Any] = {
-        "scene": cfg.scene,
-        "novelty_train_mean": cfg.novelty_train_mean,
-        "encoder": str(getattr(model.encoder, "readout_name", cfg.encoder.name)),
-        "encoder_weights_source": cfg.encoder_weights_source,
-        "encoder_is_random": model.encoder_random_init,
-        "ood_normalised_magnitude": [tc.novelty_ood_low, tc.novelty_ood_high],
-        "ood_actions_scene_units": {
-            "min": [round(float(v), 4) for v in ood_scene.amin(dim=(0, 1))],
-            "max": [round(float(v), 4) for v in ood_scene.amax(dim=(0, 1))],
-        },
-        "action_low": cfg.action_low,
-        "action_high": cfg.action_high,
-        "groups_described": {
-            "validation": "encoded frames of the validation episodes",
-            "predicted_id": "one-step predictions from validation frames under their recorded actions",
-            "predicted_ood": "one-step predictions from the same frames under actions of normalised magnitude "
-            f"{tc.novelty_ood_low:g} to {tc.novelty_ood_high:g} per dimension",
-            "other_scene": other_info["other_scene_source"],
-            "rollout_id": f"last step of {horizon}-step open-loop rollouts from validation frames under their recorded actions",
-            "rollout_ood": "last step of the same rollouts under out-of-distribution actions at every step",
-        },
-        "rollout_steps": horizon,
-        **other_info,
-    }
-    if kinds is not None:
-        info["other_scene_kinds"] = kinds
-    return novelty_mod.write_report(run.run_dir, groups, info)
 
 
 def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device: torch.device) -> None:

@@ -12,6 +12,7 @@ z[t0 + (i + 1) F] (teacher forcing: every frame of the window predicts its succe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -115,3 +116,19 @@ def gather_rollouts(
     frames = latents[ep, t]
     acts = actions[ep, t[:, :-1]]  # (B, H+K-1, A)
     return frames[:, :history], acts[:, : history - 1], acts[:, history - 1 :], frames[:, history:]
+
+
+EVAL_CHUNK = 64
+"""Windows per model call when evaluating: bounds memory whatever the data set's size."""
+
+
+def batched(fn: Callable[[slice], torch.Tensor], n: int, chunk: int = EVAL_CHUNK) -> torch.Tensor:
+    """``fn`` over ``range(n)`` in slices of ``chunk``, concatenated along the first axis."""
+    return torch.cat([fn(slice(i, min(i + chunk, n))) for i in range(0, n, chunk)])
+
+
+def subsample(n: int, k: int) -> np.ndarray:
+    """``min(n, k)`` evenly spaced indices of ``range(n)``: deterministic, spread over episodes."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
