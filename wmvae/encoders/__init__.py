@@ -30,7 +30,6 @@ from .api import (
     dinov2_vits14,
     dinov2_vits14_reg4,
     load,
-    load_resnet,
 )
 from .architectures import ARCHITECTURES, EncoderArch, get_arch, list_encoders, official_state_dict_shapes
 from .model import IMAGE_MEAN, IMAGE_STD, DinoV2Encoder
@@ -59,7 +58,6 @@ __all__ = [
     "hub_cache_path",
     "list_encoders",
     "load",
-    "load_resnet",
     "RESNETS",
     "ResNetEncoder",
     "official_state_dict_shapes",

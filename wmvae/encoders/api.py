@@ -14,9 +14,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .architectures import get_arch
+from .architectures import EncoderArch, get_arch
 from .model import DinoV2Encoder
-from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNETS, ResNetEncoder
+from .resnet import RESNETS, ResNetArch, ResNetEncoder
 from .weights import (
     EncoderWeightsNotFound,
     check_state_dict,
@@ -140,7 +140,7 @@ def load(
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> DinoV2Encoder:
-    """A frozen DINOv2 encoder ``name`` (see :func:`list_encoders`) with weights from ``weights``.
+    """A frozen encoder ``name`` (a DINOv2 of :func:`list_encoders`, or ``resnet18``) with weights from ``weights``.
 
     ``weights``:
 
@@ -151,23 +151,30 @@ def load(
     - a path to a ``.pth`` or ``.safetensors`` state dict with the official keys and shapes.
 
     ``image_size`` is the square side :meth:`DinoV2Encoder.encode_images` resizes to; it must be
-    a multiple of the patch size (14).
+    a multiple of the patch size (14). For ``resnet18`` (:mod:`wmvae.encoders.resnet`) 'official'
+    is torchvision's ImageNet checkpoint and a file must have torchvision's keys.
     """
-    if name in RESNETS:
-        return load_resnet(name, weights=weights, image_size=image_size, seed=seed, device=device, dtype=dtype)
-    arch = get_arch(name)
     _check_dtype(dtype)
-    if image_size <= 0 or image_size % arch.patch_size != 0:
-        raise ValueError(f"image_size must be a positive multiple of {arch.patch_size}, got {image_size}")
-    if isinstance(weights, str) and weights == "random":
-        return build_encoder(name, image_size=image_size, seed=seed, device=device, dtype=dtype)
+    if name in RESNETS:
+        arch: EncoderArch | ResNetArch = RESNETS[name]
+        if isinstance(weights, str) and weights == "random":
+            return _random_resnet(name, image_size=image_size, seed=seed, device=device, dtype=dtype)
+        with torch.device("meta"):
+            empty: nn.Module = ResNetEncoder(RESNETS[name], image_size=image_size)
+    else:
+        arch = get_arch(name)
+        if image_size <= 0 or image_size % arch.patch_size != 0:
+            raise ValueError(f"image_size must be a positive multiple of {arch.patch_size}, got {image_size}")
+        if isinstance(weights, str) and weights == "random":
+            return build_encoder(name, image_size=image_size, seed=seed, device=device, dtype=dtype)
+        empty = _empty(name, image_size)
     if isinstance(weights, str) and weights == "official":
         state_dict, source = resolve_official(arch)
     elif isinstance(weights, (str, os.PathLike)):
         state_dict, source = _weights_file(weights)
     else:
         raise ValueError(f"weights must be 'official', 'random' or a file path, got {weights!r}")
-    return _from_state_dict(name, state_dict, source=source, image_size=image_size, device=device, dtype=dtype)
+    return _finish(_adopt(empty, state_dict, name=name, source=source), device=device, dtype=dtype)
 
 
 def _weights_file(weights: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str]:
@@ -182,40 +189,16 @@ def _weights_file(weights: str | os.PathLike) -> tuple[dict[str, torch.Tensor], 
     return read_state_dict(path), str(path)
 
 
-def load_resnet(
-    name: str,
-    *,
-    weights: str | os.PathLike = "official",
-    image_size: int = 224,
-    seed: int = 0,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
+def _random_resnet(
+    name: str, *, image_size: int, seed: int, device: torch.device | str | None, dtype: torch.dtype
 ) -> ResNetEncoder:
-    """A frozen ResNet encoder (the paper's backbone ablation); ``weights`` as for :func:`load`:
-    'official' is torchvision's ImageNet checkpoint (hub cache, else download), 'random' a
-    seeded init (NOT pretrained), else a state-dict file with torchvision's keys."""
-    _check_dtype(dtype)
-    arch = RESNETS[name]
-    with torch.device("meta"):
-        model = ResNetEncoder(arch, image_size=image_size)
-    if isinstance(weights, str) and weights == "random":
-        model = model.to_empty(device="cpu")
-        model.init_random(torch.Generator(device="cpu").manual_seed(int(seed)))
-        model.weights_source, model.is_random = f"random(seed={seed})", True
-        model.weights_sha256 = state_dict_sha256(model.state_dict())
-        logger.warning("encoder %s uses RANDOM weights (seed=%d): this is NOT a pretrained ResNet", name, seed)
-    else:
-        if isinstance(weights, str) and weights == "official":
-            state_dict, source = resolve_official(arch)
-        elif isinstance(weights, (str, os.PathLike)):
-            state_dict, source = _weights_file(weights)
-        else:
-            raise ValueError(f"weights must be 'official', 'random' or a file path, got {weights!r}")
-        _adopt(model, state_dict, name=name, source=source)
-    # Non-persistent buffers: neither loaded nor initialised above (the model was built on "meta").
-    model.pixel_mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    model.pixel_std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return model.to(device=torch.device(device) if device is not None else torch.device("cpu"), dtype=dtype).freeze()
+    """ResNet ``name`` with torchvision's init scheme driven by ``seed``, frozen: NOT pretrained."""
+    model = ResNetEncoder(RESNETS[name], image_size=image_size)
+    model.init_random(torch.Generator(device="cpu").manual_seed(int(seed)))
+    model.weights_source, model.is_random = f"random(seed={seed})", True
+    model.weights_sha256 = state_dict_sha256(model.state_dict())
+    logger.warning("encoder %s uses RANDOM weights (seed=%d): this is NOT a pretrained ResNet", name, seed)
+    return _finish(model, device=device, dtype=dtype)
 
 
 def _builder(name: str):

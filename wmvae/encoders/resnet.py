@@ -106,8 +106,6 @@ class ResNetEncoder(nn.Module):
             c_in = width
         # The classifier is never used; it is kept so that torchvision's checkpoint loads strictly.
         self.fc = nn.Linear(512, 1000)
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.freeze()
 
     def set_readout_layers(self, layers: int) -> "ResNetEncoder":
@@ -175,7 +173,9 @@ class ResNetEncoder(nn.Module):
         from .model import crop_and_resize
 
         x = crop_and_resize(images, self.image_size, self.device) / 255.0
-        return ((x - self.pixel_mean) / self.pixel_std).to(self.dtype)
+        mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
+        return ((x - mean) / std).to(self.dtype)
 
     @torch.no_grad()
     def encode_images(self, images: np.ndarray | Tensor, *, batch_size: int = 64) -> Tensor:
