@@ -107,7 +107,7 @@ def load_models(run_dirs: list[Path], device: str, encoder_weights: str | None =
                 f"checkpoints {origin[name]} and {run_dir} are both for scene {name!r}: a server serves one model per scene"
             )
         models[name], origin[name] = model, run_dir
-        random = " (RANDOM-INIT encoder: not a pretrained DINOv2)" if model.encoder_random_init else ""
+        random = f" (RANDOM-INIT encoder: not a pretrained {model.config.encoder.name})" if model.encoder_random_init else ""
         log.info("loaded %s from %s: encoder %s%s", name, run_dir, model.config.encoder.name, random)
     return models
 

@@ -286,7 +286,7 @@ def summary_lines(r: EvalReport) -> list[str]:
     )
     lines.append(f"  targets: {met}")
     if r.encoder_random_init:
-        lines.append("  NOTE: RANDOM-INIT encoder, not a pretrained DINOv2")
+        lines.append(f"  NOTE: RANDOM-INIT encoder, not a pretrained {r.encoder.split(' ')[0]}")
     if r.same_data_as_training:
         lines.append("  WARNING: this is the training data set, not held-out episodes")
     return lines
