@@ -49,8 +49,10 @@ def merge_data_sets(sources: Sequence[str | Path], out: str | Path, progress: bo
         raise ValueError(f"--out {out} is one of the sources; choose another path")
     if len({p.resolve() for p in paths}) < len(paths):
         raise ValueError("a data set is named twice; each source must be another collection")
-    datasets = [open_dataset(p) for p in paths]
+    datasets: list[Dataset] = []
     try:
+        for p in paths:  # opened one by one, so that a bad source closes the ones before it
+            datasets.append(open_dataset(p))
         first = _layout(datasets[0])
         for ds in datasets:
             if "augment" in ds.params:
