@@ -1,4 +1,5 @@
-"""One MPC episode against a planner server: observe, plan, execute the first k actions, repeat.
+"""One MPC episode against a planner server: observe, plan, execute the first k actions, repeat
+(the schedule is :class:`wmvae.planning.mpc.RecedingHorizon`, the project's one MPC loop).
 
     reset(seed) -> sample_goal(seed') -> loop until the action budget is spent:
         plan = client.plan(observation, goal image, warm start = previous plan's remainder)
@@ -40,6 +41,7 @@ import numpy as np
 from client import PlannerClient
 from client.results import PlanResult
 from wmvae.data import ACTION_DIM
+from wmvae.planning.mpc import RecedingHorizon, Turn
 
 if TYPE_CHECKING:
     from sim_runner.baselines import BaselineSpec
@@ -88,9 +90,9 @@ class PlannerSettings:
             del out["shrink_horizon"]
         return out
 
-    def horizon_at(self, executed: int) -> int:
-        """The horizon of the plan made after ``executed`` actions (model steps) of the budget."""
-        return min(self.horizon, self.budget - executed) if self.shrink_horizon else self.horizon
+    def schedule(self) -> RecedingHorizon:
+        """A fresh MPC schedule of one episode with these settings."""
+        return RecedingHorizon(self.horizon, execute=self.actions_per_plan, budget=self.budget, shrink=self.shrink_horizon)
 
     def describe(self) -> str:
         """One line for tables: the planner, its budget and options."""
@@ -412,11 +414,6 @@ def run_episode(
     Figures need one extra ``rollout`` call per plan (decoded predictions of the executed
     actions from the observation that plan started from).
     """
-    from sim_runner.metrics import chamfer_distance
-
-    s = spec.settings
-    model = spec.model or spec.scene
-    plan_seed0 = spec.seeds[2]
     timings = EpisodeTimings()
     t_start = time.perf_counter()
     own_scene = scene is None
@@ -424,48 +421,14 @@ def run_episode(
     try:
         t0 = time.perf_counter()
         start = start_and_goal(spec, scene)
-        obs, goal = start.observation, start.goal
         timings.setup_s = time.perf_counter() - t0
-        goal_particles = np.asarray(goal.particles)
-        initial_cd = chamfer_distance(start.particles, goal_particles)
-
-        frames = [obs]  # observation before the first action, then after every action
-        plan_starts: list[tuple[int, np.ndarray]] = []  # (frame index, executed actions) per plan
-        executed: list[np.ndarray] = []
-        cds: list[float] = []
-        novelty: list[float] = []
-        plans: list[PlanRecord] = []
-        clipped = 0
-        warm: np.ndarray | None = None
-        while len(cds) < s.budget:
-            k = min(s.actions_per_plan, s.budget - len(cds))
-            horizon = s.horizon_at(len(cds))
-            plan_seed = (plan_seed0 + len(plans)) % (2**31)
-            plan = planner.plan(
-                obs, goal.image, model=model, novelty_weight=spec.novelty_weight, horizon=horizon, samples=s.samples,
-                topk=s.topk, iterations=s.iterations, seed=plan_seed, warm_start=None if warm is None else warm[:horizon],
-                planner=s.planner, planner_options=dict(s.planner_options) or None,
-            )
-            timings.plan_round_trip_s += plan.timings.round_trip_s
-            timings.planning_s += plan.timings.server_total_s
-            timings.transport_s += plan.timings.transport_s
-            timings.retry_wait_s += plan.timings.retry_wait_s
-            plans.append(_plan_record(len(cds), k, plan_seed, plan))
-            plan_starts.append((len(frames) - 1, plan.actions[:k]))
-            for i, row in enumerate(plan.actions[:k]):
-                # One model step is frameskip environment actions of 4 numbers (the paper: 1).
-                for action in np.asarray(row).reshape(-1, ACTION_DIM):
-                    t1 = time.perf_counter()
-                    obs, _, _, _, info = scene.step(action)
-                    timings.sim_s += time.perf_counter() - t1
-                    clipped += int(bool(info.get("clipped", False)))
-                    executed.append(np.asarray(info.get("action", action), dtype=np.float32))
-                cds.append(chamfer_distance(info["particles"], goal_particles))
-                frames.append(obs)
-                novelty.append(float(plan.novelty[i]) if i < len(plan.novelty) else float("nan"))
-            # Warm start: the unexecuted remainder, shifted to the front; the server pads it
-            # with its prior mean up to the horizon.
-            warm = plan.actions[k:] if len(plan.actions) > k else None
+        trace = _Trace(frames=[start.observation], goal_image=start.goal.image, goal_particles=np.asarray(start.goal.particles))
+        schedule = spec.settings.schedule()
+        while not schedule.done:
+            turn = schedule.turn()
+            plan = _plan_turn(planner, spec, turn, trace, timings)
+            _execute(scene, plan, turn.execute, trace, timings)
+            schedule.advance(plan.actions, turn.execute)
         timings.wall_s = time.perf_counter() - t_start
         timings.other_s = max(0.0, timings.wall_s - timings.setup_s - timings.sim_s - timings.plan_round_trip_s - timings.retry_wait_s)
         result = EpisodeResult(
@@ -474,20 +437,20 @@ def run_episode(
             reset_seed=start.reset_seed,
             goal_seed=start.goal_seed,
             start_deviation=start.start_deviation,
-            initial_cd=float(initial_cd),
-            final_cd=float(cds[-1]),
-            cd_per_step=[float(v) for v in cds],
-            predicted_novelty=novelty,
-            actions=[a.astype(float).tolist() for a in executed],
-            plans=plans,
+            initial_cd=float(_chamfer(start.particles, trace.goal_particles)),
+            final_cd=float(trace.cds[-1]),
+            cd_per_step=[float(v) for v in trace.cds],
+            predicted_novelty=trace.novelty,
+            actions=[a.astype(float).tolist() for a in trace.executed],
+            plans=trace.plans,
             timings=timings,
-            model=model,
+            model=spec.model or spec.scene,
             encoder=encoder_label,
-            clipped_actions=clipped,
+            clipped_actions=trace.clipped,
         )
         if out_dir is not None:
             t2 = time.perf_counter()
-            _save(planner, result, frames, plan_starts, goal.image, Path(out_dir), figures=figures, gif=gif, model=model, video=video)
+            _save(planner, result, trace.frames, trace.plan_starts, start.goal.image, Path(out_dir), figures=figures, gif=gif, model=result.model, video=video)
             timings.figure_s = time.perf_counter() - t2
         result.finished_at = time.time()
         if out_dir is not None:
@@ -496,6 +459,63 @@ def run_episode(
     finally:
         if own_scene:
             scene.close()
+
+
+@dataclass
+class _Trace:
+    """What an episode recorded so far."""
+
+    frames: list[np.ndarray]
+    """The observation before the first action, then after every action (model step)."""
+    goal_image: np.ndarray
+    goal_particles: np.ndarray
+    plan_starts: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    """(frame index, executed actions) per plan, for the figures."""
+    executed: list[np.ndarray] = field(default_factory=list)
+    cds: list[float] = field(default_factory=list)
+    novelty: list[float] = field(default_factory=list)
+    plans: list[PlanRecord] = field(default_factory=list)
+    clipped: int = 0
+
+
+def _plan_turn(planner: PlannerClient, spec: EpisodeSpec, turn: Turn, trace: _Trace, timings: EpisodeTimings) -> PlanResult:
+    """Plan from the latest observation; the warm start is the previous plan's unexecuted
+    remainder (scene units), which the server pads with its prior mean up to the horizon."""
+    s = spec.settings
+    plan_seed = (spec.seeds[2] + len(trace.plans)) % (2**31)
+    plan = planner.plan(
+        trace.frames[-1], trace.goal_image, model=spec.model or spec.scene, novelty_weight=spec.novelty_weight,
+        horizon=turn.horizon, samples=s.samples, topk=s.topk, iterations=s.iterations, seed=plan_seed,
+        warm_start=turn.warm_start, planner=s.planner, planner_options=dict(s.planner_options) or None,
+    )
+    timings.plan_round_trip_s += plan.timings.round_trip_s
+    timings.planning_s += plan.timings.server_total_s
+    timings.transport_s += plan.timings.transport_s
+    timings.retry_wait_s += plan.timings.retry_wait_s
+    trace.plans.append(_plan_record(len(trace.cds), turn.execute, plan_seed, plan))
+    trace.plan_starts.append((len(trace.frames) - 1, plan.actions[: turn.execute]))
+    return plan
+
+
+def _execute(scene: Any, plan: PlanResult, k: int, trace: _Trace, timings: EpisodeTimings) -> None:
+    """Execute the first ``k`` actions of ``plan``, recording the Chamfer distance after each."""
+    for i, row in enumerate(plan.actions[:k]):
+        # One model step is frameskip environment actions of 4 numbers (the paper: 1).
+        for action in np.asarray(row).reshape(-1, ACTION_DIM):
+            t1 = time.perf_counter()
+            obs, _, _, _, info = scene.step(action)
+            timings.sim_s += time.perf_counter() - t1
+            trace.clipped += int(bool(info.get("clipped", False)))
+            trace.executed.append(np.asarray(info.get("action", action), dtype=np.float32))
+        trace.cds.append(_chamfer(info["particles"], trace.goal_particles))
+        trace.frames.append(obs)
+        trace.novelty.append(float(plan.novelty[i]) if i < len(plan.novelty) else float("nan"))
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    from sim_runner.metrics import chamfer_distance  # scipy: only needed to simulate
+
+    return float(chamfer_distance(a, b))
 
 
 def episode_stem(spec: EpisodeSpec) -> str:

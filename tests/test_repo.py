@@ -53,3 +53,12 @@ def test_image_check_script_passes_only_build_args_the_dockerfile_declares():
     text = script.read_text()
     passed = {"BASE_IMAGE", "TORCH_INDEX"} | {f"PIP_{n.upper().replace('-', '_')}" for n in re.search(r"for name in ([a-z -]+); do", text).group(1).split()}
     assert passed <= declared, f"passed but not declared in the Dockerfile: {sorted(passed - declared)}"
+
+
+def test_client_and_the_sim_runners_episode_loop_import_no_torch():
+    """The client and the sim runner's MPC loop (wmvae.planning.mpc) run where torch is absent."""
+    code = (
+        "import sys, client, sim_runner.episode, sim_runner.baselines, wmvae.planning.mpc\n"
+        "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('torch'))\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from wmvae.planning import CEMPlanner, MPCController, Plan, PlanProblem, split_plan
+from wmvae.planning import CEMPlanner, MPCController, Plan, PlanProblem, RecedingHorizon, split_plan
 
 from planning_toys import LinearToyModel
 
@@ -73,3 +73,48 @@ def test_mpc_controller_accepts_a_planner_directly():
     assert controller.warm_start.shape == (2, 2) and not controller.warm_start.any()
     with pytest.raises(ValueError, match="execute"):
         MPCController(CEMPlanner(model), execute=0)
+
+
+def test_receding_horizon_spends_the_budget_and_carries_the_unexecuted_remainder():
+    schedule = RecedingHorizon(3, execute=2, budget=5)
+    seen = []
+    while not schedule.done:
+        turn = schedule.turn()
+        seen.append((turn.horizon, turn.execute, None if turn.warm_start is None else turn.warm_start[:, 0].tolist()))
+        plan = np.arange(turn.horizon, dtype=np.float32)[:, None] + 10 * len(seen)  # (T, 1): row i holds 10 * n + i
+        schedule.advance(plan, turn.execute)
+    # 2 + 2 + 1 actions; each warm start is what the previous plan left unexecuted.
+    assert seen == [(3, 2, None), (3, 2, [12.0]), (3, 1, [22.0])]
+    assert schedule.executed == 5
+    with pytest.raises(RuntimeError, match="budget"):
+        schedule.turn()
+    schedule.reset()
+    assert not schedule.done and schedule.turn().warm_start is None
+
+
+def test_a_shrinking_horizon_plans_only_as_far_as_the_budget_left():
+    schedule = RecedingHorizon(3, execute=1, budget=4, shrink=True)
+    horizons = []
+    while not schedule.done:
+        turn = schedule.turn()
+        horizons.append(turn.horizon)
+        schedule.advance(np.zeros((turn.horizon, 2), np.float32), turn.execute)
+        if turn.warm_start is not None:
+            assert len(turn.warm_start) <= turn.horizon  # the remainder is truncated to the horizon
+    assert horizons == [3, 3, 2, 1]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"horizon": 0}, "horizon"), ({"horizon": 2, "execute": 0}, "execute"), ({"horizon": 2, "budget": 0}, "budget"),
+     ({"horizon": 2, "shrink": True}, "needs a budget")],
+)
+def test_receding_horizon_rejects_impossible_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RecedingHorizon(**kwargs)
+
+
+def test_receding_horizon_rejects_an_executed_count_the_plan_does_not_have():
+    schedule = RecedingHorizon(2, execute=1)
+    with pytest.raises(ValueError, match="executed"):
+        schedule.advance(np.zeros((2, 4), np.float32), 3)

@@ -1,5 +1,11 @@
-"""Model-predictive control on top of a planner: plan, execute the first ``k`` actions,
-observe, re-plan from the new state, warm-started with the shifted remainder of the old plan.
+"""Model-predictive control: plan, execute the first ``k`` actions, observe, re-plan from
+the new state, warm-started with the shifted remainder of the old plan.
+
+:class:`RecedingHorizon` is the one MPC loop of the project: how many actions each plan
+executes, how far each plan looks ahead, and the warm start carried from one plan to the
+next. The in-process :class:`MPCController` and the sim runner's episodes against a planning
+server both run on it. This module needs numpy only (no torch), so that the sim runner,
+which plans through a client, can use it.
 
 Shapes: ``T`` plan horizon, ``A`` numbers in one model-step action.
 """
@@ -8,12 +14,108 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Callable, Union
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from wmvae.planning.cem import CEMPlanner
-from wmvae.planning.problem import Plan, PlanProblem
+if TYPE_CHECKING:
+    from wmvae.planning.problem import Plan, PlanProblem
+
+
+@dataclass(frozen=True)
+class Turn:
+    """One re-planning point of an episode."""
+
+    horizon: int
+    """T of the plan to make now."""
+    execute: int
+    """Actions of that plan to execute before the next turn."""
+    warm_start: np.ndarray | None
+    """(T' <= T, A) the previous plan's unexecuted remainder, in the units it was given to
+    :meth:`RecedingHorizon.advance`, or None for the first plan (and when nothing was left).
+    The planner pads it with its prior mean up to ``T``."""
+
+
+class RecedingHorizon:
+    """The schedule of one receding-horizon episode.
+
+    Each turn plans ``horizon`` steps ahead (with ``shrink``, only as far as the budget left:
+    with a fixed horizon, as in DINO-WM, the last plans aim at a goal they have no actions
+    left to reach), executes ``execute`` of them (fewer when the budget ends sooner) and
+    carries the rest into the next plan's warm start. ``budget`` is the number of actions
+    (model steps) in all; None runs until the caller stops.
+
+    Usage::
+
+        schedule = RecedingHorizon(horizon=5, execute=1, budget=5)
+        while not schedule.done:
+            turn = schedule.turn()
+            actions = plan(horizon=turn.horizon, warm_start=turn.warm_start)
+            execute(actions[: turn.execute])
+            schedule.advance(actions, turn.execute)
+    """
+
+    def __init__(self, horizon: int, *, execute: int = 5, budget: int | None = None, shrink: bool = False) -> None:
+        for name, value in (("horizon", horizon), ("execute", execute)):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if budget is not None and int(budget) < 1:
+            raise ValueError(f"budget must be >= 1, got {budget}")
+        if shrink and budget is None:
+            raise ValueError("a horizon that shrinks to the budget left needs a budget")
+        self.horizon = int(horizon)
+        self.execute = int(execute)
+        self.budget = None if budget is None else int(budget)
+        self.shrink = bool(shrink)
+        self.executed = 0
+        """Actions executed so far."""
+        self.remainder: np.ndarray | None = None
+        """(T', A) the last plan's unexecuted actions, or None."""
+
+    @property
+    def done(self) -> bool:
+        """Whether the budget is spent (never, without a budget)."""
+        return self.budget is not None and self.executed >= self.budget
+
+    def horizon_at(self, executed: int) -> int:
+        """The horizon of the plan made after ``executed`` actions."""
+        if self.shrink and self.budget is not None:
+            return max(1, min(self.horizon, self.budget - executed))
+        return self.horizon
+
+    def turn(self, horizon: int | None = None) -> Turn:
+        """The next plan to make; ``horizon`` overrides the schedule's for this plan."""
+        if self.done:
+            raise RuntimeError(f"the budget of {self.budget} actions is spent")
+        horizon = self.horizon_at(self.executed) if horizon is None else int(horizon)
+        left = None if self.budget is None else self.budget - self.executed
+        execute = min(self.execute, horizon) if left is None else min(self.execute, horizon, left)
+        warm = None if self.remainder is None or len(self.remainder) == 0 else self.remainder[:horizon]
+        return Turn(horizon=horizon, execute=execute, warm_start=warm)
+
+    def advance(self, actions: Any, executed: int) -> None:
+        """Record that the first ``executed`` of a plan's ``actions`` (T, A) were executed."""
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.ndim != 2:
+            raise ValueError(f"a plan's actions must be (T, A), got shape {actions.shape}")
+        if not 1 <= executed <= len(actions):
+            raise ValueError(f"executed must be in [1, {len(actions)}] (the plan's horizon), got {executed}")
+        self.executed += int(executed)
+        self.remainder = actions[executed:].copy() if executed < len(actions) else None
+
+    def reset(self) -> None:
+        """Start a new episode."""
+        self.executed = 0
+        self.remainder = None
+
+
+def padded(warm_start: np.ndarray | None, horizon: int, width: int) -> np.ndarray:
+    """(horizon, width) normalised: ``warm_start`` truncated or padded with the prior mean 0."""
+    out = np.zeros((horizon, width), dtype=np.float32)
+    if warm_start is not None:
+        rows = np.asarray(warm_start, dtype=np.float32)[:horizon]
+        out[: len(rows)] = rows
+    return out
 
 
 @dataclass
@@ -27,11 +129,11 @@ class MPCStep:
     warm_start: np.ndarray
     """(horizon, A) float32 normalised: the plan's remaining actions shifted to the front,
     padded with the prior mean 0."""
-    plan: Plan
+    plan: "Plan"
     """The plan these came from."""
 
 
-def split_plan(plan: Plan, execute: int, horizon: int | None = None) -> MPCStep:
+def split_plan(plan: "Plan", execute: int, horizon: int | None = None) -> MPCStep:
     """The first ``execute`` actions of ``plan`` and the warm start of the next plan.
 
     ``horizon`` is the next plan's horizon (the same as ``plan``'s by default); the
@@ -43,47 +145,51 @@ def split_plan(plan: Plan, execute: int, horizon: int | None = None) -> MPCStep:
     horizon = length if horizon is None else horizon
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    remainder = plan.actions_normalized[execute:][:horizon]
-    warm = np.zeros((horizon, width), dtype=np.float32)
-    warm[: len(remainder)] = remainder
     return MPCStep(
         actions=np.array(plan.actions[:execute], dtype=np.float32),
         actions_normalized=np.array(plan.actions_normalized[:execute], dtype=np.float32),
-        warm_start=warm,
+        warm_start=padded(plan.actions_normalized[execute:], horizon, width),
         plan=plan,
     )
 
 
-PlanFn = Callable[[PlanProblem], Plan]
+PlanFn = Callable[["PlanProblem"], "Plan"]
 
 
 class MPCController:
-    """Receding-horizon control with warm starts.
+    """Receding-horizon control with warm starts, in process, on :class:`RecedingHorizon`.
 
-    ``planner`` is a :class:`CEMPlanner` or any callable ``PlanProblem -> Plan`` (for example
+    ``planner`` is a planner (anything with ``plan(problems) -> plans``, such as
+    :class:`wmvae.planning.CEMPlanner`) or any callable ``PlanProblem -> Plan`` (for example
     a client of the planning server). Each :meth:`act` plans the given problem (built by the
     caller from the latest observation), warm-started with the shifted remainder of the
     previous plan unless the problem brings its own warm start, and returns the first
     ``execute`` actions (DINO-WM executes 5).
     """
 
-    def __init__(self, planner: Union[CEMPlanner, PlanFn], *, execute: int = 5) -> None:
+    def __init__(self, planner: Any, *, execute: int = 5) -> None:
         if execute < 1:
             raise ValueError(f"execute must be >= 1, got {execute}")
-        self._plan: PlanFn = (lambda problem: planner.plan([problem])[0]) if isinstance(planner, CEMPlanner) else planner
+        plan_many = getattr(planner, "plan", None)
+        self._plan: PlanFn = (lambda problem: plan_many([problem])[0]) if callable(plan_many) else planner
         self.execute = execute
+        self.schedule = RecedingHorizon(horizon=1, execute=execute)
         self.warm_start: np.ndarray | None = None
         """(T, A) normalised warm start of the next plan, or None before the first plan."""
 
     def reset(self) -> None:
         """Forget the previous plan (a new episode)."""
+        self.schedule.reset()
         self.warm_start = None
 
-    def act(self, problem: PlanProblem) -> MPCStep:
+    def act(self, problem: "PlanProblem") -> MPCStep:
         """Plan ``problem`` and return the actions to execute now."""
+        turn = self.schedule.turn(horizon=problem.horizon)
         if problem.warm_start is None and self.warm_start is not None:
             problem = dataclasses.replace(problem, warm_start=self.warm_start)
         plan = self._plan(problem)
-        step = split_plan(plan, min(self.execute, len(plan.actions)), horizon=problem.horizon)
+        execute = min(turn.execute, len(plan.actions))
+        self.schedule.advance(plan.actions_normalized, execute)
+        step = split_plan(plan, execute, horizon=problem.horizon)
         self.warm_start = step.warm_start
         return step
