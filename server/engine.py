@@ -28,28 +28,28 @@ its images and resizes them to the encoder's input (so that a queued request hol
 pixels whatever size it arrived at), and returns a :class:`Ticket` whose future the
 transport awaits. Settling or cancelling the
 future from outside frees the request's place at once (queued) or at the next turn (active).
+
+Beside it: :mod:`server.tickets` (the ticket and the queue's records of requests) and
+:mod:`server.jobs` (each request's model work: checks, encoding, rollouts, novelty scores).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import logging
 import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 
 from server import admission, validation
-from server.budget import Estimate, MemoryEstimator, ModelShape, default_memory_budget
-from server.codec import Observation, check_count, check_matrix, encode_png
+from server.budget import MemoryEstimator, ModelShape, default_memory_budget
+from server.codec import Observation
 from server.errors import (
-    Cancelled,
     DeadlineExceeded,
     InternalError,
     InvalidArgument,
@@ -57,6 +57,7 @@ from server.errors import (
     ServiceError,
     Unavailable,
 )
+from server.jobs import check_novelty, check_rollout, encode_observations, plan_problem, run_novelty, run_rollout
 from server.metrics import Metrics
 from server.requests import (
     DEFAULT_HORIZON,
@@ -64,17 +65,16 @@ from server.requests import (
     DEFAULT_SAMPLES,
     ModelInfo,
     NoveltyInput,
-    NoveltyOutput,
     PlanInput,
     PlanOutput,
     RolloutInput,
-    RolloutOutput,
     Timings,
     model_info,
 )
 from server.settings import EngineSettings
-from wmvae.planning import PLANNERS, PlanProblem, planner_spec
-from wmvae.planning.protocol import Planner, PlannerState
+from server.tickets import Job, PlanJob, Ticket, settle
+from wmvae.planning import PLANNERS, planner_spec
+from wmvae.planning.protocol import Planner
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
@@ -84,75 +84,6 @@ log = logging.getLogger(__name__)
 IDLE_WAIT_S = 0.5
 # Idle this long after work, the worker returns freed memory to the system.
 TRIM_AFTER_IDLE_S = 1.0
-
-
-class Ticket:
-    """A submitted request: await :attr:`future`; :meth:`cancel` gives its place up."""
-
-    def __init__(self, engine: "Engine", operation: str) -> None:
-        self.future: concurrent.futures.Future = concurrent.futures.Future()
-        self.operation = operation
-        self._engine = engine
-
-    def cancel(self, error: ServiceError | None = None, reason: str | None = None) -> None:
-        """End the request now with ``error`` (default: Cancelled); the engine drops it.
-
-        ``reason``: count it in ``wmvae_engine_rejected_total`` under this reason (``deadline``,
-        ``cancelled``) when this call is what ended it.
-        """
-        if _settle(self.future, error=error or Cancelled("the request was cancelled")):
-            if reason:
-                self._engine.metrics.rejected.labels(reason).inc()
-            self._engine._wake()
-
-
-def _settle(future: concurrent.futures.Future, result: Any = None, error: BaseException | None = None) -> bool:
-    """Resolve ``future`` unless it is done already (cancelled by its client); True if this call did."""
-    try:
-        if error is not None:
-            future.set_exception(error)
-        else:
-            future.set_result(result)
-        return True
-    except concurrent.futures.InvalidStateError:
-        return False
-
-
-@dataclass(eq=False)
-class _PlanJob:
-    ticket: Ticket
-    model: str
-    inp: PlanInput
-    samples: int
-    deadline: float
-    """perf_counter() after which the plan is ended with DEADLINE_EXCEEDED (inf: none)."""
-    queued_at: float
-    estimate: Estimate = Estimate(0, 0)
-    """Memory the plan needs once admitted (:mod:`server.budget`)."""
-    admitted_at: float = 0.0
-    encode_s: float = 0.0
-    planner: Planner | None = None
-    """The planner instance that runs it (set when it starts)."""
-    state: PlannerState | None = None
-
-    @property
-    def units(self) -> int:
-        """Cost of one CEM step of this plan (:func:`server.admission.plan_units`)."""
-        return admission.plan_units(self.samples, self.inp.horizon)
-
-    def iterations_left(self) -> int:
-        return self.inp.iterations - (self.state.iteration if self.state is not None else 0)
-
-
-@dataclass(eq=False)
-class _Job:
-    """A rollout or novelty request: ``run`` is called on the worker thread."""
-
-    ticket: Ticket
-    run: Callable[[float], Any]
-    """Called with the time the job left the queue; returns the output."""
-    deadline: float
-    queued_at: float
 
 
 # --- the engine ------------------------------------------------------------------------------
@@ -188,9 +119,9 @@ class Engine:
         }
         self._infos = {name: model_info(name, m) for name, m in self.models.items()}
         self._cond = threading.Condition()
-        self._queue: deque[_PlanJob] = deque()
-        self._jobs: deque[_Job] = deque()
-        self._active: dict[str, list[_PlanJob]] = {name: [] for name in self.models}
+        self._queue: deque[PlanJob] = deque()
+        self._jobs: deque[Job] = deque()
+        self._active: dict[str, list[PlanJob]] = {name: [] for name in self.models}
         self._accepting = True
         self._stop = False
         self._ready = False
@@ -363,44 +294,21 @@ class Engine:
         """Validate a rollout request and queue it for the worker."""
         name = self.resolve_model(inp.model)
         model = self.models[name]
-        start = validation.check_start(model, inp.start, self.settings.limits)
-        actions = check_matrix(inp.actions, "actions", model.step_action_dim, self.settings.limits.max_rollout_steps)
-        steps = actions.shape[0]
-        self.estimators[name].check(
-            self.estimators[name].rollout(steps, inp.return_frames), self.plan_memory_budget, "actions, return_frames",
-            f"a rollout of {steps} steps",
-        )
-        run = functools.partial(self._run_rollout, name, start, actions, inp)
+        start, actions = check_rollout(model, self.estimators[name], self.plan_memory_budget, inp, self.settings.limits)
+        run = functools.partial(run_rollout, name, model, self.metrics, start, actions, inp)
         return self._submit_job("rollout", run, inp.received_at, inp.deadline_s)
 
     def submit_novelty(self, inp: NoveltyInput) -> Ticket:
         """Validate a novelty request and queue it for the worker."""
         name = self.resolve_model(inp.model)
         model = self.models[name]
-        limit = self.settings.limits.max_novelty_items
-        if (inp.latents is None) == (not inp.images):
-            raise InvalidArgument("latents", "give exactly one of latents or images")
-        if inp.latents is not None:
-            z = inp.latents[None] if inp.latents.ndim == 2 else inp.latents
-            if z.ndim != 3 or tuple(z.shape[1:]) != model.latent_shape or not 1 <= z.shape[0] <= limit:
-                raise InvalidArgument(
-                    "latents", f"must be (B, N, D) = (B, {model.latent_shape[0]}, {model.latent_shape[1]}) with "
-                    f"1 <= B <= {limit}, or (N, D); got shape {list(inp.latents.shape)}"
-                )
-            payload: np.ndarray | list[Observation] = z
-            estimate = self.estimators[name].novelty(z.shape[0], images=False)
-        else:
-            check_count("images", len(inp.images), limit)  # before any decoding
-            estimate = self.estimators[name].novelty(len(inp.images), images=True)
-        self.estimators[name].check(estimate, self.plan_memory_budget, "latents" if inp.latents is not None else "images", "the novelty request")
-        if inp.images:
-            payload = [validation.prepare_image(model, obs, self.settings.limits) for obs in inp.images]
-        run = functools.partial(self._run_novelty, name, payload, inp)
+        payload = check_novelty(model, self.estimators[name], self.plan_memory_budget, inp, self.settings.limits)
+        run = functools.partial(run_novelty, name, model, self.metrics, payload, inp)
         return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
 
     def _submit_job(self, operation: str, run: Callable[[float], Any], received_at: float, deadline_s: float | None) -> Ticket:
         ticket = Ticket(self, operation)
-        job = _Job(ticket=ticket, run=run, deadline=self._deadline(received_at, deadline_s), queued_at=time.perf_counter())
+        job = Job(ticket=ticket, run=run, deadline=self._deadline(received_at, deadline_s), queued_at=time.perf_counter())
         with self._cond:
             self._check_accepting()
             self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
@@ -435,14 +343,14 @@ class Engine:
     def _deadline(self, received_at: float, deadline_s: float | None) -> float:
         return validation.deadline_at(received_at, deadline_s, self.settings.limits)
 
-    def _validate_plan(self, name: str, inp: PlanInput) -> _PlanJob:
+    def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
         checked = validation.checked_plan(name, self.models[name], inp, self.settings)
         samples, horizon = checked.samples, checked.horizon
         estimate = self.estimators[name].plan(samples, horizon)
         self.estimators[name].check(
             estimate, self.plan_memory_budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps"
         )
-        return _PlanJob(
+        return PlanJob(
             ticket=Ticket(self, "plan"), model=name, inp=checked, samples=samples,
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
@@ -477,15 +385,15 @@ class Engine:
                 log.exception("engine turn failed")
                 error = InternalError(f"the engine failed: {type(exc).__name__}: {exc}")
                 for job in admitted + [j for a in self._active.values() for j in a]:
-                    _settle(job.ticket.future, error=error)
+                    settle(job.ticket.future, error=error)
                 for j in jobs:
-                    _settle(j.ticket.future, error=error)
+                    settle(j.ticket.future, error=error)
             with self._cond:
                 self._in_turn = 0
                 self._gauges_locked()
                 self._cond.notify_all()  # wakes wait_idle()
 
-    def _turn(self, admitted: list[_PlanJob], jobs: list[_Job]) -> None:
+    def _turn(self, admitted: list[PlanJob], jobs: list[Job]) -> None:
         self._work_since_trim = True
         if admitted:
             self._start_plans(admitted)
@@ -501,11 +409,11 @@ class Engine:
         for job in list(self._queue) + [j for a in self._active.values() for j in a]:
             if not job.ticket.future.done() and now > job.deadline:
                 self.metrics.rejected.labels("deadline").inc()
-                _settle(job.ticket.future, error=expired)
+                settle(job.ticket.future, error=expired)
         for job in self._jobs:
             if not job.ticket.future.done() and now > job.deadline:
                 self.metrics.rejected.labels("deadline").inc()
-                _settle(job.ticket.future, error=DeadlineExceeded("the request's deadline passed before it ran"))
+                settle(job.ticket.future, error=DeadlineExceeded("the request's deadline passed before it ran"))
         self._purge_queue_locked()
         self._jobs = deque(j for j in self._jobs if not j.ticket.future.done())
         for name, active in self._active.items():
@@ -520,32 +428,32 @@ class Engine:
     def _purge_queue_locked(self) -> None:
         self._queue = deque(j for j in self._queue if not j.ticket.future.done())
 
-    def _admit_locked(self, now: float) -> list[_PlanJob]:
+    def _admit_locked(self, now: float) -> list[PlanJob]:
         """Queued plans, earliest deadline first, while samples, memory and deadlines allow (server.admission)."""
         admitted, hopeless = self.admission.select(now, self._queue, self._active)
         for job in hopeless:
             self.metrics.rejected.labels("deadline").inc()
-            _settle(job.ticket.future, error=DeadlineExceeded("the plan can no longer finish by its deadline"))
+            settle(job.ticket.future, error=DeadlineExceeded("the plan can no longer finish by its deadline"))
         taken = set(map(id, admitted))
         self._queue = deque(j for j in self._queue if id(j) not in taken and not j.ticket.future.done())
         for job in admitted:
             job.admitted_at = now
         return admitted
 
-    def _start_plans(self, admitted: list[_PlanJob]) -> None:
+    def _start_plans(self, admitted: list[PlanJob]) -> None:
         """Encode the images of the admitted plans (one batch per model and size), start their CEM."""
-        by_model: dict[str, list[_PlanJob]] = {}
+        by_model: dict[str, list[PlanJob]] = {}
         for job in admitted:
             by_model.setdefault(job.model, []).append(job)
         for name, jobs in by_model.items():
             model = self.models[name]
             t0 = time.perf_counter()
             try:
-                latents = self._encode_observations(name, [o for j in jobs for o in (j.inp.start, j.inp.goal)])
+                latents = encode_observations(name, model, self.metrics, [o for j in jobs for o in (j.inp.start, j.inp.goal)])
             except Exception as exc:
                 log.exception("encoding failed for model %s", name)
                 for job in jobs:
-                    _settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
+                    settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
                 continue
             encode_s = time.perf_counter() - t0 if any(o.latent is None for j in jobs for o in (j.inp.start, j.inp.goal)) else 0.0
             for i, job in enumerate(jobs):
@@ -553,52 +461,20 @@ class Engine:
                 job.encode_s = encode_s
                 try:
                     job.planner = self.planners[name][planner_spec(job.inp.planner).planner_class]
-                    job.state = job.planner.start(self._problem(model, job.inp, z_start, z_goal))
+                    job.state = job.planner.start(plan_problem(model, job.inp, z_start, z_goal))
                 except ValueError as exc:  # validated before, so a mismatch with the planner's own checks
-                    _settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
+                    settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
                     continue
                 self._active[name].append(job)
 
-    def _encode_observations(self, name: str, observations: list[Observation]) -> list[torch.Tensor]:
-        """Latents of ``observations`` in order; all their images go through the encoder in one batch."""
-        model = self.models[name]
-        out: list[torch.Tensor | None] = [None] * len(observations)
-        images = [i for i, obs in enumerate(observations) if obs.latent is None]
-        for i, obs in enumerate(observations):
-            if obs.latent is not None:
-                out[i] = torch.from_numpy(np.ascontiguousarray(obs.latent)).to(model.device)
-        if images:
-            self.metrics.encode_images.labels(name).observe(len(images))
-            z = model.encode_normalized(torch.stack([observations[i].pixels for i in images]))  # (B, N, D)
-            for i, zi in zip(images, z):
-                out[i] = zi
-        return out  # type: ignore[return-value]
-
-    @staticmethod
-    def _history(model: WorldModel, z: torch.Tensor) -> torch.Tensor:
-        """(N, D) or (H, N, D) -> (H, N, D): one frame fills the whole history (as at a reset)."""
-        if z.ndim == 2:
-            z = z[None].expand(model.history, *z.shape).contiguous()
-        return z
-
-    def _problem(self, model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goal: torch.Tensor) -> PlanProblem:
-        warm = None
-        if inp.warm_start is not None:
-            warm = model.normalize_actions(torch.from_numpy(inp.warm_start).to(model.device))
-        return PlanProblem(
-            z_start=self._history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
-            topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
-            warm_start=warm, planner=inp.planner, options=inp.planner_options,
-        )
-
-    def _step(self, name: str, active: list[_PlanJob]) -> None:
+    def _step(self, name: str, active: list[PlanJob]) -> None:
         """One iteration of every active plan of model ``name``, then settle the finished ones.
 
         Plans are stepped per planner instance: one batched world-model call for each planner
         class that has active plans (CEM, iCEM and MPPI share one).
         """
         step_units = sum(j.units for j in active)
-        groups: dict[int, list[_PlanJob]] = {}
+        groups: dict[int, list[PlanJob]] = {}
         for job in active:
             groups.setdefault(id(job.planner), []).append(job)
         t0 = time.perf_counter()
@@ -613,7 +489,7 @@ class Engine:
                 log.exception("planner step failed for model %s", name)
                 for job in jobs:
                     failed.add(id(job))
-                    _settle(job.ticket.future, error=InternalError(f"the planner failed: {type(exc).__name__}: {exc}"))
+                    settle(job.ticket.future, error=InternalError(f"the planner failed: {type(exc).__name__}: {exc}"))
         active = [j for j in active if id(j) not in failed]
         self._active[name] = active
         if not active:
@@ -632,7 +508,7 @@ class Engine:
                 plan = job.state.result()
             except Exception as exc:
                 log.exception("reading a plan's result failed")
-                _settle(job.ticket.future, error=InternalError(f"reading the plan failed: {exc}"))
+                settle(job.ticket.future, error=InternalError(f"reading the plan failed: {exc}"))
                 continue
             self.metrics.plan_iterations.labels(name).observe(plan.iterations)
             timings = Timings(
@@ -640,54 +516,21 @@ class Engine:
                 compute_s=plan.wall_time_s, total_s=now - job.inp.received_at,
             )
             self._plan_seconds_ewma = 0.8 * self._plan_seconds_ewma + 0.2 * (now - job.admitted_at)
-            _settle(job.ticket.future, PlanOutput(model=name, plan=plan, timings=timings))
+            settle(job.ticket.future, PlanOutput(model=name, plan=plan, timings=timings))
         self._active[name] = keep
 
-    def _run_job(self, job: _Job) -> None:
+    def _run_job(self, job: Job) -> None:
         if job.ticket.future.done():
             return
         try:
             result = job.run(time.perf_counter())
         except ServiceError as exc:
-            _settle(job.ticket.future, error=exc)
+            settle(job.ticket.future, error=exc)
         except Exception as exc:
             log.exception("%s failed", job.ticket.operation)
-            _settle(job.ticket.future, error=InternalError(f"{job.ticket.operation} failed: {type(exc).__name__}: {exc}"))
+            settle(job.ticket.future, error=InternalError(f"{job.ticket.operation} failed: {type(exc).__name__}: {exc}"))
         else:
-            _settle(job.ticket.future, result)
-
-    def _run_rollout(self, name: str, start: Observation, actions: np.ndarray, inp: RolloutInput, left_queue: float) -> RolloutOutput:
-        model = self.models[name]
-        t0 = time.perf_counter()
-        z0 = self._encode_observations(name, [start])[0]
-        t1 = time.perf_counter()
-        a = model.normalize_actions(torch.from_numpy(actions).to(model.device))
-        z = model.rollout(self._history(model, z0)[None], a[None])  # (1, T, N, D)
-        novelty = model.novelty(z)[0].float().cpu().numpy()
-        frames = [encode_png(f) for f in model.decode(z[0]).cpu().numpy()] if inp.return_frames else None
-        latents = z[0].float().cpu().numpy() if inp.return_latents else None
-        done = time.perf_counter()
-        timings = Timings(
-            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if start.latent is None else 0.0,
-            compute_s=done - t1, total_s=done - inp.received_at,
-        )
-        return RolloutOutput(model=name, novelty=novelty, latents=latents, frames=frames, timings=timings)
-
-    def _run_novelty(self, name: str, payload: np.ndarray | list[Observation], inp: NoveltyInput, left_queue: float) -> NoveltyOutput:
-        model = self.models[name]
-        t0 = time.perf_counter()
-        if isinstance(payload, np.ndarray):
-            z = torch.from_numpy(np.ascontiguousarray(payload)).to(model.device)
-        else:
-            z = torch.stack(self._encode_observations(name, payload))
-        t1 = time.perf_counter()
-        scores = model.novelty(z).float().cpu().numpy()
-        done = time.perf_counter()
-        timings = Timings(
-            queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if inp.images else 0.0,
-            compute_s=done - t1, total_s=done - inp.received_at,
-        )
-        return NoveltyOutput(model=name, scores=scores, timings=timings)
+            settle(job.ticket.future, result)
 
     # --- bookkeeping -------------------------------------------------------------------------------
     def _gauges_locked(self) -> None:
@@ -703,9 +546,9 @@ class Engine:
     def _fail_everything(self, error: ServiceError) -> None:
         with self._cond:
             for job in list(self._queue) + [j for a in self._active.values() for j in a]:
-                _settle(job.ticket.future, error=error)
+                settle(job.ticket.future, error=error)
             for job in self._jobs:
-                _settle(job.ticket.future, error=error)
+                settle(job.ticket.future, error=error)
             self._queue.clear()
             self._jobs.clear()
             for name in self._active:

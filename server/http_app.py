@@ -23,7 +23,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server import schemas
-from server.engine import Engine, Ticket
+from server.engine import Engine
+from server.tickets import Ticket
 from server.auth import bearer_matches, default_allowed_hosts, host_allowed
 from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip, retry_after_header
 from server.metrics import CONTENT_TYPE, Metrics

@@ -6,7 +6,7 @@ import asyncio
 import time
 from typing import Any, Awaitable, Callable
 
-from server.engine import Ticket
+from server.tickets import Ticket
 from server.errors import Cancelled, DeadlineExceeded
 
 

@@ -1,0 +1,134 @@
+"""The model work of the engine's requests, apart from the queue: encoding, plan problems,
+rollouts and novelty scores.
+
+The ``check_*`` functions run on the submitting transport's thread, before a request queues
+(field checks, the memory estimate, image decoding); everything else runs on the engine's
+worker thread, the only thread that calls a world model.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from server import validation
+from server.budget import MemoryEstimator
+from server.codec import Observation, check_count, check_matrix, encode_png
+from server.errors import InvalidArgument
+from server.metrics import Metrics
+from server.requests import NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings
+from server.settings import Limits
+from wmvae.planning import PlanProblem
+from wmvae.world_model import WorldModel
+
+
+# --- encoding and plan problems ------------------------------------------------------------------
+def encode_observations(name: str, model: WorldModel, metrics: Metrics, observations: list[Observation]) -> list[torch.Tensor]:
+    """Latents of ``observations`` in order; all their images go through the encoder in one batch."""
+    out: list[torch.Tensor | None] = [None] * len(observations)
+    images = [i for i, obs in enumerate(observations) if obs.latent is None]
+    for i, obs in enumerate(observations):
+        if obs.latent is not None:
+            out[i] = torch.from_numpy(np.ascontiguousarray(obs.latent)).to(model.device)
+    if images:
+        metrics.encode_images.labels(name).observe(len(images))
+        z = model.encode_normalized(torch.stack([observations[i].pixels for i in images]))  # (B, N, D)
+        for i, zi in zip(images, z):
+            out[i] = zi
+    return out  # type: ignore[return-value]
+
+
+def history(model: WorldModel, z: torch.Tensor) -> torch.Tensor:
+    """(N, D) or (H, N, D) -> (H, N, D): one frame fills the whole history (as at a reset)."""
+    if z.ndim == 2:
+        z = z[None].expand(model.history, *z.shape).contiguous()
+    return z
+
+
+def plan_problem(model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goal: torch.Tensor) -> PlanProblem:
+    """The planner's problem for a checked plan request whose start and goal are encoded."""
+    warm = None
+    if inp.warm_start is not None:
+        warm = model.normalize_actions(torch.from_numpy(inp.warm_start).to(model.device))
+    return PlanProblem(
+        z_start=history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
+        topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
+        warm_start=warm, planner=inp.planner, options=inp.planner_options,
+    )
+
+
+# --- rollouts ------------------------------------------------------------------------------------
+def check_rollout(
+    model: WorldModel, estimator: MemoryEstimator, budget: int, inp: RolloutInput, limits: Limits
+) -> tuple[Observation, np.ndarray]:
+    """The start observation (decoded) and actions of a rollout request that fits ``budget``."""
+    start = validation.check_start(model, inp.start, limits)
+    actions = check_matrix(inp.actions, "actions", model.step_action_dim, limits.max_rollout_steps)
+    steps = actions.shape[0]
+    estimator.check(estimator.rollout(steps, inp.return_frames), budget, "actions, return_frames", f"a rollout of {steps} steps")
+    return start, actions
+
+
+def run_rollout(
+    name: str, model: WorldModel, metrics: Metrics, start: Observation, actions: np.ndarray, inp: RolloutInput, left_queue: float
+) -> RolloutOutput:
+    t0 = time.perf_counter()
+    z0 = encode_observations(name, model, metrics, [start])[0]
+    t1 = time.perf_counter()
+    a = model.normalize_actions(torch.from_numpy(actions).to(model.device))
+    z = model.rollout(history(model, z0)[None], a[None])  # (1, T, N, D)
+    novelty = model.novelty(z)[0].float().cpu().numpy()
+    frames = [encode_png(f) for f in model.decode(z[0]).cpu().numpy()] if inp.return_frames else None
+    latents = z[0].float().cpu().numpy() if inp.return_latents else None
+    done = time.perf_counter()
+    timings = Timings(
+        queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if start.latent is None else 0.0,
+        compute_s=done - t1, total_s=done - inp.received_at,
+    )
+    return RolloutOutput(model=name, novelty=novelty, latents=latents, frames=frames, timings=timings)
+
+
+# --- novelty -------------------------------------------------------------------------------------
+def check_novelty(
+    model: WorldModel, estimator: MemoryEstimator, budget: int, inp: NoveltyInput, limits: Limits
+) -> np.ndarray | list[Observation]:
+    """What a novelty request scores: its latents (B, N, D), or its images decoded; within ``budget``."""
+    limit = limits.max_novelty_items
+    if (inp.latents is None) == (not inp.images):
+        raise InvalidArgument("latents", "give exactly one of latents or images")
+    if inp.latents is not None:
+        z = inp.latents[None] if inp.latents.ndim == 2 else inp.latents
+        if z.ndim != 3 or tuple(z.shape[1:]) != model.latent_shape or not 1 <= z.shape[0] <= limit:
+            raise InvalidArgument(
+                "latents", f"must be (B, N, D) = (B, {model.latent_shape[0]}, {model.latent_shape[1]}) with "
+                f"1 <= B <= {limit}, or (N, D); got shape {list(inp.latents.shape)}"
+            )
+        payload: np.ndarray | list[Observation] = z
+        estimate = estimator.novelty(z.shape[0], images=False)
+    else:
+        check_count("images", len(inp.images), limit)  # before any decoding
+        estimate = estimator.novelty(len(inp.images), images=True)
+    estimator.check(estimate, budget, "latents" if inp.latents is not None else "images", "the novelty request")
+    if inp.images:
+        payload = [validation.prepare_image(model, obs, limits) for obs in inp.images]
+    return payload
+
+
+def run_novelty(
+    name: str, model: WorldModel, metrics: Metrics, payload: np.ndarray | list[Observation], inp: NoveltyInput, left_queue: float
+) -> NoveltyOutput:
+    t0 = time.perf_counter()
+    if isinstance(payload, np.ndarray):
+        z = torch.from_numpy(np.ascontiguousarray(payload)).to(model.device)
+    else:
+        z = torch.stack(encode_observations(name, model, metrics, payload))
+    t1 = time.perf_counter()
+    scores = model.novelty(z).float().cpu().numpy()
+    done = time.perf_counter()
+    timings = Timings(
+        queue_s=left_queue - inp.received_at, encode_s=t1 - t0 if inp.images else 0.0,
+        compute_s=done - t1, total_s=done - inp.received_at,
+    )
+    return NoveltyOutput(model=name, scores=scores, timings=timings)
