@@ -30,7 +30,8 @@ transport awaits. Settling or cancelling the
 future from outside frees the request's place at once (queued) or at the next turn (active).
 
 Beside it: :mod:`server.tickets` (the ticket and the queue's records of requests) and
-:mod:`server.jobs` (each request's model work: checks, encoding, rollouts, novelty scores).
+:mod:`server.jobs` (each request's model work: checks, encoding and starting plans,
+rollouts, novelty scores).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from server.errors import (
     ServiceError,
     Unavailable,
 )
-from server.jobs import check_novelty, check_rollout, encode_observations, plan_problem, run_novelty, run_rollout
+from server.jobs import check_novelty, check_plan, check_rollout, run_novelty, run_rollout, start_plans
 from server.metrics import Metrics
 from server.requests import (
     DEFAULT_HORIZON,
@@ -73,7 +74,7 @@ from server.requests import (
 )
 from server.settings import EngineSettings
 from server.tickets import Job, PlanJob, Ticket, settle
-from wmvae.planning import PLANNERS, planner_spec
+from wmvae.planning import PLANNERS
 from wmvae.planning.protocol import Planner
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
@@ -339,19 +340,14 @@ class Engine:
         if not self._accepting:
             raise Unavailable("the server is shutting down and takes no new requests", retry_after_s=1.0)
 
-    # --- validation (server.validation) ---------------------------------------------------------
+    # --- validation (server.validation, server.jobs) ------------------------------------------
     def _deadline(self, received_at: float, deadline_s: float | None) -> float:
         return validation.deadline_at(received_at, deadline_s, self.settings.limits)
 
     def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
-        checked = validation.checked_plan(name, self.models[name], inp, self.settings)
-        samples, horizon = checked.samples, checked.horizon
-        estimate = self.estimators[name].plan(samples, horizon)
-        self.estimators[name].check(
-            estimate, self.plan_memory_budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps"
-        )
+        checked, estimate = check_plan(name, self.models[name], self.estimators[name], self.plan_memory_budget, inp, self.settings)
         return PlanJob(
-            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=samples,
+            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=checked.samples,
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 
@@ -441,31 +437,12 @@ class Engine:
         return admitted
 
     def _start_plans(self, admitted: list[PlanJob]) -> None:
-        """Encode the images of the admitted plans (one batch per model and size), start their CEM."""
+        """Encode the images of the admitted plans (one batch per model), start their planners."""
         by_model: dict[str, list[PlanJob]] = {}
         for job in admitted:
             by_model.setdefault(job.model, []).append(job)
-        for name, jobs in by_model.items():
-            model = self.models[name]
-            t0 = time.perf_counter()
-            try:
-                latents = encode_observations(name, model, self.metrics, [o for j in jobs for o in (j.inp.start, j.inp.goal)])
-            except Exception as exc:
-                log.exception("encoding failed for model %s", name)
-                for job in jobs:
-                    settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
-                continue
-            encode_s = time.perf_counter() - t0 if any(o.latent is None for j in jobs for o in (j.inp.start, j.inp.goal)) else 0.0
-            for i, job in enumerate(jobs):
-                z_start, z_goal = latents[2 * i], latents[2 * i + 1]
-                job.encode_s = encode_s
-                try:
-                    job.planner = self.planners[name][planner_spec(job.inp.planner).planner_class]
-                    job.state = job.planner.start(plan_problem(model, job.inp, z_start, z_goal))
-                except ValueError as exc:  # validated before, so a mismatch with the planner's own checks
-                    settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
-                    continue
-                self._active[name].append(job)
+        for name, plans in by_model.items():
+            start_plans(name, self.models[name], self.planners[name], self.metrics, plans, self._active[name])
 
     def _step(self, name: str, active: list[PlanJob]) -> None:
         """One iteration of every active plan of model ``name``, then settle the finished ones.

@@ -1,5 +1,5 @@
-"""The model work of the engine's requests, apart from the queue: encoding, plan problems,
-rollouts and novelty scores.
+"""The model work of the engine's requests, apart from the queue: checks, encoding, starting
+plans, rollouts and novelty scores.
 
 The ``check_*`` functions run on the submitting transport's thread, before a request queues
 (field checks, the memory estimate, image decoding); everything else runs on the engine's
@@ -8,20 +8,25 @@ worker thread, the only thread that calls a world model.
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
 import torch
 
 from server import validation
-from server.budget import MemoryEstimator
+from server.budget import Estimate, MemoryEstimator
 from server.codec import Observation, check_count, check_matrix, encode_png
-from server.errors import InvalidArgument
+from server.errors import InternalError, InvalidArgument
 from server.metrics import Metrics
 from server.requests import NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings
-from server.settings import Limits
-from wmvae.planning import PlanProblem
+from server.settings import EngineSettings, Limits
+from server.tickets import PlanJob, settle
+from wmvae.planning import PlanProblem, planner_spec
+from wmvae.planning.protocol import Planner
 from wmvae.world_model import WorldModel
+
+log = logging.getLogger(__name__)
 
 
 # --- encoding and plan problems ------------------------------------------------------------------
@@ -57,6 +62,45 @@ def plan_problem(model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goa
         topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
         warm_start=warm, planner=inp.planner, options=inp.planner_options,
     )
+
+
+# --- plans --------------------------------------------------------------------------------------
+def check_plan(
+    name: str, model: WorldModel, estimator: MemoryEstimator, budget: int, inp: PlanInput, settings: EngineSettings
+) -> tuple[PlanInput, Estimate]:
+    """A plan request with its defaults filled in and checked (:mod:`server.validation`), and the
+    memory it needs, which must fit ``budget``."""
+    checked = validation.checked_plan(name, model, inp, settings)
+    samples, horizon = checked.samples, checked.horizon
+    estimate = estimator.plan(samples, horizon)
+    estimator.check(estimate, budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps")
+    return checked, estimate
+
+
+def start_plans(
+    name: str, model: WorldModel, planners: dict[type, Planner], metrics: Metrics, plans: list[PlanJob], active: list[PlanJob]
+) -> None:
+    """Encode the images of ``plans`` (admitted, all of model ``name``) in one batch and start
+    each on its planner, appending it to ``active``; a plan that cannot start is settled."""
+    t0 = time.perf_counter()
+    try:
+        latents = encode_observations(name, model, metrics, [o for j in plans for o in (j.inp.start, j.inp.goal)])
+    except Exception as exc:
+        log.exception("encoding failed for model %s", name)
+        for job in plans:
+            settle(job.ticket.future, error=InternalError(f"encoding the images failed: {exc}"))
+        return
+    encode_s = time.perf_counter() - t0 if any(o.latent is None for j in plans for o in (j.inp.start, j.inp.goal)) else 0.0
+    for i, job in enumerate(plans):
+        z_start, z_goal = latents[2 * i], latents[2 * i + 1]
+        job.encode_s = encode_s
+        try:
+            job.planner = planners[planner_spec(job.inp.planner).planner_class]
+            job.state = job.planner.start(plan_problem(model, job.inp, z_start, z_goal))
+        except ValueError as exc:  # validated before, so a mismatch with the planner's own checks
+            settle(job.ticket.future, error=InvalidArgument("request", str(exc)))
+            continue
+        active.append(job)
 
 
 # --- rollouts ------------------------------------------------------------------------------------
