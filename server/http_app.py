@@ -65,8 +65,22 @@ def create_app(
         "Wire format: server/README.md.",
         responses=error_responses(400, 500),
     )
-    post_errors = error_responses(401, 413, 415, 422, 429, 499, 503, 504)
     install_request_examples(app, request_examples(engine.model_infos()[0]))
+    _add_work_routes(app, engine, settings, executor)
+    _add_info_routes(app, engine, settings, metrics)
+    _install_error_handlers(app)
+    # The last one added runs first: every answer is counted, a 413 included; the host, the
+    # token and the content type are checked before the body is read.
+    app.add_middleware(_BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    allowed = settings.allowed_hosts if settings.allowed_hosts is not None else default_allowed_hosts(settings.host)
+    app.add_middleware(_GateMiddleware, token=settings.token, allowed_hosts=allowed, check_queues=engine.check_queues)
+    app.add_middleware(_MetricsMiddleware, metrics=metrics)
+    return app
+
+
+def _add_work_routes(app: FastAPI, engine: Engine, settings: ServerSettings, executor: Executor | None) -> None:
+    """The POST routes that queue work on the engine: plan, rollout, novelty."""
+    post_errors = error_responses(401, 413, 415, 422, 429, 499, 503, 504)
 
     async def offload(fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(executor, fn)
@@ -101,6 +115,10 @@ def create_app(
         ticket = await offload(lambda: engine.submit_novelty(body.to_input(received)))
         return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
 
+
+def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, metrics: Metrics) -> None:
+    """The GET routes: served models, liveness, readiness, Prometheus metrics."""
+
     @app.get("/v1/models", response_model=schemas.ModelsResponse, responses=error_responses(401))
     async def models() -> schemas.ModelsResponse:
         """The served models and the limits requests are checked against."""
@@ -122,15 +140,6 @@ def create_app(
     async def prometheus() -> Response:
         """Prometheus text exposition (needs the token when the server has one)."""
         return Response(metrics.render(), media_type=CONTENT_TYPE)
-
-    _install_error_handlers(app)
-    # The last one added runs first: every answer is counted, a 413 included; the host, the
-    # token and the content type are checked before the body is read.
-    app.add_middleware(_BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
-    allowed = settings.allowed_hosts if settings.allowed_hosts is not None else default_allowed_hosts(settings.host)
-    app.add_middleware(_GateMiddleware, token=settings.token, allowed_hosts=allowed, check_queues=engine.check_queues)
-    app.add_middleware(_MetricsMiddleware, metrics=metrics)
-    return app
 
 
 def models_response(engine: Engine, settings: ServerSettings) -> schemas.ModelsResponse:
