@@ -24,12 +24,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server import schemas
 from server.engine import Engine
-from server.tickets import Ticket
 from server.auth import bearer_matches, default_allowed_hosts, host_allowed
 from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip, retry_after_header
 from server.metrics import CONTENT_TYPE, Metrics
 from server.openapi_docs import error_responses, install_request_examples, request_examples
 from server.settings import ServerSettings, public_limits
+from server.tickets import Ticket
 from server.waiting import await_ticket
 
 log = logging.getLogger(__name__)

@@ -6,8 +6,8 @@ import asyncio
 import time
 from typing import Any, Awaitable, Callable
 
-from server.tickets import Ticket
 from server.errors import Cancelled, DeadlineExceeded
+from server.tickets import Ticket
 
 
 async def await_ticket(
