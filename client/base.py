@@ -92,6 +92,16 @@ class PlanSettings:
         return {**ints, "novelty_weight": float(self.novelty_weight)}
 
 
+@dataclass(frozen=True)
+class RolloutSettings:
+    """What a rollout request asks besides its start and actions."""
+
+    model: str | None = None
+    decode: bool = False
+    """Return the decoded frames of the predicted latents."""
+    return_latents: bool = False
+
+
 class PlannerClient(abc.ABC):
     """Plan, roll out and score novelty on a WM-VAE server, over HTTP or gRPC.
 
@@ -148,7 +158,6 @@ class PlannerClient(abc.ABC):
     def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
         """Send one plan request and parse its answer (the transport's part of :meth:`plan`)."""
 
-    @abc.abstractmethod
     def rollout(
         self,
         observation: np.ndarray,
@@ -160,6 +169,12 @@ class PlannerClient(abc.ABC):
         timeout_s: float | None = None,
     ) -> RolloutResult:
         """Predict the latents that ``actions`` (T, 4) lead to from ``observation``; decode to images on request."""
+        settings = RolloutSettings(model=model, decode=bool(decode), return_latents=bool(return_latents))
+        return self._rollout(observation, check_actions(actions), settings, timeout_s)
+
+    @abc.abstractmethod
+    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
+        """Send one rollout request (``actions`` already checked) and parse its answer."""
 
     @abc.abstractmethod
     def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import grpc
 import numpy as np
 
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, PlanSettings, check_actions, encode_state
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, PlanSettings, RolloutSettings, check_actions, encode_state
 from client.codec import decode_image, latent_from_bytes, latent_to_bytes
 from client.errors import PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
 from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
@@ -108,19 +108,10 @@ class GrpcPlannerClient(PlannerClient):
             extra={"seed": int(resp.seed)},
         )
 
-    def rollout(
-        self,
-        observation: np.ndarray,
-        actions: np.ndarray,
-        *,
-        model: str | None = None,
-        decode: bool = False,
-        return_latents: bool = False,
-        timeout_s: float | None = None,
-    ) -> RolloutResult:
-        req = pb.RolloutRequest(model=model or "", return_latents=bool(return_latents), return_frames=bool(decode))
+    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
+        req = pb.RolloutRequest(model=settings.model or "", return_latents=settings.return_latents, return_frames=settings.decode)
         _set_state(req, "start", encode_state(observation, "observation"))
-        req.actions.CopyFrom(_tensor_pb(check_actions(actions)))
+        req.actions.CopyFrom(_tensor_pb(actions))
         resp, timings = self._call(self._stub.Rollout, req, timeout_s, "rollout")
         frames = list(resp.frames)
         return RolloutResult(

@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 
 from client import wire
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, PlannerClient, PlanSettings, check_actions
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, PlannerClient, PlanSettings, RolloutSettings
 from client.errors import ClientError, PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
 from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
 from client.retry import RetryPolicy, parse_retry_after
@@ -57,20 +57,8 @@ class HttpPlannerClient(PlannerClient):
         data, timings = self._request("POST", wire.HTTP_PLAN, body, timeout_s, "plan")
         return wire.plan_result_from_json(data, timings)
 
-    def rollout(
-        self,
-        observation: np.ndarray,
-        actions: np.ndarray,
-        *,
-        model: str | None = None,
-        decode: bool = False,
-        return_latents: bool = False,
-        timeout_s: float | None = None,
-    ) -> RolloutResult:
-        body = wire.rollout_request_json(
-            observation, check_actions(actions), model=model, decode=decode, return_latents=return_latents,
-            deadline_s=wire.deadline_for(self._timeout(timeout_s)),
-        )
+    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
+        body = wire.rollout_request_json(observation, actions, settings, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
         data, timings = self._request("POST", wire.HTTP_ROLLOUT, body, timeout_s, "rollout")
         return wire.rollout_result_from_json(data, timings)
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from client.base import EncodedState, PlanSettings, check_actions, encode_state
+from client.base import EncodedState, PlanSettings, RolloutSettings, check_actions, encode_state
 from client.codec import b64decode, b64encode, decode_image, latent_from_json, latent_to_json
 from client.errors import ProtocolError
 from client.results import ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
@@ -61,14 +61,14 @@ def plan_request_json(observation: np.ndarray, goal: np.ndarray, settings: PlanS
 
 
 def rollout_request_json(
-    observation: np.ndarray, actions: np.ndarray, *, model: str | None, decode: bool, return_latents: bool, deadline_s: float | None = None
+    observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, *, deadline_s: float | None = None
 ) -> dict[str, Any]:
     body: dict[str, Any] = {}
-    _optional(body, model=model or None, deadline_s=deadline_s)
+    _optional(body, model=settings.model or None, deadline_s=deadline_s)
     _state_json(body, "start", encode_state(observation, "observation"))
-    body["actions"] = check_actions(actions).astype(float).tolist()
-    body["return_latents"] = bool(return_latents)
-    body["return_frames"] = bool(decode)
+    body["actions"] = np.asarray(actions, dtype=np.float32).astype(float).tolist()
+    body["return_latents"] = bool(settings.return_latents)
+    body["return_frames"] = bool(settings.decode)
     return body
 
 

@@ -64,7 +64,7 @@ class RecordingPlanner(PlannerClient):
         actions = np.linspace(-0.1, 0.1, horizon * 4, dtype=np.float32).reshape(horizon, 4) + 0.01 * len(self.calls)
         return PlanResult(actions, 1.0, 0.5, np.full(horizon, 0.2, np.float32), 1, Timings(round_trip_s=0.02, server_total_s=0.015))
 
-    def rollout(self, observation, actions, **kw):
+    def _rollout(self, observation, actions, settings, timeout_s):
         raise AssertionError("figures are off")
 
     def novelty(self, states, **kw):

@@ -73,7 +73,7 @@ class FakePlanner(PlannerClient):
         actions = np.tile(step, (settings.horizon, 1))
         return PlanResult(actions, 1.0, 1.0, np.zeros(settings.horizon, np.float32), 1, Timings(round_trip_s=0.01, server_total_s=0.01))
 
-    def rollout(self, observation, actions, **kw):
+    def _rollout(self, observation, actions, settings, timeout_s):
         raise AssertionError("figures are off")
 
     def novelty(self, states, **kw):
