@@ -40,7 +40,7 @@ import torch
 from wmvae.presets import world_model_preset
 from wmvae.training.cache import autocast_context, cpu_has_bf16
 from wmvae.training.config import train_preset
-from wmvae.training.trainer import decoder_loss, transition_loss
+from wmvae.training.losses import decoder_loss, transition_loss
 from wmvae.world_model import WorldModel
 
 # The paper's Granular data set: 100 trajectories x 20 frames, 90 of them for training.

@@ -15,7 +15,7 @@ from wmvae.encoders import DinoV2Encoder
 from wmvae.training import TrainConfig, train, train_preset
 from wmvae.training.cli import add_arguments, configs_from_args
 from wmvae.training.novelty import GROUPS
-from wmvae.training.trainer import decoder_loss, rollout_loss, transition_loss
+from wmvae.training.losses import decoder_loss, rollout_loss, transition_loss
 from wmvae.training.windows import gather_rollouts, gather_windows, window_starts
 from wmvae.world_model import WorldModel
 
@@ -243,19 +243,19 @@ def test_epochs_given_alone_override_the_presets_step_budget(tmp_path):
 
 
 def test_the_vae_can_also_learn_the_models_own_predictions(tmp_path, tiny_h5, monkeypatch):
-    from wmvae.training import trainer as trainer_mod
+    from wmvae.training import stages as stages_mod
 
     with pytest.raises(ValueError, match="vae_targets must be one of"):
         TrainConfig(vae_targets="predicted-only")
     seen = {}
-    real = trainer_mod._predicted_latents
+    real = stages_mod.predicted_latents
 
     def spy(model, latents, acts, episodes, count, horizon, seed):
         out = real(model, latents, acts, episodes, count, horizon, seed)
         seen.update(count=count, shape=tuple(out.shape), episodes=set(episodes.tolist()))
         return out
 
-    monkeypatch.setattr(trainer_mod, "_predicted_latents", spy)
+    monkeypatch.setattr(stages_mod, "predicted_latents", spy)
     tc = TrainConfig(epochs=1, batch_size=8, rollout_horizon=2, novelty_samples=8, val_rollouts=4, progress=False,
                      cache_dir=str(tmp_path / "latents"), threads=1, vae_targets="encoded+predicted")
     result = train(tiny_h5, tmp_path / "run", tiny_config(), tc)

@@ -25,7 +25,7 @@ from wmvae.config import WorldModelConfig
 from wmvae.presets import PRESETS, world_model_preset
 from wmvae.training.config import TrainConfig, train_preset
 from wmvae.training.state import read_run_info
-from wmvae.training.trainer import DERIVED_FIELDS
+from wmvae.training.resume import DERIVED_FIELDS
 
 log = logging.getLogger(__name__)
 

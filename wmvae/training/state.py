@@ -22,6 +22,8 @@ from typing import Any
 
 import torch
 
+STAGES = ("transition", "vae", "decoder")
+"""The training stages, in the order they run; each has its own state file."""
 STATE_DIR = "training"
 RUN_FILE = "run.json"
 STATE_FORMAT_VERSION = 1
