@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -173,13 +173,18 @@ def markdown_table(
     weights = list(weights)
     by = {(c.scene, c.w): c for c in cells}
     base = {(b.scene, b.method): b for b in baselines if b.n}
-    best: dict[str, float] = {}
-    for scene in scenes:
-        finite = [(by[(scene, w)].mean, w) for w in weights if (scene, w) in by and math.isfinite(by[(scene, w)].mean)]
-        if finite:
-            best[scene] = min(finite)[1]
     cols = [col for s in scenes for col in (f"**{s.capitalize()}** CD (mm)", f"{s.capitalize()} final/start")]
-    rule = "|" + "---|" * (len(cols) + 1)
+    lines = _table_preamble(encoders, settings, goals, {method for _, method in base})
+    lines += ["", "## CD across novelty weights (cf. the paper's Table III)", ""]
+    lines += _weights_table(by, base, scenes, weights, cols)
+    lines += ["", "## DINO-WM (w = 0) against WM-VAE (best w > 0) (cf. the paper's Table I)", ""]
+    lines += _methods_table(by, base, scenes, weights, cols)
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _table_preamble(encoders: dict[str, str], settings: PlannerSettings, goals: str, present: set[str]) -> list[str]:
+    """The title, the encoder, the planner settings, the goals and what the ``present`` baselines are."""
     lines = [
         "# Chamfer distance to the goal after MPC (lower is better)",
         "",
@@ -192,7 +197,6 @@ def markdown_table(
     ]
     if goals:
         lines += ["", goals]
-    present = {method for _, method in base}
     if present:
         what = {
             NO_ACTION: "no action (the start CD)",
@@ -204,7 +208,38 @@ def markdown_table(
         }
         parts = "; ".join(what[m] for m in (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS) if m in present)
         lines += ["", f"Baselines, on the same start/goal pairs without the planner: {parts}."]
-    lines += ["", "## CD across novelty weights (cf. the paper's Table III)", "", "| " + " | ".join(["Weight w"] + cols) + " |", rule]
+    return lines
+
+
+def _table_head(first: str, cols: list[str]) -> list[str]:
+    return ["| " + " | ".join([first] + cols) + " |", "|" + "---|" * (len(cols) + 1)]
+
+
+def _baseline_rows(
+    methods: Iterable[str], scenes: list[str], base: dict[tuple[str, str], BaselineStats], cd: Callable[[BaselineStats | None], str]
+) -> list[str]:
+    """One row per baseline of ``methods`` that some scene has: its CD cell (``cd``) and ratio per scene."""
+    lines = []
+    for method in methods:
+        if any((scene, method) in base for scene in scenes):
+            row = [BASELINE_LABELS[method]]
+            for scene in scenes:
+                b = base.get((scene, method))
+                row += [cd(b), _ratio_cell(b)]
+            lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def _weights_table(
+    by: dict[tuple[str, float], CellStats], base: dict[tuple[str, str], BaselineStats], scenes: list[str], weights: list[float], cols: list[str]
+) -> list[str]:
+    """Table III: the start, one row per w (the best mean per scene in bold), the baselines."""
+    best: dict[str, float] = {}
+    for scene in scenes:
+        finite = [(by[(scene, w)].mean, w) for w in weights if (scene, w) in by and math.isfinite(by[(scene, w)].mean)]
+        if finite:
+            best[scene] = min(finite)[1]
+    lines = _table_head("Weight w", cols)
     start = []
     for scene in scenes:
         b = base.get((scene, NO_ACTION))
@@ -224,16 +259,14 @@ def markdown_table(
                 continue
             row += [_cd_cell(c, bold=best.get(scene) == w), _ratio_cell(c)]
         lines.append("| " + " | ".join(row) + " |")
-    for method in (RANDOM_POLICY, RECORDED_ACTIONS):
-        if any((scene, method) in base for scene in scenes):
-            row = [BASELINE_LABELS[method]]
-            for scene in scenes:
-                b = base.get((scene, method))
-                row += [_cd_cell(b) if b else "n/a", _ratio_cell(b)]
-            lines.append("| " + " | ".join(row) + " |")
+    return lines + _baseline_rows((RANDOM_POLICY, RECORDED_ACTIONS), scenes, base, lambda b: _cd_cell(b) if b else "n/a")
 
-    lines += ["", "## DINO-WM (w = 0) against WM-VAE (best w > 0) (cf. the paper's Table I)", ""]
-    lines += ["| " + " | ".join(["Method"] + cols) + " |", rule]
+
+def _methods_table(
+    by: dict[tuple[str, float], CellStats], base: dict[tuple[str, str], BaselineStats], scenes: list[str], weights: list[float], cols: list[str]
+) -> list[str]:
+    """Table I: DINO-WM (w = 0) against WM-VAE's best w > 0 (the better in bold), then the baselines."""
+    lines = _table_head("Method", cols)
     dino = ["DINO-WM (w = 0)"]
     ours = ["WM-VAE (best w > 0)"]
     for scene in scenes:
@@ -247,15 +280,7 @@ def markdown_table(
         dino += [_short_cell(c0, bold0), _ratio_cell(c0)]
         ours += [_short_cell(cb, boldb, note=f"w = {cb.w:g}" if cb else ""), _ratio_cell(cb)]
     lines += ["| " + " | ".join(dino) + " |", "| " + " | ".join(ours) + " |"]
-    for method in (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS):
-        if any((scene, method) in base for scene in scenes):
-            row = [BASELINE_LABELS[method]]
-            for scene in scenes:
-                b = base.get((scene, method))
-                row += [_short_cell(b), _ratio_cell(b)]
-            lines.append("| " + " | ".join(row) + " |")
-    lines.append("")
-    return "\n".join(lines)
+    return lines + _baseline_rows((NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS), scenes, base, _short_cell)
 
 
 def timing_summary(records: list[dict], *, run_wall_s: float, clients: int, ran: int) -> dict[str, Any]:
