@@ -36,522 +36,40 @@ distance, std and 95% t-interval per scene and w, the best per scene in bold, th
 final/start ratio, the baselines), ``cd_vs_w.png`` (Fig. 5), ``summary.json`` (the
 numbers, the goal source, the served models' encoder weights and the timing split), and
 per MPC episode ``episodes/SCENE/wW/epNNN.{json,png}`` (Fig. 6 strips).
+
+This module is the command line; the command's pieces are :mod:`sim_runner.bench_config`
+(the run's cells and goal sources), :mod:`sim_runner.bench_run` (the run loop),
+:mod:`sim_runner.bench_results` (the results file) and :mod:`sim_runner.bench_report` (the
+table, plots and summary), and their names are importable from here too.
 """
 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import importlib.util
 import json
 import logging
 import math
-import multiprocessing
 import sys
-import threading
-import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
-import numpy as np
-
-import client
-from client import ClientError, PlannerClient, RetryPolicy
-from client.results import ModelInfo
-from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, BaselineSpec, run_baseline
-from sim_runner.episode import CD_UNITS_PER_METRE, GOAL_MODES, EpisodeSpec, GoalSource, PlannerSettings, run_episode
-from sim_runner.tables import (
-    BaselineStats,
-    CellStats,
-    baseline_stats,
-    cell_stats,
-    encoder_note,
-    goals_note,
-    markdown_table,
-    record_ratio,
-    timing_markdown,
-    timing_summary,
+from client import ClientError
+from sim_runner.bench_config import PAPER_WEIGHTS, BenchConfig, env_actions_per_episode, resolve_goal_sources
+from sim_runner.bench_report import (
+    PLOT_FILE,
+    SUMMARY_FILE,
+    TABLE_FILE,
+    BenchReport,
+    print_report,
+    verdict_lines,
+    write_report,
 )
+from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results, strict_json
+from sim_runner.bench_run import check_models, run_baselines, run_bench
+from sim_runner.episode import GOAL_MODES, PlannerSettings
 from wmvae.planning.registry import PLANNERS, parse_options
 
-log = logging.getLogger(__name__)
-
-RESULTS_FILE = "results.jsonl"
-TABLE_FILE = "table.md"
-PLOT_FILE = "cd_vs_w.png"
-SUMMARY_FILE = "summary.json"
-PAPER_WEIGHTS = (0.0, 0.125, 0.25, 0.375, 0.5)
-
-
-@dataclass
-class BenchConfig:
-    """Everything a benchmark run needs (the CLI options, typed)."""
-
-    server: str
-    out: Path
-    scenes: tuple[str, ...] = ("granular", "rope", "cloth")
-    weights: tuple[float, ...] = PAPER_WEIGHTS
-    episodes: int = 5
-    seed: int = 0
-    clients: int = 1
-    settings: PlannerSettings = field(default_factory=PlannerSettings)
-    scene_kwargs: tuple[tuple[str, Any], ...] = ()
-    figures: bool = True
-    gif: bool = False
-    video: bool = False
-    timeout_s: float = 600.0
-    retries: int = 5
-    wait_s: float = 0.0
-    """Wait this long for a starting server to become ready (0: it must answer now)."""
-    goals: str = "teleport"
-    """Where starts and goals come from: ``teleport`` or ``episode`` (see the module docstring)."""
-    goal_data: tuple[Path, ...] = ()
-    """Episode goals: the held-out data sets, one per scene."""
-    goal_steps: int = 3
-    """Episode goals: K, the goal is frame K of the held-out episode."""
-    baselines: bool = True
-    """Also run the planner-free baselines on the same start/goal pairs."""
-    _goal_sources: dict[str, GoalSource] = field(default_factory=dict, init=False, repr=False, compare=False)
-
-    def goal_sources(self) -> dict[str, GoalSource]:
-        """Every scene's goal source; episode goals validate (and hash) their data sets once."""
-        if not self._goal_sources:
-            self._goal_sources = resolve_goal_sources(self)
-        return self._goal_sources
-
-    def specs(self) -> list[EpisodeSpec]:
-        """Every episode, ordered episode-major so that a partial run covers every cell."""
-        sources = self.goal_sources()
-        return [
-            EpisodeSpec(scene, float(w), e, self.seed, self.settings, scene_kwargs=self.scene_kwargs, goal=sources[scene])
-            for e in range(self.episodes)
-            for scene in self.scenes
-            for w in self.weights
-        ]
-
-    @property
-    def baseline_methods(self) -> tuple[str, ...]:
-        if not self.baselines:
-            return ()
-        return (NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS) if self.goals == "episode" else (NO_ACTION, RANDOM_POLICY)
-
-    def baseline_specs(self, env_actions: dict[str, int]) -> list[BaselineSpec]:
-        """The baselines of every scene and episode; ``env_actions``: each scene's MPC budget in
-        environment actions (budget x the served model's frameskip)."""
-        sources = self.goal_sources()
-        out = []
-        for e in range(self.episodes):
-            for scene in self.scenes:
-                spec = EpisodeSpec(scene, 0.0, e, self.seed, self.settings, scene_kwargs=self.scene_kwargs, goal=sources[scene])
-                out += [BaselineSpec.for_episode(spec, m, env_actions.get(scene, self.settings.budget)) for m in self.baseline_methods]
-        return out
-
-
-def resolve_goal_sources(cfg: BenchConfig) -> dict[str, GoalSource]:
-    """Each scene's goal source; ValueError naming the bad value when the goal options do not fit."""
-    if cfg.goals not in GOAL_MODES:
-        raise ValueError(f"--goals must be one of {', '.join(GOAL_MODES)}, got {cfg.goals!r}")
-    if cfg.goals == "teleport":
-        if cfg.goal_data:
-            raise ValueError(f"--goal-data {cfg.goal_data[0]} is only read with --goals episode (teleported goals come from the scene)")
-        return {scene: GoalSource() for scene in cfg.scenes}
-    if not cfg.goal_data:
-        raise ValueError(
-            "--goals episode needs --goal-data HELDOUT.h5: a data set collected by `wmvae collect` "
-            "(ideally with another --seed than the training data), one per scene"
-        )
-    if cfg.goal_steps < 1:
-        raise ValueError(f"--goal-steps must be >= 1, got {cfg.goal_steps}")
-    from sim_runner.goals import check_goal_data, unmoved_episodes
-    from wmvae.data import open_dataset
-
-    sources: dict[str, GoalSource] = {}
-    for path in cfg.goal_data:
-        with open_dataset(path) as ds:
-            check_goal_data(ds, tuple(cfg.scenes), cfg.episodes, cfg.goal_steps, dict(cfg.scene_kwargs))
-            if ds.scene in sources:
-                raise ValueError(f"--goal-data {sources[ds.scene].data} and {path} both hold {ds.scene!r} episodes: give one file per scene")
-            unmoved = unmoved_episodes(ds, cfg.episodes, cfg.goal_steps)
-            if unmoved:
-                log.warning(
-                    "%s: in episode(s) %s the first %d recorded actions barely moved the object: goal = start, "
-                    "so their final/start ratio is undefined", path, ", ".join(map(str, unmoved)), cfg.goal_steps,
-                )
-            log.info("hashing the goal data %s", path)
-            sources[ds.scene] = GoalSource("episode", str(path), ds.content_sha256(), int(cfg.goal_steps))
-    missing = [scene for scene in cfg.scenes if scene not in sources]
-    if missing:
-        raise ValueError(
-            f"--scenes includes {', '.join(missing)}, but no --goal-data file holds {'its' if len(missing) == 1 else 'their'} "
-            "episodes: give one held-out data set per scene"
-        )
-    return sources
-
-
-@dataclass
-class BenchReport:
-    """What a benchmark run produced."""
-
-    out: Path
-    cells: list[CellStats]
-    ran: int
-    skipped: int
-    failed: int
-    wall_s: float
-    files: dict[str, str]
-    encoders: dict[str, str]
-    baselines: list[BaselineStats] = field(default_factory=list)
-    baselines_ran: int = 0
-    baselines_skipped: int = 0
-    baselines_failed: int = 0
-
-
-# ---------------------------------------------------------------------- results file
-def load_results(path: Path) -> dict[str, dict]:
-    """The finished episodes in a results JSONL, by key (a torn last line is ignored)."""
-    out: dict[str, dict] = {}
-    if not path.exists():
-        return out
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            log.warning("%s: ignoring an unreadable line (an interrupted write?)", path)
-            continue
-        if isinstance(record, dict) and "key" in record and "final_cd" in record:
-            out[record["key"]] = record
-    return out
-
-
-class ResultsWriter:
-    """Appends one JSON line per finished episode; thread-safe; each line flushed and fsynced."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._lock = threading.Lock()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # A torn last line (killed mid-write) must not swallow the next record.
-        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
-            with path.open("ab") as f:
-                f.write(b"\n")
-
-    def append(self, record: dict) -> None:
-        import os
-
-        line = json.dumps(strict_json(record), separators=(",", ":"), allow_nan=False) + "\n"
-        with self._lock, self.path.open("a") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
-
-
-# ---------------------------------------------------------------------- running
-def _isolated_episode(
-    url: str, client_kwargs: dict, spec: EpisodeSpec, out: str, figures: bool, gif: bool, video: bool, label: str
-) -> dict:
-    """Run one episode in this (fresh) process: for scenes that replay exactly only there."""
-    with client.connect(url, **client_kwargs) as planner:
-        return run_episode(planner, spec, out_dir=Path(out), figures=figures, gif=gif, video=video, encoder_label=label).to_dict()
-
-
-def _isolated_baseline(spec: BaselineSpec) -> dict:
-    """Run one baseline in this (fresh) process (see :func:`_isolated_episode`)."""
-    return run_baseline(spec).to_dict()
-
-
-def _needs_fresh_process(scene: str) -> bool:
-    from sim_runner.scenes import SCENES
-
-    cls = SCENES.get(scene)
-    return bool(getattr(cls, "fresh_process_per_episode", False))
-
-
-def check_models(planner: PlannerClient, scenes: Iterable[str]) -> dict[str, ModelInfo]:
-    """The served model of every scene; ValueError naming the missing ones and what is loaded."""
-    infos = planner.models()
-    found: dict[str, ModelInfo] = {}
-    missing = []
-    for scene in scenes:
-        match = next((i for i in infos if i.name == scene), None) or next((i for i in infos if i.scene == scene), None)
-        if match is None:
-            missing.append(scene)
-        else:
-            found[scene] = match
-    if missing:
-        loaded = ", ".join(sorted(i.name for i in infos)) or "none"
-        raise ValueError(
-            f"the server at {planner.url} has no model loaded for scene(s) {', '.join(missing)} (loaded: {loaded}); "
-            "serve a checkpoint trained on each scene, or pass --scenes with the loaded ones"
-        )
-    return found
-
-
-def env_actions_per_episode(settings: PlannerSettings, models: dict[str, ModelInfo]) -> dict[str, int]:
-    """Each scene's MPC budget in environment actions: budget model steps x the model's frameskip."""
-    out = {}
-    for scene, info in models.items():
-        frameskip = info.extra.get("frameskip")
-        if not frameskip and info.extra.get("step_action_dim") and info.action_dim:
-            frameskip = int(info.extra["step_action_dim"]) // int(info.action_dim)
-        out[scene] = settings.budget * max(1, int(frameskip or 1))
-    return out
-
-
-def run_baselines(cfg: BenchConfig, specs: list[BaselineSpec], writer: ResultsWriter) -> tuple[int, int]:
-    """Run the baseline episodes ``specs`` and append their records; returns (ran, failed).
-
-    A ValueError (a start that does not match its recording, a bad data set) is raised at
-    once: every other episode would fail the same way.
-    """
-    ran = failed = 0
-    for i, spec in enumerate(specs):
-        try:
-            if _needs_fresh_process(spec.scene):
-                ctx = multiprocessing.get_context("spawn")
-                with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                    record = pool.submit(_isolated_baseline, spec).result()
-            else:
-                record = run_baseline(spec).to_dict()
-        except ValueError:
-            raise
-        except Exception as exc:  # a simulator failure of one episode: record it, go on
-            failed += 1
-            log.error("%s %s baseline, episode %d failed: %s", spec.scene, spec.method, spec.episode, exc)
-            continue
-        writer.append(record)
-        ran += 1
-        log.info(
-            "[baseline %d/%d] %s %s ep %d: CD %.2f -> %.2f mm", i + 1, len(specs), spec.scene, spec.method, spec.episode,
-            record["initial_cd"] * CD_UNITS_PER_METRE, record["final_cd"] * CD_UNITS_PER_METRE,
-        )
-    return ran, failed
-
-
-def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> BenchReport:
-    """Run (or resume) the benchmark of ``cfg`` and write its table, plot and summary."""
-    t_start = time.perf_counter()
-    # Goal data are checked before the server is contacted: a bad file needs no server to be told.
-    cfg.goal_sources()
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    retry = RetryPolicy(max_attempts=max(1, cfg.retries))
-    client_kwargs = {"timeout_s": cfg.timeout_s, "retry": retry}
-    own = planner is None
-    planner = planner or client.connect(cfg.server, **client_kwargs)
-    try:
-        if cfg.wait_s > 0:
-            planner.wait_ready(timeout_s=cfg.wait_s)
-        else:
-            health = planner.health(timeout_s=10)
-            if not health.live:
-                raise client.ServerUnavailable(planner.url, "no answer to the health check (start it first, or pass --wait SECONDS)")
-            if not health.ready:
-                # Alive but loading or warming up its models: that is worth waiting for.
-                planner.wait_ready(timeout_s=300)
-        models = check_models(planner, cfg.scenes)
-        encoders = {scene: info.encoder_label for scene, info in models.items()}
-        for scene, info in models.items():
-            if info.random_init_encoder:
-                log.warning("%s: the served model uses a RANDOM-INIT encoder (%s); results say so", scene, info.encoder_weights)
-
-        results_path = cfg.out / RESULTS_FILE
-        done = load_results(results_path)
-        writer = ResultsWriter(results_path)
-        env_actions = env_actions_per_episode(cfg.settings, models)
-        # Baselines first: seconds of simulation, and a start that does not match its
-        # recording shows up before any planning time is spent.
-        baseline_specs = cfg.baseline_specs(env_actions)
-        baseline_todo = [b for b in baseline_specs if b.key not in done]
-        t_base = time.perf_counter()
-        baselines_ran, baselines_failed = run_baselines(cfg, baseline_todo, writer)
-        baseline_wall = time.perf_counter() - t_base
-
-        specs = cfg.specs()
-        todo = [s for s in specs if s.key not in done]
-        skipped = len(specs) - len(todo)
-        if skipped:
-            log.info("resuming: %d of %d episodes already in %s", skipped, len(specs), results_path)
-        failed = 0
-        lock = threading.Lock()
-        progress = {"n": 0}
-
-        def one(spec: EpisodeSpec) -> dict:
-            label = encoders.get(spec.scene, "")
-            if _needs_fresh_process(spec.scene):
-                ctx = multiprocessing.get_context("spawn")
-                with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                    record = pool.submit(_isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out), cfg.figures, cfg.gif, cfg.video, label).result()
-            else:
-                record = run_episode(planner, spec, out_dir=cfg.out, figures=cfg.figures, gif=cfg.gif, video=cfg.video, encoder_label=label).to_dict()
-            writer.append(record)
-            with lock:
-                progress["n"] += 1
-                t = record["timings"]
-                log.info(
-                    "[%d/%d] %s w=%g ep %d: CD %.2f -> %.2f mm (%.1f s: sim %.1f, plan %.1f, transport %.2f)",
-                    progress["n"], len(todo), spec.scene, spec.novelty_weight, spec.episode,
-                    record["initial_cd"] * CD_UNITS_PER_METRE, record["final_cd"] * CD_UNITS_PER_METRE,
-                    t["wall_s"], t["simulation_s"], t["planning_s"], t["transport_s"],
-                )
-            return record
-
-        t_run = time.perf_counter()
-        errors: list[BaseException] = []
-        with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, cfg.clients), thread_name_prefix="episode") as pool:
-            futures = {pool.submit(one, spec): spec for spec in todo}
-            try:
-                for fut in concurrent.futures.as_completed(futures):
-                    exc = fut.exception()
-                    if exc is not None:
-                        failed += 1
-                        errors.append(exc)
-                        spec = futures[fut]
-                        log.error("%s w=%g episode %d failed: %s", spec.scene, spec.novelty_weight, spec.episode, exc)
-                        if isinstance(exc, (client.ServerUnavailable, ValueError)):
-                            # The server went away, or the request is wrong: every other
-                            # episode would fail the same way.
-                            for f in futures:
-                                f.cancel()
-                            break
-            except KeyboardInterrupt:
-                for f in futures:
-                    f.cancel()
-                raise
-        run_wall = time.perf_counter() - t_run
-        if errors and isinstance(errors[0], (client.ServerUnavailable, ValueError)):
-            raise errors[0]
-
-        report = write_report(
-            cfg, encoders, {k: v for k, v in models.items()}, run_wall_s=run_wall, ran=len(todo) - failed, failed=failed, skipped=skipped,
-            baseline_runs={
-                "ran": baselines_ran, "skipped": len(baseline_specs) - len(baseline_todo), "failed": baselines_failed, "wall_s": baseline_wall,
-            },
-        )
-        report.wall_s = time.perf_counter() - t_start
-        return report
-    finally:
-        if own:
-            planner.close()
-
-
-def write_report(
-    cfg: BenchConfig,
-    encoders: dict[str, str],
-    models: dict[str, ModelInfo],
-    *,
-    run_wall_s: float,
-    ran: int,
-    failed: int,
-    skipped: int,
-    baseline_runs: dict[str, Any] | None = None,
-) -> BenchReport:
-    """Aggregate the results of ``cfg``'s episodes into table.md, cd_vs_w.png and summary.json."""
-    from sim_runner.figures import plot_cd_against_weight
-
-    records = load_results(cfg.out / RESULTS_FILE)
-    wanted = {s.key: s for s in cfg.specs()}
-    mine = [records[k] for k in wanted if k in records]
-    cells = []
-    for scene in cfg.scenes:
-        for w in cfg.weights:
-            rows = [r for r in mine if r["scene"] == scene and abs(r["novelty_weight"] - w) < 1e-9]
-            cells.append(cell_stats(scene, w, [r["final_cd"] for r in rows], [r["initial_cd"] for r in rows], [record_ratio(r) for r in rows]))
-    baselines = []
-    if cfg.baselines:
-        env_actions = env_actions_per_episode(cfg.settings, models)
-        wanted_baselines = cfg.baseline_specs(env_actions)
-        for scene in cfg.scenes:
-            for method in cfg.baseline_methods:
-                rows = [records[b.key] for b in wanted_baselines if b.scene == scene and b.method == method and b.key in records]
-                baselines.append(
-                    baseline_stats(method, scene, [r["final_cd"] for r in rows], [r["initial_cd"] for r in rows], [record_ratio(r) for r in rows])
-                )
-    sources = cfg.goal_sources()
-    table = markdown_table(cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources))
-    timing = timing_summary(mine, run_wall_s=run_wall_s, clients=cfg.clients, ran=ran)
-    table += "\n" + timing_markdown(timing) + "\n"
-    (cfg.out / TABLE_FILE).write_text(table)
-
-    per_scene = {
-        scene: [(c.w, c.mean * CD_UNITS_PER_METRE, c.ci_low * CD_UNITS_PER_METRE, c.ci_high * CD_UNITS_PER_METRE, c.n) for c in cells if c.scene == scene and c.n]
-        for scene in cfg.scenes
-    }
-    plot = cfg.out / PLOT_FILE
-    title = f"Chamfer distance against novelty weight w. {encoder_note(encoders)}"
-    scene_plots = {}
-    if any(per_scene.values()):
-        plot_cd_against_weight({k: v for k, v in per_scene.items() if v}, plot, title=title)
-        if len(cfg.scenes) > 1:
-            for scene, rows in per_scene.items():
-                if rows:
-                    path = cfg.out / f"cd_vs_w_{scene}.png"
-                    scene_plots[f"plot_{scene}"] = str(plot_cd_against_weight({scene: rows}, path, title=f"{scene}: {encoder_note({scene: encoders.get(scene, '')})}"))
-    summary = {
-        "server": cfg.server,
-        "scenes": list(cfg.scenes),
-        "weights": list(cfg.weights),
-        "episodes": cfg.episodes,
-        "seed": cfg.seed,
-        "clients": cfg.clients,
-        "settings": asdict(cfg.settings),
-        "scene_kwargs": dict(cfg.scene_kwargs),
-        "encoders": encoders,
-        "models": {scene: _model_dict(info) for scene, info in models.items()},
-        "goals": {
-            "mode": cfg.goals,
-            "steps": cfg.goal_steps if cfg.goals == "episode" else None,
-            "sources": {scene: g.to_dict() for scene, g in sources.items()},
-        },
-        "cells": [asdict(c) for c in cells],
-        "baselines": [asdict(b) for b in baselines],
-        "timing": timing,
-        "ran": ran,
-        "failed": failed,
-        "skipped": skipped,
-        "baseline_runs": baseline_runs or {},
-    }
-    (cfg.out / SUMMARY_FILE).write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
-    files = {"results": str(cfg.out / RESULTS_FILE), "table": str(cfg.out / TABLE_FILE), "summary": str(cfg.out / SUMMARY_FILE)}
-    if plot.exists():
-        files["plot"] = str(plot)
-    files.update(scene_plots)
-    b = baseline_runs or {}
-    return BenchReport(
-        cfg.out, cells, ran, skipped, failed, run_wall_s, files, encoders, baselines,
-        int(b.get("ran", 0)), int(b.get("skipped", 0)), int(b.get("failed", 0)),
-    )
-
-
-def _model_dict(info: ModelInfo) -> dict:
-    d = asdict(info)
-    for k in ("action_low", "action_high"):
-        if d.get(k) is not None:
-            d[k] = [float(v) for v in d[k]]
-    return d
-
-
-def strict_json(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays as plain lists and numbers, and NaN / inf as
-    null: the files stay valid JSON for any reader, not only Python's."""
-    if isinstance(value, dict):
-        return {str(k): strict_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [strict_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return strict_json(value.tolist())
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-# ---------------------------------------------------------------------- CLI
 def _floats(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
@@ -658,48 +176,6 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     )
 
 
-def verdict_lines(report: BenchReport) -> list[str]:
-    """One plain sentence per (scene, w): does MPC end nearer the goal than doing nothing?
-
-    "Beats" means the 95 % interval of the mean final / start ratio lies below 1 (no action's
-    ratio) and the mean final CD lies below the random policy's interval.
-    """
-    base = {(b.scene, b.method): b for b in report.baselines if b.n}
-    lines = []
-    for c in report.cells:
-        if not c.n:
-            continue
-        random_row = base.get((c.scene, RANDOM_POLICY))
-        below_nothing = c.ratio_n > 1 and c.ratio_ci_high < 1.0
-        below_random = random_row is None or c.mean < random_row.ci_low
-        if below_nothing and below_random:
-            word = "beats doing nothing" + ("" if random_row is None else " and the random policy")
-        elif c.ratio_mean < 1.0:
-            word = "ends nearer the goal than doing nothing on average, but not significantly"
-        else:
-            word = "does NOT beat doing nothing"
-        lines.append(
-            f"{c.scene}, w={c.w:g}: MPC {word} (final/start {c.ratio_mean:.2f} [{c.ratio_ci_low:.2f}, {c.ratio_ci_high:.2f}], "
-            f"n={c.n}" + ("" if random_row is None else f"; random policy {random_row.ratio_mean:.2f}") + ")"
-        )
-    return lines
-
-
-def print_report(report: BenchReport, stream: Any = None) -> None:
-    stream = stream or sys.stdout
-    print((report.out / TABLE_FILE).read_text(), file=stream)
-    for line in verdict_lines(report):
-        print(line, file=stream)
-    print(f"{report.ran} episodes run, {report.skipped} reused, {report.failed} failed.", file=stream)
-    if report.baselines:
-        print(f"{report.baselines_ran} baseline episodes run, {report.baselines_skipped} reused, {report.baselines_failed} failed.", file=stream)
-    for name, path in report.files.items():
-        print(f"  {name:<8} {path}", file=stream)
-    strips = report.out / "episodes"
-    if strips.is_dir():
-        print(f"  {'strips':<8} {strips}/SCENE/wW/epNNN.png (true vs decoded predicted frames, goal last)", file=stream)
-
-
 def quiet_http_logs() -> None:
     """httpx logs every request at INFO: thousands of lines in a benchmark."""
     logging.getLogger("httpx").setLevel(logging.WARNING)
@@ -718,3 +194,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print_report(report)
     return 1 if report.failed or report.baselines_failed else 0
+
+
+# The command line and the names of the command's pieces, for ``from sim_runner.bench import ...``.
+__all__ = [
+    "PAPER_WEIGHTS", "PLOT_FILE", "RESULTS_FILE", "SUMMARY_FILE", "TABLE_FILE",
+    "BenchConfig", "BenchReport", "ResultsWriter",
+    "add_arguments", "check_models", "config_from_args", "env_actions_per_episode", "load_results", "print_report",
+    "quiet_http_logs", "resolve_goal_sources", "run", "run_baselines", "run_bench", "strict_json", "verdict_lines",
+    "write_report",
+]
