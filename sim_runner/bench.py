@@ -97,6 +97,25 @@ def _names(text: str) -> tuple[str, ...]:
     return values
 
 
+def add_settings_arguments(parser: argparse.ArgumentParser, d: PlannerSettings) -> None:
+    """The CEM and MPC sizes of :class:`PlannerSettings` as options, defaulting to ``d``'s
+    (``wmvae demo`` offers the same ones)."""
+    parser.add_argument("--horizon", type=int, default=d.horizon, help=f"CEM horizon in model steps (default {d.horizon})")
+    parser.add_argument("--samples", type=int, default=d.samples, help=f"CEM samples per iteration (default {d.samples})")
+    parser.add_argument("--topk", type=int, default=d.topk, help=f"CEM elites (default {d.topk})")
+    parser.add_argument("--iterations", type=int, default=d.iterations, help=f"CEM iterations per plan (default {d.iterations})")
+    parser.add_argument("--actions-per-plan", type=int, default=d.actions_per_plan, help=f"actions executed per plan before re-planning (default {d.actions_per_plan})")
+    parser.add_argument("--budget", type=int, default=d.budget, help=f"actions per episode (default {d.budget})")
+
+
+def settings_from_args(args: argparse.Namespace, **more: Any) -> PlannerSettings:
+    """The :class:`PlannerSettings` of :func:`add_settings_arguments`' options, and ``more``."""
+    return PlannerSettings(
+        horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
+        actions_per_plan=args.actions_per_plan, budget=args.budget, **more,
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = PlannerSettings()
     parser.add_argument("--server", required=True, help="planner server URL: http://HOST:PORT or grpc://HOST:PORT")
@@ -111,12 +130,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--planner-option", type=_param, action="append", default=[], metavar="KEY=VALUE",
         help="an option of the planner, e.g. noise_beta=2 for icem; repeatable",
     )
-    parser.add_argument("--horizon", type=int, default=d.horizon, help=f"CEM horizon in model steps (default {d.horizon})")
-    parser.add_argument("--samples", type=int, default=d.samples, help=f"CEM samples per iteration (default {d.samples})")
-    parser.add_argument("--topk", type=int, default=d.topk, help=f"CEM elites (default {d.topk})")
-    parser.add_argument("--iterations", type=int, default=d.iterations, help=f"CEM iterations per plan (default {d.iterations})")
-    parser.add_argument("--actions-per-plan", type=int, default=d.actions_per_plan, help=f"actions executed per plan before re-planning (default {d.actions_per_plan})")
-    parser.add_argument("--budget", type=int, default=d.budget, help=f"actions per episode (default {d.budget})")
+    add_settings_arguments(parser, d)
     parser.add_argument("--shrink-horizon", action="store_true",
                         help="plan only as far as the budget left (horizon min(--horizon, actions left)); default: fixed, as DINO-WM")
     parser.add_argument("--image-size", type=int, default=None, help="render the scenes at this size (default: the scene's; match the training data)")
@@ -159,9 +173,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         parse_options(args.planner, dict(args.planner_option))
     except ValueError as exc:
         raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
-    settings = PlannerSettings(
-        horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
-        actions_per_plan=args.actions_per_plan, budget=args.budget, planner=args.planner, shrink_horizon=args.shrink_horizon,
+    settings = settings_from_args(
+        args, planner=args.planner, shrink_horizon=args.shrink_horizon,
         planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
     )
     params = dict(args.scene_param)
@@ -200,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
 __all__ = [
     "PAPER_WEIGHTS", "PLOT_FILE", "RESULTS_FILE", "SUMMARY_FILE", "TABLE_FILE",
     "BenchConfig", "BenchReport", "ResultsWriter",
-    "add_arguments", "check_models", "config_from_args", "env_actions_per_episode", "load_results", "print_report",
-    "quiet_http_logs", "resolve_goal_sources", "run", "run_baselines", "run_bench", "strict_json", "verdict_lines",
+    "add_arguments", "add_settings_arguments", "check_models", "config_from_args", "env_actions_per_episode", "load_results", "print_report",
+    "quiet_http_logs", "resolve_goal_sources", "run", "run_baselines", "run_bench", "settings_from_args", "strict_json", "verdict_lines",
     "write_report",
 ]

@@ -39,7 +39,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-from sim_runner.bench import PAPER_WEIGHTS, BenchConfig, print_report, quiet_http_logs, run_bench
+from sim_runner.bench import (
+    PAPER_WEIGHTS,
+    BenchConfig,
+    add_settings_arguments,
+    print_report,
+    quiet_http_logs,
+    run_bench,
+    settings_from_args,
+)
 from sim_runner.episode import PlannerSettings
 from wmvae.presets import PRESETS
 
@@ -290,7 +298,6 @@ def run_demo(cfg: DemoConfig) -> DemoReport:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = DemoConfig()
-    s = d.settings
     parser.add_argument("--out", type=Path, default=d.out, help=f"working folder: data, runs, bench results (default {d.out})")
     parser.add_argument("--scenes", default=",".join(d.scenes), help="comma-separated scenes to collect, train and benchmark (default granular)")
     parser.add_argument("--episodes", type=int, default=d.episodes, help=f"collected episodes per scene (default {d.episodes})")
@@ -306,12 +313,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=",".join(f"{w:g}" for w in d.weights), help="comma-separated novelty weights (default 0,0.25)")
     parser.add_argument("--clients", type=int, default=d.clients, help=f"episodes in flight at once (default {d.clients})")
     parser.add_argument("--transport", choices=("http", "grpc"), default=d.transport, help="how the benchmark talks to the server (default http)")
-    parser.add_argument("--horizon", type=int, default=s.horizon, help=f"CEM horizon (default {s.horizon})")
-    parser.add_argument("--samples", type=int, default=s.samples, help=f"CEM samples (default {s.samples})")
-    parser.add_argument("--topk", type=int, default=s.topk, help=f"CEM elites (default {s.topk})")
-    parser.add_argument("--iterations", type=int, default=s.iterations, help=f"CEM iterations (default {s.iterations})")
-    parser.add_argument("--actions-per-plan", type=int, default=s.actions_per_plan, help=f"actions executed per plan (default {s.actions_per_plan})")
-    parser.add_argument("--budget", type=int, default=s.budget, help=f"actions per episode (default {s.budget})")
+    add_settings_arguments(parser, d.settings)
     parser.add_argument("--workers", type=int, default=d.workers, help=f"collection processes (default {d.workers})")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of collection, training split and benchmark (default 0)")
     parser.add_argument("--no-figures", action="store_true", help="skip the per-episode strips")
@@ -329,10 +331,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         raise ValueError(f"--heldout-episodes must be >= 1, got {args.heldout_episodes}")
     if args.goal_steps < 1:
         raise ValueError(f"--goal-steps must be >= 1, got {args.goal_steps}")
-    settings = PlannerSettings(
-        horizon=args.horizon, samples=args.samples, topk=args.topk, iterations=args.iterations,
-        actions_per_plan=args.actions_per_plan, budget=args.budget,
-    )
+    settings = settings_from_args(args)
     cfg = DemoConfig(
         out=args.out, scenes=scenes, episodes=args.episodes, frames=args.frames, image_size=args.image_size, preset=args.preset,
         epochs=args.epochs or None, encoder_weights=args.encoder_weights, bench_episodes=args.bench_episodes, weights=weights,
