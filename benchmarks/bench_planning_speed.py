@@ -237,7 +237,7 @@ def run_mpc(args: argparse.Namespace) -> dict:
     return out
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--matmul-size", type=int, default=4096,
@@ -261,23 +261,23 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--budget", type=int, default=5, help="actions executed per MPC episode")
     parser.add_argument("--execute", type=int, default=5, help="actions of each plan executed before re-planning")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    if args.allocator_child:
-        allocator_child(args)
-        return
-    if args.mpc:
-        result = run_mpc(args)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(result, f, indent=1)
-        return
-    out: dict = {"args": vars(args)}
-    model = build_model()
-    planner = CEMPlanner(model)
+    return parser.parse_args()
+
+
+def load_average() -> tuple[float, float, float]:
+    return os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+
+
+def write_json(path: str, value: dict) -> None:
+    with open(path, "w") as f:
+        json.dump(value, f, indent=1)
+
+
+def machine_section(args: argparse.Namespace, model: WorldModel) -> dict:
+    """Section 1's header lines: the machine (returned, for the JSON) and the model's sizes."""
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    out["machine"] = {
+    load = load_average()
+    machine = {
         "cpu": cpu, "fast_bf16": fast_bf16_available("cpu"), "capability": torch.backends.cpu.get_cpu_capability(),
         "torch": torch.__version__, "threads": args.threads, "load_start": load,
     }
@@ -292,81 +292,126 @@ def main() -> None:
         f"MLP {model.config.predictor.mlp_dim}, token dim {model.transition.token_dim}, N={n}, D={d}, H={model.history}; "
         f"samples {args.samples}, top-k {args.topk}, horizon {args.horizon}, iterations {args.iterations}"
     )
+    return machine
+
+
+def matmul_section(args: argparse.Namespace) -> dict[str, float]:
+    """Section 1: the machine's float32 and bfloat16 matmul rates in this run."""
     n_mm = args.matmul_size
     mm = {"float32": matmul_gflops(torch.float32, n=n_mm), "bfloat16": matmul_gflops(torch.bfloat16, n=n_mm)}
-    out["matmul_gflops"] = mm
     print(f"matmul {n_mm}^3: float32 {mm['float32']:.0f} GFLOP/s, bfloat16 {mm['bfloat16']:.0f} GFLOP/s")
+    return mm
 
-    # --- 2. levers, one CEM iteration of one problem each -------------------------------------
+
+def lever_cases(args: argparse.Namespace, model: WorldModel, one: list[PlanProblem],
+                nov: list[PlanProblem]) -> tuple[dict[str, Callable[[], object]], str]:
+    """Section 2's paired lever cases, and a note on torch.compile (its compilation time, or why not)."""
+    cases = {name: lever_case(model, settings, one, args.threads) for name, settings in LEVERS.items()}
+    cases["fast path, 1 thread"] = lever_case(model, FAST_SETTINGS, one, 1)
+    cases["fast path + novelty w=0.5, fused pass"] = lever_case(model, FAST_SETTINGS, nov, args.threads)
+    cases["fast path + novelty w=0.5, separate call"] = lever_case(model, FAST_SETTINGS, nov, args.threads, fused_novelty=False)
+    compile_note = "skipped (--skip-compile)"
+    if not args.skip_compile:
+        name = "torch.compile (inductor), bf16 padded"
+        try:
+            fn = lever_case(model, {**FAST_SETTINGS, "fused_linear": False}, one, args.threads, compiled=True)
+            t0 = time.perf_counter()
+            fn()  # compiles
+            compile_note = f"first call (compilation) {time.perf_counter() - t0:.1f} s"
+            cases[name] = fn
+        except Exception as exc:  # no C++ compiler, unsupported platform, ...
+            compile_note = f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+    return cases, compile_note
+
+
+def lever_gain(name: str, rounds: dict[str, list[float]]) -> tuple[float | None, str]:
+    """A lever's paired speed-up and its last column: a precision row against the row above it,
+    the separate novelty call against the fused pass, any other row against the fast path."""
+    chain = list(LEVERS)
+    if name in chain[1:]:
+        above = chain[chain.index(name) - 1]
+        gain = paired_ratio(rounds[above], rounds[name])
+        return gain, f"{gain:.3f} vs row above"
+    if name == "fast path + novelty w=0.5, separate call":
+        gain = paired_ratio(rounds[name], rounds["fast path + novelty w=0.5, fused pass"])
+        return gain, f"fused {gain:.3f} x"
+    if name not in chain:
+        gain = paired_ratio(rounds[FAST], rounds[name])
+        return gain, f"{gain:.3f} vs fast path"
+    return None, ""
+
+
+def paired_levers(args: argparse.Namespace, model: WorldModel, one: list[PlanProblem], it_flops: int,
+                  out: dict) -> tuple[dict[str, float], float]:
+    """Section 2's interleaved levers: their median seconds and the float32 reference's (the
+    paired speed-ups go to ``out``)."""
+    print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7} {'speed-up, paired':>22}")
+    nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
+    cases, compile_note = lever_cases(args, model, one, nov)
+    rounds = interleaved(cases, args.lever_rounds)
+    levers = {name: statistics.median(ts) for name, ts in rounds.items()}
+    ref = levers["float32 (the trained modules)"]
+    nov_flops = plan_flops(model, nov, 1, True)
+    gains: dict[str, float] = {}
+    for name, t in levers.items():
+        speedup, gain = lever_gain(name, rounds)
+        if speedup is not None:
+            gains[name] = speedup
+        print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref, gain)
+    out["lever_paired_speedups"] = gains
+    print(f"# {args.lever_rounds} interleaved rounds: median seconds; 'x fp32' = ratio of medians; last column = median "
+          f"over rounds of the paired ratio; torch.compile: {compile_note}")
+    return levers, ref
+
+
+def chunked_levers(args: argparse.Namespace, model: WorldModel) -> dict[str, float]:
+    """Chunking at P problems planned together (P x samples trajectories per call)."""
+    many = make_problems(model, args.batch_problems, args, 1)
+    mf = plan_flops(model, many, 1, False)
+    chunk_cases = {
+        f"fast path, P={args.batch_problems}, chunk {chunk or None}":
+            lever_case(model, {**FAST_SETTINGS, "chunk": chunk or None}, many, args.threads)
+        for chunk in sorted({0, args.samples})
+    }
+    chunked = {name: statistics.median(ts) for name, ts in interleaved(chunk_cases, max(1, args.lever_rounds // 2)).items()}
+    for name, t in chunked.items():
+        print(f"{name:<46} {t:>8.3f} {mf / t / 1e9:>8.0f}          ({t / args.batch_problems:.3f} s/iter per problem)")
+    return chunked
+
+
+def lever_section(args: argparse.Namespace, model: WorldModel, out: dict) -> None:
+    """Section 2: the levers, one CEM iteration of one problem each."""
     one = make_problems(model, 1, args, 1)
     it_flops = plan_flops(model, one, 1, False)
-    levers: dict[str, float] = {}
-    if not args.skip_levers:
-        print(f"\n{'lever (1 CEM iteration of 1 problem)':<46} {'s/iter':>8} {'GFLOP/s':>8} {'x fp32':>7} {'speed-up, paired':>22}")
+    levers, ref = paired_levers(args, model, one, it_flops, out)
+    if args.allocator_rounds:
+        alloc = allocator_lever(args)
+        levers.update(alloc)
+        for name, t in alloc.items():
+            print_lever(f"fast path, {name}", t, it_flops, ref)
+        print(f"# malloc: {args.allocator_rounds} alternating child processes each, median of their medians")
+    levers.update(chunked_levers(args, model))
+    out["levers_s_per_iteration"] = levers
 
-        nov = make_problems(model, 1, argparse.Namespace(**{**vars(args), "novelty_weight": 0.5}), 1)
-        cases = {name: lever_case(model, settings, one, args.threads) for name, settings in LEVERS.items()}
-        cases["fast path, 1 thread"] = lever_case(model, FAST_SETTINGS, one, 1)
-        cases["fast path + novelty w=0.5, fused pass"] = lever_case(model, FAST_SETTINGS, nov, args.threads)
-        cases["fast path + novelty w=0.5, separate call"] = lever_case(model, FAST_SETTINGS, nov, args.threads, fused_novelty=False)
-        compile_note = "skipped (--skip-compile)"
-        if not args.skip_compile:
-            name = "torch.compile (inductor), bf16 padded"
-            try:
-                fn = lever_case(model, {**FAST_SETTINGS, "fused_linear": False}, one, args.threads, compiled=True)
-                t0 = time.perf_counter()
-                fn()  # compiles
-                compile_note = f"first call (compilation) {time.perf_counter() - t0:.1f} s"
-                cases[name] = fn
-            except Exception as exc:  # no C++ compiler, unsupported platform, ...
-                compile_note = f"unavailable: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
-        rounds = interleaved(cases, args.lever_rounds)
-        levers = {name: statistics.median(ts) for name, ts in rounds.items()}
-        ref = levers["float32 (the trained modules)"]
-        nov_flops = plan_flops(model, nov, 1, True)
-        chain = list(LEVERS)
-        gains: dict[str, float] = {}
-        for name, t in levers.items():
-            if name in chain[1:]:  # this lever against the row above it
-                above = chain[chain.index(name) - 1]
-                gains[name] = paired_ratio(rounds[above], rounds[name])
-                gain = f"{gains[name]:.3f} vs row above"
-            elif name == "fast path + novelty w=0.5, separate call":
-                gains[name] = paired_ratio(rounds[name], rounds["fast path + novelty w=0.5, fused pass"])
-                gain = f"fused {gains[name]:.3f} x"
-            elif name not in chain:  # against the fast path
-                gains[name] = paired_ratio(rounds[FAST], rounds[name])
-                gain = f"{gains[name]:.3f} vs fast path"
-            else:
-                gain = ""
-            print_lever(name, t, nov_flops if "novelty" in name else it_flops, ref, gain)
-        out["lever_paired_speedups"] = gains
-        print(f"# {args.lever_rounds} interleaved rounds: median seconds; 'x fp32' = ratio of medians; last column = median "
-              f"over rounds of the paired ratio; torch.compile: {compile_note}")
-        del cases
 
-        if args.allocator_rounds:
-            alloc = allocator_lever(args)
-            levers.update(alloc)
-            for name, t in alloc.items():
-                print_lever(f"fast path, {name}", t, it_flops, ref)
-            print(f"# malloc: {args.allocator_rounds} alternating child processes each, median of their medians")
+def time_plans(args: argparse.Namespace, model: WorldModel, planner: CEMPlanner, settings: dict,
+               probs: list[PlanProblem]) -> tuple[list[Plan], list[float]]:
+    """Whole plans of ``probs`` in ``settings`` after a warm-up: the last plans and the wall
+    seconds of each repeat (``--repeats`` for one problem, one run for a batch)."""
+    configure(model, **settings)
+    planner.plan(make_problems(model, 1, args, 1))  # warm-up
+    times = []
+    for _ in range(args.repeats if len(probs) == 1 else 1):
+        t0 = time.perf_counter()
+        plans = planner.plan(probs)
+        times.append(time.perf_counter() - t0)
+    return plans, times
 
-        # Chunking at P problems planned together (P x samples trajectories per call).
-        many = make_problems(model, args.batch_problems, args, 1)
-        mf = plan_flops(model, many, 1, False)
-        chunk_cases = {
-            f"fast path, P={args.batch_problems}, chunk {chunk or None}":
-                lever_case(model, {**FAST_SETTINGS, "chunk": chunk or None}, many, args.threads)
-            for chunk in sorted({0, args.samples})
-        }
-        chunked = {name: statistics.median(ts) for name, ts in interleaved(chunk_cases, max(1, args.lever_rounds // 2)).items()}
-        for name, t in chunked.items():
-            print(f"{name:<46} {t:>8.3f} {mf / t / 1e9:>8.0f}          ({t / args.batch_problems:.3f} s/iter per problem)")
-        levers.update(chunked)
-        out["levers_s_per_iteration"] = levers
 
-    # --- 3. final figures: whole plans -------------------------------------------------------
+def whole_plan_section(args: argparse.Namespace, model: WorldModel, planner: CEMPlanner, mm: dict[str, float],
+                       out: dict) -> dict[str, list[Plan]]:
+    """Section 3: whole plans in float32, in the fast path (early stopping, P problems together);
+    their figures go to ``out``, their plans are returned."""
     w = args.novelty_weight > 0
     single = make_problems(model, 1, args, args.iterations)
     batch = make_problems(model, args.batch_problems, args, args.iterations)
@@ -382,13 +427,7 @@ def main() -> None:
     ]
     print(f"\n{'whole plan':<34} {'s/plan':>8} {'s/problem':>10} {'GFLOP/s':>8} {'% bf16 mm':>9} {'x fp32':>7} {'x DINO-WM':>9}")
     for label, settings, probs in runs:
-        configure(model, **settings)
-        planner.plan(make_problems(model, 1, args, 1))  # warm-up
-        times = []
-        for _ in range(args.repeats if len(probs) == 1 else 1):
-            t0 = time.perf_counter()
-            plans[label] = planner.plan(probs)
-            times.append(time.perf_counter() - t0)
+        plans[label], times = time_plans(args, model, planner, settings, probs)
         t = statistics.median(times)
         iterations_run = sum(p.iterations for p in plans[label])
         flops = plan_flops(model, probs, 1, w) * iterations_run // len(probs)
@@ -408,8 +447,12 @@ def main() -> None:
           f"({model.transition.flops_per_forward(1, 1) / 1e9:.3f} GFLOP per trajectory-step"
           + (f" + VAE {model.vae.flops_per_score() / 1e6:.0f} MFLOP per latent" if w else "") + ")")
     print("# x DINO-WM: its 21.6 s per plan (one problem, 5 iterations) measured on this machine earlier, not in this run")
+    return plans
 
-    # --- 4. agreement with float32 -------------------------------------------------------------
+
+def agreement_section(args: argparse.Namespace, model: WorldModel, planner: CEMPlanner, plans: dict[str, list[Plan]]) -> dict:
+    """Section 4: the fast path against float32 on fixed seeds (first-iteration elites, and the
+    final plans of section 3)."""
     agree = make_problems(model, args.agree_problems, args, 1)
     configure(model, "float32")
     ref = planner.plan(agree)
@@ -421,22 +464,43 @@ def main() -> None:
     dmean = float(np.abs(p32.final_mean - pf.final_mean).max())
     std = float(p32.final_std.mean())
     cost_rel = abs(p32.total_cost - pf.total_cost) / abs(p32.total_cost)
-    out["agreement"] = {
-        "first_iteration_elite_overlap": overlaps, "same_best_sample": same_best,
-        "final_mean_max_abs_diff": dmean, "final_std_mean": std, "final_cost_rel_diff": cost_rel,
-    }
     print(
         f"\nagreement (fixed seeds): first-iteration elite overlap {np.mean(overlaps):.3f} "
         f"(min {min(overlaps):.3f}) over {len(overlaps)} problems, same best sample {same_best}/{len(overlaps)}; "
         f"after {args.iterations} iterations: max |final mean diff| {dmean:.4f} = {dmean / std:.3f} x the mean final std "
         f"{std:.4f}; best-cost relative difference {cost_rel:.2e}"
     )
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {
+        "first_iteration_elite_overlap": overlaps, "same_best_sample": same_best,
+        "final_mean_max_abs_diff": dmean, "final_std_mean": std, "final_cost_rel_diff": cost_rel,
+    }
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    if args.allocator_child:
+        allocator_child(args)
+        return
+    if args.mpc:
+        result = run_mpc(args)
+        if args.json:
+            write_json(args.json, result)
+        return
+    out: dict = {"args": vars(args)}
+    model = build_model()
+    planner = CEMPlanner(model)
+    out["machine"] = machine_section(args, model)
+    out["matmul_gflops"] = mm = matmul_section(args)
+    if not args.skip_levers:
+        lever_section(args, model, out)
+    plans = whole_plan_section(args, model, planner, mm, out)
+    out["agreement"] = agreement_section(args, model, planner, plans)
+    load = load_average()
     out["machine"]["load_end"] = load
     print(f"# load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":
