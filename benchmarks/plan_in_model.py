@@ -33,7 +33,7 @@ from wmvae.data import open_dataset
 from wmvae.planning import CEMPlanner, PlanProblem
 
 
-def main() -> int:
+def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir")
     p.add_argument("--data", required=True)
@@ -46,44 +46,41 @@ def main() -> int:
     p.add_argument("--init-std", type=float, default=1.0, help="initial CEM std in normalised units (Algorithm 1: 1)")
     p.add_argument("--precision", default="auto")
     p.add_argument("--json", default="")
-    args = p.parse_args()
-    model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
-    model.set_inference_dtype(args.precision)
-    planner = CEMPlanner(model)
-    weights = [float(w) for w in args.weights.split(",")]
-    rows = []
-    with open_dataset(args.data) as ds:
-        k = args.steps
-        if not 1 <= k <= ds.num_frames - 1:
-            raise SystemExit(f"--steps {k} must be in [1, {ds.num_frames - 1}] for {args.data}")
-        n = min(args.episodes, ds.num_episodes)
-        scene_cfg = recorded_scene_config(ds)
-        with make_scene(ds.scene, config=scene_cfg) as scene:
-            for e in range(n):
-                frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
-                z0, zg = model.encode(frames)
-                recorded = torch.as_tensor(np.asarray(ds.actions[e, :k]), dtype=torch.float32)
-                rec_norm = model.normalize_actions(recorded)[None]
-                with torch.no_grad():
-                    cost_rec = float((model.rollout(z0[None, None], rec_norm)[0, -1].float() - zg).pow(2).mean())
-                cost_none = float((z0 - zg).pow(2).mean())
-                goal_particles = np.asarray(ds.particles[e, k])
-                start_cd = chamfer_distance(np.asarray(ds.particles[e, 0]), goal_particles)
-                row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none}
-                for w in weights:
-                    problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
-                                          novelty_weight=w, seed=1000 + e, init_std=args.init_std)
-                    plan = planner.plan([problem])[0]
-                    episode_start(scene, ds, e)
-                    for action in plan.actions.reshape(-1, 4):
-                        _, _, _, _, info = scene.step(action)
-                    row[f"w{w:g}"] = {
-                        "cost_plan": plan.goal_cost,
-                        "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
-                    }
-                rows.append(row)
-                cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm" for w in weights)
-                print(f"ep {e}: start CD {row['start_cd_mm']:.1f} mm; model cost recorded {cost_rec:.4f}, no action {cost_none:.4f}; {cells}", flush=True)
+    return p.parse_args()
+
+
+def episode_row(args: argparse.Namespace, model, planner: CEMPlanner, scene, ds, e: int, weights: list[float]) -> dict:
+    """Held-out episode ``e``: the model's goal cost of the recorded actions, of no action and of
+    CEM's plan for every w, and the final Chamfer distance of each plan executed in ``scene``."""
+    k = args.steps
+    frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
+    z0, zg = model.encode(frames)
+    recorded = torch.as_tensor(np.asarray(ds.actions[e, :k]), dtype=torch.float32)
+    rec_norm = model.normalize_actions(recorded)[None]
+    with torch.no_grad():
+        cost_rec = float((model.rollout(z0[None, None], rec_norm)[0, -1].float() - zg).pow(2).mean())
+    cost_none = float((z0 - zg).pow(2).mean())
+    goal_particles = np.asarray(ds.particles[e, k])
+    start_cd = chamfer_distance(np.asarray(ds.particles[e, 0]), goal_particles)
+    row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none}
+    for w in weights:
+        problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
+                              novelty_weight=w, seed=1000 + e, init_std=args.init_std)
+        plan = planner.plan([problem])[0]
+        episode_start(scene, ds, e)
+        for action in plan.actions.reshape(-1, 4):
+            _, _, _, _, info = scene.step(action)
+        row[f"w{w:g}"] = {
+            "cost_plan": plan.goal_cost,
+            "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
+        }
+    cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm" for w in weights)
+    print(f"ep {e}: start CD {row['start_cd_mm']:.1f} mm; model cost recorded {cost_rec:.4f}, no action {cost_none:.4f}; {cells}", flush=True)
+    return row
+
+
+def summarize(rows: list[dict], weights: list[float]) -> dict:
+    """Medians and means over the episodes, and per w how often the plan beat the recorded actions in the model."""
     summary = {
         "episodes": len(rows),
         "median_cost_recorded": float(np.median([r["cost_recorded"] for r in rows])),
@@ -99,6 +96,26 @@ def main() -> int:
             "mean_final_cd_mm": float(np.mean([r[key]["final_cd_mm"] for r in rows])),
             "mean_ratio": float(np.mean([r[key]["final_cd_mm"] / r["start_cd_mm"] for r in rows if r["start_cd_mm"] > 0])),
         }
+    return summary
+
+
+def main() -> int:
+    args = parse_args()
+    model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
+    model.set_inference_dtype(args.precision)
+    planner = CEMPlanner(model)
+    weights = [float(w) for w in args.weights.split(",")]
+    rows = []
+    with open_dataset(args.data) as ds:
+        k = args.steps
+        if not 1 <= k <= ds.num_frames - 1:
+            raise SystemExit(f"--steps {k} must be in [1, {ds.num_frames - 1}] for {args.data}")
+        n = min(args.episodes, ds.num_episodes)
+        scene_cfg = recorded_scene_config(ds)
+        with make_scene(ds.scene, config=scene_cfg) as scene:
+            for e in range(n):
+                rows.append(episode_row(args, model, planner, scene, ds, e, weights))
+    summary = summarize(rows, weights)
     print(json.dumps(summary, indent=2))
     if args.json:
         with open(args.json, "w") as f:
