@@ -63,7 +63,7 @@ def timed(fn) -> tuple[float, float, object]:
     return time.perf_counter() - w0, time.process_time() - c0, out
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", help="a trained checkpoint directory (default: random weights of --preset)")
     parser.add_argument("--preset", default="cpu", help="world-model size without a checkpoint: tiny, cpu, paper")
@@ -77,7 +77,44 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="autocast dtype of the model")
     parser.add_argument("--device", default="cpu")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def bench_problems(planner: CEMPlanner, model, args: argparse.Namespace, count: int, autocast) -> None:
+    """Print the batched and serial rows of ``count`` problems planned together."""
+    problems = make_problems(model, count, args)
+    runs = {
+        "batched": lambda: planner.plan(problems),
+        "serial": lambda: [planner.plan([p])[0] for p in problems],
+    }
+    wall: dict[str, list[float]] = {m: [] for m in runs}
+    cpu: dict[str, list[float]] = {m: [] for m in runs}
+    share: dict[str, list[float]] = {m: [] for m in runs}
+    plans: dict[str, list[Plan]] = {}
+    # Alternate the two modes so that a change in machine load hits both alike.
+    for _ in range(args.repeats):
+        for mode, run in runs.items():
+            planner.stats.reset()
+            with autocast:
+                w, c, plans[mode] = timed(run)
+            wall[mode].append(w)
+            cpu[mode].append(c)
+            share[mode].append(planner.stats.model_share)
+    same = sum(np.array_equal(a.actions, b.actions) for a, b in zip(plans["batched"], plans["serial"]))
+    rate = {m: count / statistics.median(wall[m]) for m in runs}
+    for mode in runs:
+        t = statistics.median(wall[mode])
+        latency = t if mode == "batched" else t / count
+        ratio = rate[mode] / rate["serial"]
+        same_text = f"{same}/{count}" if mode == "batched" else ""
+        print(
+            f"{count:>3} {mode:>8} {rate[mode]:>9.3f} {latency:>10.3f} {statistics.median(cpu[mode]) / count:>11.3f} "
+            f"{100 * statistics.median(share[mode]):>6.1f}% {ratio:>6.2f} {same_text:>13}"
+        )
+
+
+def main() -> None:
+    args = parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     model, source = build_model(args)
@@ -101,35 +138,7 @@ def main() -> None:
     )
     print(header)
     for count in (int(p) for p in args.problems.split(",")):
-        problems = make_problems(model, count, args)
-        runs = {
-            "batched": lambda: planner.plan(problems),
-            "serial": lambda: [planner.plan([p])[0] for p in problems],
-        }
-        wall: dict[str, list[float]] = {m: [] for m in runs}
-        cpu: dict[str, list[float]] = {m: [] for m in runs}
-        share: dict[str, list[float]] = {m: [] for m in runs}
-        plans: dict[str, list[Plan]] = {}
-        # Alternate the two modes so that a change in machine load hits both alike.
-        for _ in range(args.repeats):
-            for mode, run in runs.items():
-                planner.stats.reset()
-                with autocast:
-                    w, c, plans[mode] = timed(run)
-                wall[mode].append(w)
-                cpu[mode].append(c)
-                share[mode].append(planner.stats.model_share)
-        same = sum(np.array_equal(a.actions, b.actions) for a, b in zip(plans["batched"], plans["serial"]))
-        rate = {m: count / statistics.median(wall[m]) for m in runs}
-        for mode in runs:
-            t = statistics.median(wall[mode])
-            latency = t if mode == "batched" else t / count
-            ratio = rate[mode] / rate["serial"]
-            same_text = f"{same}/{count}" if mode == "batched" else ""
-            print(
-                f"{count:>3} {mode:>8} {rate[mode]:>9.3f} {latency:>10.3f} {statistics.median(cpu[mode]) / count:>11.3f} "
-                f"{100 * statistics.median(share[mode]):>6.1f}% {ratio:>6.2f} {same_text:>13}"
-            )
+        bench_problems(planner, model, args, count, autocast)
 
 
 if __name__ == "__main__":
