@@ -67,7 +67,7 @@ def measure(url: str, clients: int, args: argparse.Namespace, settings: PlannerS
         shutil.rmtree(out, ignore_errors=True)
 
 
-def main() -> int:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--server", help="use this running server (http:// or grpc://) instead of starting one")
     parser.add_argument("--checkpoint", type=Path, help="serve this run directory (default: an untrained --preset model)")
@@ -89,11 +89,11 @@ def main() -> int:
     parser.add_argument("--server-precision", default="auto", choices=PRECISIONS,
                         help="--precision of the started server")
     parser.add_argument("--out", type=Path, default=Path("bench_out/episode"))
-    args = parser.parse_args()
-    quiet_http_logs()
-    settings = PlannerSettings(args.horizon, args.samples, args.topk, args.iterations, args.actions_per_plan, args.budget)
-    scene_kwargs = (("image_size", args.image_size),)
-    counts = [int(c) for c in args.clients.split(",")]
+    return parser.parse_args()
+
+
+def sweep_all(args: argparse.Namespace, settings: PlannerSettings, scene_kwargs: tuple, counts: list[int]) -> list[dict]:
+    """One row per (transport, C): on ``--server``, or on every transport of a server started here."""
     rows: list[dict] = []
 
     def sweep(url: str, transport: str) -> None:
@@ -115,7 +115,11 @@ def main() -> int:
                     sweep(urls.for_transport(transport), transport)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+    return rows
 
+
+def print_table(args: argparse.Namespace, settings: PlannerSettings, rows: list[dict], counts: list[int]) -> None:
+    """The Markdown table of the rows, speed-ups against the first client count of each transport."""
     base = {r["transport"]: r["wall_s"] for r in rows if r["clients"] == counts[0]}
     print(
         f"\n{args.episodes} {args.scene} episodes; CEM horizon {settings.horizon}, {settings.samples} samples, "
@@ -131,6 +135,16 @@ def main() -> int:
             f"{r['episode_wall_s']:.2f} | {r['episode_simulation_s']:.2f} | {r['episode_planning_s']:.2f} | {queued:.2f} | "
             f"{r['episode_transport_s']:.3f} | {r['plan_round_trip_s']:.2f} |"
         )
+
+
+def main() -> int:
+    args = parse_args()
+    quiet_http_logs()
+    settings = PlannerSettings(args.horizon, args.samples, args.topk, args.iterations, args.actions_per_plan, args.budget)
+    scene_kwargs = (("image_size", args.image_size),)
+    counts = [int(c) for c in args.clients.split(",")]
+    rows = sweep_all(args, settings, scene_kwargs, counts)
+    print_table(args, settings, rows, counts)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "episode_bench.json").write_text(json.dumps({"settings": asdict(settings), "rows": rows}, indent=1))
     return 0
