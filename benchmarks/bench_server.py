@@ -278,7 +278,7 @@ def machine() -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, help="checkpoint to serve (default: cpu preset, random weights)")
     parser.add_argument("--clients", default="1,2,4,8,16", help="concurrency levels, comma-separated")
@@ -294,12 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--images", action="store_true", help="send PNG images (encoded by the server) instead of latents")
     parser.add_argument("--json", type=Path, help="also write the results here")
-    args = parser.parse_args(argv)
-    levels = [int(c) for c in args.clients.split(",")]
-    transports = [t.strip() for t in args.transports.split(",")]
+    return parser.parse_args(argv)
 
-    print("command: python benchmarks/bench_server.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])))
-    print(f"machine: {machine()}")
+
+def measure(args: argparse.Namespace, levels: list[int], transports: list[str]) -> list[Cell]:
+    """Every (transport, clients) cell on the batching and the non-batching server, the two
+    alternating within each cell; the medians over ``--repeats``."""
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = args.checkpoint or make_checkpoint(Path(tmp))
         servers = [ServerProcess(checkpoint, args, batching=True), ServerProcess(checkpoint, args, batching=False)]
@@ -326,9 +326,11 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             for server in servers:
                 server.stop()
-    cells = [median_cell(v) for v in results.values()]
-    print(f"machine at the end: load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "")
-    print()
+    return [median_cell(v) for v in results.values()]
+
+
+def print_results(cells: list[Cell], transports: list[str], levels: list[int]) -> None:
+    """The Markdown table of the cells, then batching's throughput gain per (transport, clients)."""
     print("| transport | batching | clients | plans | plans/s | p50 ms | p99 ms | plans per WM batch | server CPU s/plan |")
     print("|---|---|---|---|---|---|---|---|---|")
     for c in sorted(cells, key=lambda c: (c.transport, not c.batching, c.clients)):
@@ -342,6 +344,19 @@ def main(argv: list[str] | None = None) -> int:
             on = next(c for c in cells if (c.transport, c.batching, c.clients) == (transport, True, clients))
             off = next(c for c in cells if (c.transport, c.batching, c.clients) == (transport, False, clients))
             print(f"{transport} clients={clients}: batching on/off throughput x{on.plans_per_s / off.plans_per_s:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    levels = [int(c) for c in args.clients.split(",")]
+    transports = [t.strip() for t in args.transports.split(",")]
+
+    print("command: python benchmarks/bench_server.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])))
+    print(f"machine: {machine()}")
+    cells = measure(args, levels, transports)
+    print(f"machine at the end: load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "")
+    print()
+    print_results(cells, transports, levels)
     if args.json:
         args.json.write_text(json.dumps([asdict(c) for c in cells], indent=2))
     return 0 if all(c.errors == 0 for c in cells) else 1
