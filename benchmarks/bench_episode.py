@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_runner.bench import BenchConfig, quiet_http_logs, run_bench  # noqa: E402
 from wmvae.config import PRECISIONS  # noqa: E402
 from sim_runner.demo import serving  # noqa: E402
-from sim_runner.episode import PlannerSettings  # noqa: E402
+from sim_runner.episode_spec import PlannerSettings  # noqa: E402
 
 
 def untrained_checkpoint(preset: str, scene: str, run_dir: Path) -> Path:

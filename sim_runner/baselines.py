@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from sim_runner.episode import EpisodeSpec, GoalSource, cd_ratio, make_scene, outcome_fields, start_and_goal
+from sim_runner.episode import cd_ratio, make_scene, outcome_fields, start_and_goal
+from sim_runner.episode_spec import EpisodeSpec, GoalSource
 
 NO_ACTION = "no action"
 RANDOM_POLICY = "random policy"

@@ -67,7 +67,7 @@ from sim_runner.bench_report import (
 )
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results, strict_json
 from sim_runner.bench_run import check_models, run_baselines, run_bench
-from sim_runner.episode import GOAL_MODES, PlannerSettings
+from sim_runner.episode_spec import GOAL_MODES, PlannerSettings
 from wmvae.planning.registry import PLANNERS, parse_options
 
 def _floats(text: str) -> tuple[float, ...]:

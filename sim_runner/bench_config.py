@@ -10,7 +10,7 @@ from typing import Any
 
 from client.results import ModelInfo
 from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, BaselineSpec
-from sim_runner.episode import GOAL_MODES, EpisodeSpec, GoalSource, PlannerSettings
+from sim_runner.episode_spec import GOAL_MODES, EpisodeSpec, GoalSource, PlannerSettings
 
 # The command's logger: its lines read the same whichever module of it writes them.
 log = logging.getLogger("sim_runner.bench")

@@ -13,7 +13,7 @@ from client.results import ModelInfo
 from sim_runner.baselines import RANDOM_POLICY
 from sim_runner.bench_config import BenchConfig, env_actions_per_episode
 from sim_runner.bench_results import RESULTS_FILE, load_results, strict_json
-from sim_runner.episode import CD_UNITS_PER_METRE, GoalSource
+from sim_runner.episode_spec import CD_UNITS_PER_METRE, GoalSource
 from sim_runner.tables import (
     BaselineStats,
     CellStats,

@@ -19,7 +19,8 @@ from sim_runner.baselines import BaselineSpec, run_baseline
 from sim_runner.bench_config import BenchConfig, env_actions_per_episode
 from sim_runner.bench_report import BenchReport, write_report
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results
-from sim_runner.episode import CD_UNITS_PER_METRE, EpisodeSpec, run_episode
+from sim_runner.episode import run_episode
+from sim_runner.episode_spec import CD_UNITS_PER_METRE, EpisodeSpec
 
 # The command's logger: its lines read the same whichever module of it writes them.
 log = logging.getLogger("sim_runner.bench")

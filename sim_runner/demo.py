@@ -48,7 +48,7 @@ from sim_runner.bench import (
     run_bench,
     settings_from_args,
 )
-from sim_runner.episode import PlannerSettings
+from sim_runner.episode_spec import PlannerSettings
 from wmvae.presets import PRESETS
 
 log = logging.getLogger(__name__)

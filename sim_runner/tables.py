@@ -12,7 +12,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS
-from sim_runner.episode import CD_UNITS_PER_METRE, GoalSource, PlannerSettings, cd_ratio
+from sim_runner.episode import cd_ratio
+from sim_runner.episode_spec import CD_UNITS_PER_METRE, GoalSource, PlannerSettings
 
 
 @dataclass(kw_only=True)

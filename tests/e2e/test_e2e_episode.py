@@ -10,7 +10,8 @@ import pytest
 
 import client
 from client import PlannerClient, PlanResult, Timings
-from sim_runner.episode import EpisodeSpec, PlannerSettings, run_episode
+from sim_runner.episode import run_episode
+from sim_runner.episode_spec import EpisodeSpec, PlannerSettings
 
 pytestmark = pytest.mark.e2e
 

@@ -20,7 +20,8 @@ from client import HealthStatus, ModelInfo, PlannerClient, PlanResult, Timings
 from sim_runner.bench import BenchConfig, run_bench
 from sim_runner.collect import CollectConfig, collect
 from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, BaselineSpec, run_baseline
-from sim_runner.episode import EpisodeSpec, GoalSource, PlannerSettings, make_scene, start_and_goal
+from sim_runner.episode import make_scene, start_and_goal
+from sim_runner.episode_spec import EpisodeSpec, GoalSource, PlannerSettings
 from wmvae.cli import main
 from wmvae.data import open_dataset
 
