@@ -1,0 +1,317 @@
+"""The held-out evaluation itself (:func:`evaluate`) and its report: eval.json, eval.md, skill.png
+and the decoded strips. :mod:`wmvae.evaluation` says what is measured and why.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wmvae.checkpoint import load_checkpoint
+from wmvae.evaluation.novelty import rollout_novelty
+from wmvae.training.cache import cached_latents
+from wmvae.training.data import open_training_data
+from wmvae.training.report import _pyplot, _savefig, finite_or_none, save_strip
+from wmvae.training.windows import gather_rollouts, max_rollout_steps, step_actions, window_starts
+
+log = logging.getLogger(__name__)
+
+EVAL_JSON = "eval.json"
+EVAL_MD = "eval.md"
+SKILL_PNG = "skill.png"
+CHUNK = 256
+# What a model that plans should reach (the targets of the project's world-model work).
+TARGETS = {"skill_1": 0.5, "skill_5": 0.3, "top10_share": 0.95}
+NOVELTY_TARGET = 0.9
+"""The smallest AUROC, over families and steps, of a novelty score that keeps plans in distribution."""
+
+
+@dataclass
+class EvalConfig:
+    """Options of one evaluation."""
+
+    horizon: int = 5
+    """K: steps of the open-loop rollouts (cut to what the episodes allow)."""
+    candidates: int = 64
+    """Actions ranked per transition (the recorded one included)."""
+    transitions: int = 256
+    """At most this many held-out one-step transitions are ranked (evenly spaced)."""
+    strips: int = 2
+    """Episodes drawn as decoded strips."""
+    seed: int = 0
+    bootstrap: int = 1000
+    """Resamples of episodes for the confidence intervals."""
+    precision: str = "float32"
+    """Inference precision of the predictor (float32, bfloat16 or auto)."""
+    cache_dir: str = ""
+    novelty: bool = True
+    """Measure the novelty AUROC of rollouts (needs the run's VAE)."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "candidates", "transitions", "bootstrap"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.candidates < 2:
+            raise ValueError(f"candidates must be >= 2 (the recorded action and at least one other), got {self.candidates}")
+        if self.strips < 0:
+            raise ValueError(f"strips must be >= 0, got {self.strips}")
+
+
+@dataclass
+class EvalReport:
+    """What :func:`evaluate` measured; ``to_dict`` is eval.json."""
+
+    run_dir: str
+    data: str
+    out_dir: str
+    scene: str
+    encoder: str
+    encoder_random_init: bool
+    episodes: int
+    windows: int
+    horizon: int
+    mse_model: list[float]
+    mse_copy: list[float]
+    skill: list[float]
+    skill_ci: list[list[float]]
+    skill_1_moving_half: float
+    rank_candidates: int
+    rank_transitions: int
+    rank_median: float
+    rank_mean: float
+    top10_share: float
+    top10_chance: float
+    same_data_as_training: bool
+    files: dict[str, str] = field(default_factory=dict)
+    targets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    novelty: dict[str, Any] | None = None
+    """:func:`wmvae.evaluation.novelty.rollout_novelty`'s report; None without a VAE."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _bootstrap_skill(err_model: np.ndarray, err_copy: np.ndarray, episode_of: np.ndarray, draws: int, seed: int) -> np.ndarray:
+    """(K, 2) 95 % interval of the skill per horizon, resampling whole episodes.
+
+    err_model, err_copy: (W, K) per-window MSEs; episode_of: (W,) episode of each window.
+    """
+    episodes, inverse = np.unique(episode_of, return_inverse=True)
+    e = len(episodes)
+    sum_m = np.zeros((e, err_model.shape[1]))
+    sum_c = np.zeros_like(sum_m)
+    np.add.at(sum_m, inverse, err_model)
+    np.add.at(sum_c, inverse, err_copy)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, e, size=(draws, e))
+    skills = 1.0 - sum_m[picks].sum(1) / np.maximum(sum_c[picks].sum(1), 1e-30)  # (draws, K)
+    return np.stack([np.quantile(skills, 0.025, axis=0), np.quantile(skills, 0.975, axis=0)], axis=1)
+
+
+def _chunked(fn, n: int, chunk: int = CHUNK) -> torch.Tensor:
+    return torch.cat([fn(slice(i, min(i + chunk, n))) for i in range(0, n, chunk)])
+
+
+@torch.no_grad()
+def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None = None, cfg: EvalConfig | None = None) -> EvalReport:
+    """Evaluate the checkpoint in ``run_dir`` on the episodes of ``data_path``; write the report into ``out``."""
+    cfg = cfg or EvalConfig()
+    run_dir = Path(run_dir)
+    # The decoder only draws the strips: a run without one (stopped early) is still evaluated.
+    decoder_ok = (run_dir / "decoder.safetensors").is_file()
+    vae_ok = cfg.novelty and (run_dir / "vae.safetensors").is_file()
+    parts = ("transition",) + (("vae",) if vae_ok else ()) + (("decoder",) if decoder_ok else ())
+    model = load_checkpoint(run_dir, parts=parts)
+    model.set_inference_dtype(cfg.precision)
+    mcfg = model.config
+    h, f = mcfg.history, mcfg.frameskip
+    out = Path(out) if out is not None else run_dir / f"eval-{Path(data_path).stem}"
+    out.mkdir(parents=True, exist_ok=True)
+
+    with open_training_data(data_path) as data:
+        if data.scene != mcfg.scene:
+            raise ValueError(f"data set {data.path} is from scene {data.scene!r}, but the model in {run_dir} was trained on {mcfg.scene!r}")
+        if int(data.actions.shape[-1]) != mcfg.action_dim:
+            raise ValueError(f"data set {data.path} has {data.actions.shape[-1]} numbers per action, the model {mcfg.action_dim}")
+        same_data = bool(mcfg.data_sha256) and data.sha256 == mcfg.data_sha256
+        if same_data:
+            log.warning("%s is the data set the model was trained on: these figures are not held-out", data.path)
+        frames = data.num_frames
+        horizon = min(cfg.horizon, max_rollout_steps(frames, h, f))
+        if horizon < 1:
+            raise ValueError(f"data set {data.path}: episodes of {frames} frames allow no rollout with history {h}, frameskip {f}")
+        latents, _ = cached_latents(
+            model.encoder, data.images, data_sha256=data.sha256, cache_dir=cfg.cache_dir or None, precision="auto", progress=False
+        )
+        acts = model.normalize_actions(torch.as_tensor(step_actions(data.actions, f), dtype=torch.float32))
+        episodes = np.arange(data.num_episodes)
+
+        # --- open-loop skill per horizon -------------------------------------------------------
+        index = window_starts(episodes, frames, h, f, extra_steps=horizon - 1)
+        zh, past, a, target = gather_rollouts(latents, acts, index, h, f, horizon)
+        pred = _chunked(lambda s: model.rollout(zh[s], a[s], past[s]).float(), len(index))
+        err_model = (pred - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)  # (W, K)
+        err_copy = (zh[:, -1:] - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)
+        mse_model, mse_copy = err_model.mean(0), err_copy.mean(0)
+        skill = 1.0 - mse_model / np.maximum(mse_copy, 1e-30)
+        ci = _bootstrap_skill(err_model, err_copy, index[:, 0], cfg.bootstrap, cfg.seed)
+        moving = err_copy[:, 0] >= np.median(err_copy[:, 0])  # the half of the transitions that changed most
+        skill_moving = 1.0 - err_model[moving, 0].mean() / max(err_copy[moving, 0].mean(), 1e-30)
+
+        # --- action identifiability ----------------------------------------------------------
+        one = window_starts(episodes, frames, h, f)
+        pick = np.unique(np.linspace(0, len(one) - 1, min(cfg.transitions, len(one))).round().astype(np.int64))
+        zt, pt, at, nxt = gather_rollouts(latents, acts, one[pick], h, f, 1)
+        pool = acts[one[:, 0], one[:, 1] + h - 1]  # (M, A): the action each one-step window takes
+        rng = np.random.default_rng(cfg.seed)
+        m, c = len(pick), min(cfg.candidates, len(one))
+        ranks = np.empty(m, dtype=np.int64)
+        for i in range(m):
+            others = rng.choice(np.delete(np.arange(len(one)), pick[i]), size=c - 1, replace=len(one) - 1 < c - 1)
+            cand = torch.cat([at[i, :1], pool[torch.as_tensor(others)]])[:, None]  # (C, 1, A); 0 is the recorded one
+            z_c = zt[i : i + 1].expand(c, -1, -1, -1)
+            past_c = pt[i : i + 1].expand(c, -1, -1)
+            costs = (model.rollout(z_c, cand, past_c)[:, 0].float() - nxt[i, 0]).pow(2).mean(dim=(1, 2))
+            ranks[i] = 1 + int((costs[1:] < costs[0]).sum())
+        top = max(1, int(math.floor(0.1 * c)))
+
+        # --- novelty of the predictions -------------------------------------------------------
+        novelty = None
+        if vae_ok:
+            particles = np.asarray(data.dataset.particles)
+            start_particles = particles[index[:, 0], index[:, 1] + (h - 1) * f]  # (W, P, 3) at the last history frame
+            novelty = rollout_novelty(
+                model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap, chunked=_chunked
+            )
+
+        # --- decoded strips ------------------------------------------------------------------
+        files = {"json": EVAL_JSON, "markdown": EVAL_MD, "skill": SKILL_PNG}
+        if decoder_ok:
+            for e in episodes[: cfg.strips]:
+                sel = np.array([[int(e), 0]])
+                zs, ps, as_, _ = gather_rollouts(latents, acts, sel, h, f, horizon)
+                p = model.rollout(zs, as_, ps)[0]
+                t = torch.as_tensor(np.arange(h + horizon) * f)
+                true_frames = np.stack([data.frame(int(e), int(k)) for k in t])
+                x = model.encoder.preprocess(true_frames).float()
+                shown = ((x * 0.5 + 0.5) * 255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+                name = f"strip_ep{int(e):03d}.png"
+                save_strip(
+                    shown, model.decode(latents[int(e), t]).numpy(), model.decode(p).numpy(), out / name, history=h,
+                    title=f"held-out episode {int(e)}: open-loop rollout of {horizon} steps under the recorded actions",
+                )
+                files[f"strip_{int(e)}"] = name
+
+    random_init = model.encoder_random_init
+    report = EvalReport(
+        run_dir=str(run_dir), data=str(data_path), out_dir=str(out), scene=mcfg.scene,
+        encoder=f"{getattr(model.encoder, 'readout_name', mcfg.encoder.name)} ({mcfg.encoder_weights_source})",
+        encoder_random_init=random_init, episodes=int(len(episodes)), windows=int(len(index)), horizon=int(horizon),
+        mse_model=[float(v) for v in mse_model], mse_copy=[float(v) for v in mse_copy],
+        skill=[float(v) for v in skill], skill_ci=[[float(lo), float(hi)] for lo, hi in ci],
+        skill_1_moving_half=float(skill_moving), rank_candidates=int(c), rank_transitions=int(m),
+        rank_median=float(np.median(ranks)), rank_mean=float(ranks.mean()), top10_share=float((ranks <= top).mean()),
+        top10_chance=top / c, same_data_as_training=same_data, files=files, novelty=novelty,
+    )
+    report.targets = _targets(report)
+    _write(report, out)
+    _plot_skill(report, out / SKILL_PNG)
+    return report
+
+
+def _targets(r: EvalReport) -> dict[str, dict[str, Any]]:
+    """Each target against what was measured; the 5-step one only where the episodes allow 5 steps."""
+    measured = {"skill_1": r.skill[0], "skill_5": r.skill[4] if len(r.skill) >= 5 else None, "top10_share": r.top10_share}
+    targets = dict(TARGETS)
+    if r.novelty is not None:
+        measured["novelty_min_auroc"] = r.novelty["min_auroc"]
+        targets["novelty_min_auroc"] = NOVELTY_TARGET
+    return {
+        k: {"target": v, "measured": measured[k], "met": measured[k] is not None and bool(measured[k] >= v)}
+        for k, v in targets.items()
+    }
+
+
+def summary_lines(r: EvalReport) -> list[str]:
+    """The printed summary (also the top of eval.md)."""
+    lines = [
+        f"world model {r.run_dir} on {r.episodes} episodes of {r.data} (scene {r.scene}, encoder {r.encoder})",
+        "  open-loop skill vs copying the last latent (1 - MSE_model / MSE_copy), 95% CI over episodes:",
+    ]
+    for k, (s, (lo, hi)) in enumerate(zip(r.skill, r.skill_ci), start=1):
+        lines.append(f"    k={k}: {s:+.3f} [{lo:+.3f}, {hi:+.3f}]   MSE model {r.mse_model[k - 1]:.4g}, copy {r.mse_copy[k - 1]:.4g}")
+    lines.append(f"    k=1 on the half of the transitions that changed most: {r.skill_1_moving_half:+.3f}")
+    lines.append(
+        f"  recorded action among {r.rank_candidates} candidates ({r.rank_transitions} transitions): median rank "
+        f"{r.rank_median:g}, top 10 % in {100 * r.top10_share:.0f} % (chance {100 * r.top10_chance:.0f} %)"
+    )
+    if r.novelty is not None:
+        lines.append(
+            f"  novelty AUROC, rollouts under out-of-distribution vs recorded actions, steps 1..{r.novelty['steps']} "
+            "(sum: eq. 4's sum over the steps):"
+        )
+        for family, v in r.novelty["families"].items():
+            steps = " ".join(f"{x:.2f}" for x in v["auroc"])
+            lines.append(f"    {family:<7} {steps}   sum {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}]")
+    met = ", ".join(
+        f"{k} {v['measured']:.3f} {'>=' if v['met'] else '<'} {v['target']}" if v["measured"] is not None
+        else f"{k} n/a (episodes allow {r.horizon} steps)"
+        for k, v in r.targets.items()
+    )
+    lines.append(f"  targets: {met}")
+    if r.encoder_random_init:
+        lines.append(f"  NOTE: RANDOM-INIT encoder, not a pretrained {r.encoder.split(' ')[0]}")
+    if r.same_data_as_training:
+        lines.append("  WARNING: this is the training data set, not held-out episodes")
+    return lines
+
+
+def _write(r: EvalReport, out: Path) -> None:
+    def atomic(path: Path, text: str) -> None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+
+    atomic(out / EVAL_JSON, json.dumps(r.to_dict(), indent=2, default=finite_or_none))
+    rows = ["| k | skill | 95% CI | MSE model | MSE copy-last |", "|---|---|---|---|---|"]
+    for k, (s, (lo, hi)) in enumerate(zip(r.skill, r.skill_ci), start=1):
+        rows.append(f"| {k} | {s:.3f} | [{lo:.3f}, {hi:.3f}] | {r.mse_model[k - 1]:.4g} | {r.mse_copy[k - 1]:.4g} |")
+    body = ["# World-model evaluation", "", "```", *summary_lines(r), "```", "", *rows, ""]
+    if r.novelty is not None:
+        steps = r.novelty["steps"]
+        body += [
+            f"Novelty AUROC (out-of-distribution family vs recorded actions; {r.novelty['windows']} windows, 95% CI over episodes):",
+            "",
+            "| family | " + " | ".join(f"step {k}" for k in range(1, steps + 1)) + " | sum |",
+            "|---|" + "---|" * (steps + 1),
+        ]
+        for family, v in r.novelty["families"].items():
+            cells = [f"{x:.2f} [{lo:.2f}, {hi:.2f}]" for x, (lo, hi) in zip(v["auroc"], v["auroc_ci"])]
+            body.append(f"| {family} | " + " | ".join(cells) + f" | {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}] |")
+        body.append("")
+    body += [f"![skill per horizon]({SKILL_PNG})", ""] + [f"![{k}]({v})" for k, v in r.files.items() if k.startswith("strip_")]
+    atomic(out / EVAL_MD, "\n".join(body) + "\n")
+
+
+def _plot_skill(r: EvalReport, path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 3.2), layout="constrained")
+    k = np.arange(1, len(r.skill) + 1)
+    lo, hi = np.array(r.skill_ci).T
+    ax.plot(k, r.skill, "o-", label="model")
+    ax.fill_between(k, lo, hi, alpha=0.25)
+    ax.axhline(0.0, color="grey", lw=1, ls="--", label="copy last latent")
+    ax.set_xlabel("open-loop steps k")
+    ax.set_ylabel("skill (1 - MSE / MSE copy)")
+    ax.set_title(f"{r.scene}: {r.episodes} held-out episodes", fontsize=9)
+    ax.legend(fontsize=8)
+    _savefig(fig, path)
+    plt.close(fig)
