@@ -10,7 +10,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -21,6 +21,11 @@ from wmvae.training.cache import cached_latents
 from wmvae.training.data import open_training_data
 from wmvae.training.report import _pyplot, _savefig, finite_or_none, save_strip
 from wmvae.training.windows import gather_rollouts, max_rollout_steps, step_actions, window_starts
+
+if TYPE_CHECKING:
+    from wmvae.config import WorldModelConfig
+    from wmvae.training.data import TrainingData
+    from wmvae.world_model import WorldModel
 
 log = logging.getLogger(__name__)
 
@@ -137,53 +142,17 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
     out.mkdir(parents=True, exist_ok=True)
 
     with open_training_data(data_path) as data:
-        if data.scene != mcfg.scene:
-            raise ValueError(f"data set {data.path} is from scene {data.scene!r}, but the model in {run_dir} was trained on {mcfg.scene!r}")
-        if int(data.actions.shape[-1]) != mcfg.action_dim:
-            raise ValueError(f"data set {data.path} has {data.actions.shape[-1]} numbers per action, the model {mcfg.action_dim}")
-        same_data = bool(mcfg.data_sha256) and data.sha256 == mcfg.data_sha256
-        if same_data:
-            log.warning("%s is the data set the model was trained on: these figures are not held-out", data.path)
+        horizon, same_data = _check_data(data, mcfg, run_dir, cfg.horizon)
         frames = data.num_frames
-        horizon = min(cfg.horizon, max_rollout_steps(frames, h, f))
-        if horizon < 1:
-            raise ValueError(f"data set {data.path}: episodes of {frames} frames allow no rollout with history {h}, frameskip {f}")
         latents, _ = cached_latents(
             model.encoder, data.images, data_sha256=data.sha256, cache_dir=cfg.cache_dir or None, precision="auto", progress=False
         )
         acts = model.normalize_actions(torch.as_tensor(step_actions(data.actions, f), dtype=torch.float32))
         episodes = np.arange(data.num_episodes)
-
-        # --- open-loop skill per horizon -------------------------------------------------------
         index = window_starts(episodes, frames, h, f, extra_steps=horizon - 1)
         zh, past, a, target = gather_rollouts(latents, acts, index, h, f, horizon)
-        pred = _chunked(lambda s: model.rollout(zh[s], a[s], past[s]).float(), len(index))
-        err_model = (pred - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)  # (W, K)
-        err_copy = (zh[:, -1:] - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)
-        mse_model, mse_copy = err_model.mean(0), err_copy.mean(0)
-        skill = 1.0 - mse_model / np.maximum(mse_copy, 1e-30)
-        ci = _bootstrap_skill(err_model, err_copy, index[:, 0], cfg.bootstrap, cfg.seed)
-        moving = err_copy[:, 0] >= np.median(err_copy[:, 0])  # the half of the transitions that changed most
-        skill_moving = 1.0 - err_model[moving, 0].mean() / max(err_copy[moving, 0].mean(), 1e-30)
-
-        # --- action identifiability ----------------------------------------------------------
-        one = window_starts(episodes, frames, h, f)
-        pick = np.unique(np.linspace(0, len(one) - 1, min(cfg.transitions, len(one))).round().astype(np.int64))
-        zt, pt, at, nxt = gather_rollouts(latents, acts, one[pick], h, f, 1)
-        pool = acts[one[:, 0], one[:, 1] + h - 1]  # (M, A): the action each one-step window takes
-        rng = np.random.default_rng(cfg.seed)
-        m, c = len(pick), min(cfg.candidates, len(one))
-        ranks = np.empty(m, dtype=np.int64)
-        for i in range(m):
-            others = rng.choice(np.delete(np.arange(len(one)), pick[i]), size=c - 1, replace=len(one) - 1 < c - 1)
-            cand = torch.cat([at[i, :1], pool[torch.as_tensor(others)]])[:, None]  # (C, 1, A); 0 is the recorded one
-            z_c = zt[i : i + 1].expand(c, -1, -1, -1)
-            past_c = pt[i : i + 1].expand(c, -1, -1)
-            costs = (model.rollout(z_c, cand, past_c)[:, 0].float() - nxt[i, 0]).pow(2).mean(dim=(1, 2))
-            ranks[i] = 1 + int((costs[1:] < costs[0]).sum())
-        top = max(1, int(math.floor(0.1 * c)))
-
-        # --- novelty of the predictions -------------------------------------------------------
+        skill = _skill(model, zh, past, a, target, index[:, 0], cfg)
+        ranks = _action_ranks(model, latents, acts, window_starts(episodes, frames, h, f), cfg)
         novelty = None
         if vae_ok:
             particles = np.asarray(data.dataset.particles)
@@ -191,40 +160,115 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
             novelty = rollout_novelty(
                 model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap, chunked=_chunked
             )
-
-        # --- decoded strips ------------------------------------------------------------------
         files = {"json": EVAL_JSON, "markdown": EVAL_MD, "skill": SKILL_PNG}
         if decoder_ok:
-            for e in episodes[: cfg.strips]:
-                sel = np.array([[int(e), 0]])
-                zs, ps, as_, _ = gather_rollouts(latents, acts, sel, h, f, horizon)
-                p = model.rollout(zs, as_, ps)[0]
-                t = torch.as_tensor(np.arange(h + horizon) * f)
-                true_frames = np.stack([data.frame(int(e), int(k)) for k in t])
-                x = model.encoder.preprocess(true_frames).float()
-                shown = ((x * 0.5 + 0.5) * 255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
-                name = f"strip_ep{int(e):03d}.png"
-                save_strip(
-                    shown, model.decode(latents[int(e), t]).numpy(), model.decode(p).numpy(), out / name, history=h,
-                    title=f"held-out episode {int(e)}: open-loop rollout of {horizon} steps under the recorded actions",
-                )
-                files[f"strip_{int(e)}"] = name
+            files.update(_save_strips(model, data, latents, acts, episodes[: cfg.strips], horizon, out))
 
-    random_init = model.encoder_random_init
     report = EvalReport(
         run_dir=str(run_dir), data=str(data_path), out_dir=str(out), scene=mcfg.scene,
         encoder=f"{getattr(model.encoder, 'readout_name', mcfg.encoder.name)} ({mcfg.encoder_weights_source})",
-        encoder_random_init=random_init, episodes=int(len(episodes)), windows=int(len(index)), horizon=int(horizon),
-        mse_model=[float(v) for v in mse_model], mse_copy=[float(v) for v in mse_copy],
-        skill=[float(v) for v in skill], skill_ci=[[float(lo), float(hi)] for lo, hi in ci],
-        skill_1_moving_half=float(skill_moving), rank_candidates=int(c), rank_transitions=int(m),
-        rank_median=float(np.median(ranks)), rank_mean=float(ranks.mean()), top10_share=float((ranks <= top).mean()),
-        top10_chance=top / c, same_data_as_training=same_data, files=files, novelty=novelty,
+        encoder_random_init=model.encoder_random_init, episodes=int(len(episodes)), windows=int(len(index)),
+        horizon=int(horizon), **skill, **ranks, same_data_as_training=same_data, files=files, novelty=novelty,
     )
     report.targets = _targets(report)
     _write(report, out)
     _plot_skill(report, out / SKILL_PNG)
     return report
+
+
+def _check_data(data: "TrainingData", mcfg: "WorldModelConfig", run_dir: Path, horizon: int) -> tuple[int, bool]:
+    """Refuse a data set the model cannot be evaluated on; the rollout steps its episodes allow
+    (``horizon`` at most) and whether it is the model's training data."""
+    h, f = mcfg.history, mcfg.frameskip
+    if data.scene != mcfg.scene:
+        raise ValueError(f"data set {data.path} is from scene {data.scene!r}, but the model in {run_dir} was trained on {mcfg.scene!r}")
+    if int(data.actions.shape[-1]) != mcfg.action_dim:
+        raise ValueError(f"data set {data.path} has {data.actions.shape[-1]} numbers per action, the model {mcfg.action_dim}")
+    same_data = bool(mcfg.data_sha256) and data.sha256 == mcfg.data_sha256
+    if same_data:
+        log.warning("%s is the data set the model was trained on: these figures are not held-out", data.path)
+    frames = data.num_frames
+    horizon = min(horizon, max_rollout_steps(frames, h, f))
+    if horizon < 1:
+        raise ValueError(f"data set {data.path}: episodes of {frames} frames allow no rollout with history {h}, frameskip {f}")
+    return horizon, same_data
+
+
+def _skill(
+    model: "WorldModel", zh: torch.Tensor, past: torch.Tensor, a: torch.Tensor, target: torch.Tensor,
+    episode_of: np.ndarray, cfg: EvalConfig,
+) -> dict[str, Any]:
+    """The open-loop skill fields of :class:`EvalReport`: the K-step rollouts of the windows
+    against copying the last latent, with the bootstrap interval over episodes.
+
+    zh: (W, H, N, D) histories, past: (W, H-1, A) their actions, a: (W, K, A) the recorded
+    actions, target: (W, K, N, D) the latents they led to; episode_of: (W,) episode of each window.
+    """
+    pred = _chunked(lambda s: model.rollout(zh[s], a[s], past[s]).float(), len(zh))
+    err_model = (pred - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)  # (W, K)
+    err_copy = (zh[:, -1:] - target).pow(2).mean(dim=(2, 3)).numpy().astype(np.float64)
+    mse_model, mse_copy = err_model.mean(0), err_copy.mean(0)
+    skill = 1.0 - mse_model / np.maximum(mse_copy, 1e-30)
+    ci = _bootstrap_skill(err_model, err_copy, episode_of, cfg.bootstrap, cfg.seed)
+    moving = err_copy[:, 0] >= np.median(err_copy[:, 0])  # the half of the transitions that changed most
+    skill_moving = 1.0 - err_model[moving, 0].mean() / max(err_copy[moving, 0].mean(), 1e-30)
+    return {
+        "mse_model": [float(v) for v in mse_model], "mse_copy": [float(v) for v in mse_copy],
+        "skill": [float(v) for v in skill], "skill_ci": [[float(lo), float(hi)] for lo, hi in ci],
+        "skill_1_moving_half": float(skill_moving),
+    }
+
+
+def _action_ranks(model: "WorldModel", latents: torch.Tensor, acts: torch.Tensor, one: np.ndarray, cfg: EvalConfig) -> dict[str, Any]:
+    """The action-identifiability fields of :class:`EvalReport`: the rank of the recorded action
+    among ``cfg.candidates`` by the model's one-step cost, for at most ``cfg.transitions`` windows.
+
+    latents: (E, T, N, D); acts: (E, T-F, A) normalised model-step actions; one: (M, 2) the
+    (episode, start) of every one-step window.
+    """
+    h, f = model.config.history, model.config.frameskip
+    pick = np.unique(np.linspace(0, len(one) - 1, min(cfg.transitions, len(one))).round().astype(np.int64))
+    zt, pt, at, nxt = gather_rollouts(latents, acts, one[pick], h, f, 1)
+    pool = acts[one[:, 0], one[:, 1] + h - 1]  # (M, A): the action each one-step window takes
+    rng = np.random.default_rng(cfg.seed)
+    m, c = len(pick), min(cfg.candidates, len(one))
+    ranks = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        others = rng.choice(np.delete(np.arange(len(one)), pick[i]), size=c - 1, replace=len(one) - 1 < c - 1)
+        cand = torch.cat([at[i, :1], pool[torch.as_tensor(others)]])[:, None]  # (C, 1, A); 0 is the recorded one
+        z_c = zt[i : i + 1].expand(c, -1, -1, -1)
+        past_c = pt[i : i + 1].expand(c, -1, -1)
+        costs = (model.rollout(z_c, cand, past_c)[:, 0].float() - nxt[i, 0]).pow(2).mean(dim=(1, 2))
+        ranks[i] = 1 + int((costs[1:] < costs[0]).sum())
+    top = max(1, int(math.floor(0.1 * c)))
+    return {
+        "rank_candidates": int(c), "rank_transitions": int(m), "rank_median": float(np.median(ranks)),
+        "rank_mean": float(ranks.mean()), "top10_share": float((ranks <= top).mean()), "top10_chance": top / c,
+    }
+
+
+def _save_strips(
+    model: "WorldModel", data: "TrainingData", latents: torch.Tensor, acts: torch.Tensor, episodes: np.ndarray, horizon: int, out: Path
+) -> dict[str, str]:
+    """Draw each of ``episodes`` as a decoded strip (frames, decoded latents, decoded open-loop
+    prediction) into ``out``; returns the report's ``files`` entries of the strips."""
+    h, f = model.config.history, model.config.frameskip
+    files: dict[str, str] = {}
+    for e in episodes:
+        sel = np.array([[int(e), 0]])
+        zs, ps, as_, _ = gather_rollouts(latents, acts, sel, h, f, horizon)
+        p = model.rollout(zs, as_, ps)[0]
+        t = torch.as_tensor(np.arange(h + horizon) * f)
+        true_frames = np.stack([data.frame(int(e), int(k)) for k in t])
+        x = model.encoder.preprocess(true_frames).float()
+        shown = ((x * 0.5 + 0.5) * 255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+        name = f"strip_ep{int(e):03d}.png"
+        save_strip(
+            shown, model.decode(latents[int(e), t]).numpy(), model.decode(p).numpy(), out / name, history=h,
+            title=f"held-out episode {int(e)}: open-loop rollout of {horizon} steps under the recorded actions",
+        )
+        files[f"strip_{int(e)}"] = name
+    return files
 
 
 def _targets(r: EvalReport) -> dict[str, dict[str, Any]]:
