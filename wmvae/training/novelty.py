@@ -222,23 +222,7 @@ def novelty_report(
     roll_id = batched(lambda s: model.rollout(zh_k[s], a_k[s], past_k[s])[:, -1], len(long))
     roll_ood = batched(lambda s: model.rollout(zh_k[s], ood_k[s], past_k[s])[:, -1], len(long))
 
-    other_info: dict[str, Any]
-    if tc.novelty_other_data:
-        with open_training_data(tc.novelty_other_data) as other:
-            per_episode = max(1, math.ceil(k / other.num_episodes))
-            imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
-            other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
-        kinds = None
-    else:
-        # No second scene given: images no training frame looks like, made from validation frames.
-        e_of = split.val[val_sel // frames]
-        t_of = val_sel % frames
-        raw = np.stack([data.frame(int(e), int(t)) for e, t in zip(e_of, t_of)])
-        imgs, kinds = synthetic_other_scene(raw, model.encoder.grid, tc.seed)
-        other_info = {
-            "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
-            "other_scene_name": "synthetic",
-        }
+    imgs, kinds, other_info = _other_scene_images(model, tc, data, split.val[val_sel // frames], val_sel % frames)
     other_z = torch.cat([model.encode(imgs[i : i + EVAL_CHUNK]) for i in range(0, len(imgs), EVAL_CHUNK)])
     groups = {
         "validation": score(val_z[torch.as_tensor(val_sel, device=val_z.device)]),
@@ -248,8 +232,43 @@ def novelty_report(
         "rollout_id": score(roll_id),
         "rollout_ood": score(roll_ood),
     }
+    info = _report_info(model, tc, ood, horizon, other_info)
+    if kinds is not None:
+        info["other_scene_kinds"] = kinds
+    return write_report(run_dir, groups, info)
+
+
+def _other_scene_images(
+    model: "WorldModel", tc: "TrainConfig", data: "TrainingData", episodes: np.ndarray, times: np.ndarray
+) -> tuple[np.ndarray, list[str] | None, dict[str, Any]]:
+    """The images of the ``other_scene`` group (B, H, W, 3) uint8, the kind of each synthetic
+    one (None for a given data set) and the report's fields naming their source.
+
+    A given data set (``tc.novelty_other_data``) gives its first frames; else the validation
+    frames (``episodes``, ``times``) are made into images unlike any training frame."""
+    k = tc.novelty_samples
+    if tc.novelty_other_data:
+        with open_training_data(tc.novelty_other_data) as other:
+            per_episode = max(1, math.ceil(k / other.num_episodes))
+            imgs = np.concatenate([np.asarray(other.images[e])[:per_episode] for e in range(other.num_episodes)])[:k]
+            other_info = {"other_scene_source": f"data set {other.path} (scene {other.scene!r})", "other_scene_name": other.scene}
+        return imgs, None, other_info
+    # No second scene given: images no training frame looks like, made from validation frames.
+    raw = np.stack([data.frame(int(e), int(t)) for e, t in zip(episodes, times)])
+    imgs, kinds = synthetic_other_scene(raw, model.encoder.grid, tc.seed)
+    other_info = {
+        "other_scene_source": "synthetic: validation frames colour-inverted, shuffled on the patch grid, and uniform noise (a third each)",
+        "other_scene_name": "synthetic",
+    }
+    return imgs, kinds, other_info
+
+
+def _report_info(model: "WorldModel", tc: "TrainConfig", ood: torch.Tensor, horizon: int, other_info: dict[str, Any]) -> dict[str, Any]:
+    """What the report says besides the scores: the model, the out-of-distribution actions
+    ``ood`` (B, 1, A) normalised, and what each group holds."""
+    cfg = model.config
     ood_scene = model.denormalize_actions(ood).reshape(-1, cfg.frameskip, cfg.action_dim)
-    info: dict[str, Any] = {
+    return {
         "scene": cfg.scene,
         "novelty_train_mean": cfg.novelty_train_mean,
         "encoder": str(getattr(model.encoder, "readout_name", cfg.encoder.name)),
@@ -274,6 +293,3 @@ def novelty_report(
         "rollout_steps": horizon,
         **other_info,
     }
-    if kinds is not None:
-        info["other_scene_kinds"] = kinds
-    return write_report(run_dir, groups, info)
