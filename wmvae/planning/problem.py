@@ -100,6 +100,20 @@ class PlanProblem:
     its defaults). Stored as the planner's options dataclass."""
 
     def __post_init__(self) -> None:
+        self._check_settings()
+
+        from wmvae.planning.registry import parse_options  # the registry imports the planners, which import this
+
+        try:
+            self.options = parse_options(self.planner, self.options)
+        except ValueError as exc:
+            raise ValueError(f"PlanProblem.{exc}") from None
+
+        self._check_latents()
+        self._check_action_bounds()
+
+    def _check_settings(self) -> None:
+        """Check the counts and weights, stored as int and float."""
         for name in ("horizon", "samples", "topk", "iterations", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -128,13 +142,8 @@ class PlanProblem:
                 raise ValueError(f"PlanProblem.patience must be None or an integer >= 1, got {self.patience!r}")
             self.patience = int(self.patience)
 
-        from wmvae.planning.registry import parse_options  # the registry imports the planners, which import this
-
-        try:
-            self.options = parse_options(self.planner, self.options)
-        except ValueError as exc:
-            raise ValueError(f"PlanProblem.{exc}") from None
-
+    def _check_latents(self) -> None:
+        """Check z_start, z_goal and the warm start, stored as float32 tensors (z_start as (H, N, D))."""
         self.z_start = _as_float_tensor(self.z_start, "z_start")
         if self.z_start.ndim == 2:
             self.z_start = self.z_start[None]
@@ -155,6 +164,9 @@ class PlanProblem:
             if self.warm_start.ndim != 2:
                 raise ValueError(f"PlanProblem.warm_start must be (T', A), got shape {tuple(self.warm_start.shape)}")
             _check_finite(self.warm_start, "warm_start")
+
+    def _check_action_bounds(self) -> None:
+        """Check the action bound overrides, stored as flat float32 tensors; given together or not at all."""
         for name in ("action_low", "action_high"):
             value = getattr(self, name)
             if value is not None:
