@@ -194,25 +194,7 @@ def cached_latents(
                 return latents, CacheInfo(str(cache.path(key)), key, candidate, True, 0.0, meta.get("bf16_relative_error"))
             log.warning("latent cache entry %s has shape %s, not this data set's; re-encoding", cache.path(key), tuple(latents.shape))
 
-    rel_err: float | None = None
-    chosen = precision
-    device = torch.device(getattr(encoder, "device", "cpu"))
-    if precision in ("auto", "bfloat16"):
-        if not fast_bf16_available(device):
-            if precision == "bfloat16":
-                raise ValueError(f"encode_precision=bfloat16 needs native bf16 on {device} (AMX / AVX512-BF16 on a CPU); use float32 or auto")
-            chosen = "float32"
-        else:
-            first = np.asarray(images[0])
-            sample = first[: min(BF16_CHECK_FRAMES, first.shape[0])]
-            rel_err = bf16_relative_error(encoder, sample, batch_size)
-            ok = rel_err < BF16_TOLERANCE
-            if precision == "bfloat16" and not ok:
-                raise ValueError(
-                    f"bfloat16 latents differ from float32 by {rel_err:.2e} relative (> {BF16_TOLERANCE}); use float32"
-                )
-            chosen = "bfloat16" if ok else "float32"
-            log.info("bfloat16 encoding check: relative error %.2e (tolerance %.0e) -> %s", rel_err, BF16_TOLERANCE, chosen)
+    chosen, rel_err = _encode_precision(encoder, images, precision, batch_size)
     key = cache_key(data_sha256, name, sha, size, chosen)
     t0 = time.perf_counter()
     latents = encode_frames(encoder, images, batch_size=batch_size, precision=chosen, progress=progress)
@@ -232,3 +214,33 @@ def cached_latents(
     path = cache.save(key, latents, meta)
     log.info("encoded %d frames in %.1f s (%s) -> %s", latents.shape[0] * latents.shape[1], seconds, chosen, path)
     return latents, CacheInfo(str(path), key, chosen, False, seconds, rel_err)
+
+
+def _encode_precision(
+    encoder: torch.nn.Module, images: Sequence[np.ndarray] | np.ndarray, precision: str, batch_size: int
+) -> tuple[str, float | None]:
+    """The precision to encode ``images`` in for ``precision`` ('float32', 'bfloat16' or 'auto'),
+    and the relative error of the bfloat16 check on the first episode's frames (None if not run).
+
+    Raises ``ValueError`` when bfloat16 is asked for but the device lacks it or the check fails.
+    """
+    rel_err: float | None = None
+    chosen = precision
+    device = torch.device(getattr(encoder, "device", "cpu"))
+    if precision in ("auto", "bfloat16"):
+        if not fast_bf16_available(device):
+            if precision == "bfloat16":
+                raise ValueError(f"encode_precision=bfloat16 needs native bf16 on {device} (AMX / AVX512-BF16 on a CPU); use float32 or auto")
+            chosen = "float32"
+        else:
+            first = np.asarray(images[0])
+            sample = first[: min(BF16_CHECK_FRAMES, first.shape[0])]
+            rel_err = bf16_relative_error(encoder, sample, batch_size)
+            ok = rel_err < BF16_TOLERANCE
+            if precision == "bfloat16" and not ok:
+                raise ValueError(
+                    f"bfloat16 latents differ from float32 by {rel_err:.2e} relative (> {BF16_TOLERANCE}); use float32"
+                )
+            chosen = "bfloat16" if ok else "float32"
+            log.info("bfloat16 encoding check: relative error %.2e (tolerance %.0e) -> %s", rel_err, BF16_TOLERANCE, chosen)
+    return chosen, rel_err
