@@ -31,7 +31,7 @@ import numpy as np
 
 from sim_runner.goals import recorded_scene_config
 from sim_runner.scenes import Scene, make_scene
-from wmvae.data import DatasetError, DatasetSpec, open_dataset, write_data_set
+from wmvae.data import Dataset, DatasetError, DatasetSpec, open_dataset, write_data_set
 
 CHECK_EPISODES = 4
 """Recorded episodes whose every frame is re-rendered from its particles before writing."""
@@ -73,47 +73,9 @@ def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True
         config = recorded_scene_config(src)
         scene = make_scene(src.scene, config=config)
         try:
-            if not scene.renders_from_particles:
-                raise ValueError(
-                    f"{src.path}: the {src.scene} scene's view is not a function of its particles, so its mirror "
-                    "images cannot be rendered; only scenes with renders_from_particles (granular) can be mirrored"
-                )
-            e, t = src.num_episodes, src.num_frames
-            low, high = np.asarray(src.action_low, dtype=np.float64), np.asarray(src.action_high, dtype=np.float64)
-            x0 = float((low[0] + high[0]) / 2.0)
-            if not np.isclose(low[0], low[2]) or not np.isclose(high[0], high[2]):
-                raise ValueError(f"{src.path}: x_start and x_end have different bounds ({low}, {high}); cannot mirror")
-            scene.reset(int(src.seeds[0]))
-            check = min(CHECK_EPISODES, e)
-            errors = [rerender_error(scene, src.episode_images(i), src.particles[i]) for i in range(check)]
-            worst = max(errors)
-            if worst > RERENDER_TOLERANCE:
-                raise ValueError(
-                    f"{src.path}: re-rendering the recorded particles differs from the recorded frames by {worst:.1f} grey "
-                    f"levels on average (tolerance {RERENDER_TOLERANCE}): this scene config or simulator build does not "
-                    "reproduce the data set's views"
-                )
-            params: dict[str, Any] = dict(src.params)
-            params["augment"] = {
-                "kind": "mirror_x",
-                "about_x": x0,
-                "source": src.path.name,
-                "source_sha256": src.content_sha256(),
-                "source_episodes": e,
-                "rerender_mean_abs_error": [round(v, 4) for v in errors],
-            }
-            images0 = src.episode_images(0)
-            spec = DatasetSpec(
-                scene=src.scene,
-                episodes=2 * e,
-                frames=t,
-                image_size=tuple(images0.shape[1:3]),
-                num_particles=int(src.particles.shape[2]),
-                action_low=low.tolist(),
-                action_high=high.tolist(),
-                seeds=[int(s) for s in src.seeds] * 2,
-                params=params,
-            )
+            x0, errors = _check_mirrorable(src, scene)
+            spec = _mirror_spec(src, x0, errors)
+            e = src.num_episodes
 
             def episode(index: int) -> tuple:
                 source = index % e
@@ -128,6 +90,57 @@ def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True
             scene.close()
     finally:
         src.close()
+
+
+def _check_mirrorable(src: Dataset, scene: Scene) -> tuple[float, list[float]]:
+    """Refuse a data set whose mirror images ``scene`` cannot render; returns the mirror's x0 and
+    the re-rendering error of each of the first ``CHECK_EPISODES`` episodes."""
+    if not scene.renders_from_particles:
+        raise ValueError(
+            f"{src.path}: the {src.scene} scene's view is not a function of its particles, so its mirror "
+            "images cannot be rendered; only scenes with renders_from_particles (granular) can be mirrored"
+        )
+    low, high = np.asarray(src.action_low, dtype=np.float64), np.asarray(src.action_high, dtype=np.float64)
+    x0 = float((low[0] + high[0]) / 2.0)
+    if not np.isclose(low[0], low[2]) or not np.isclose(high[0], high[2]):
+        raise ValueError(f"{src.path}: x_start and x_end have different bounds ({low}, {high}); cannot mirror")
+    scene.reset(int(src.seeds[0]))
+    check = min(CHECK_EPISODES, src.num_episodes)
+    errors = [rerender_error(scene, src.episode_images(i), src.particles[i]) for i in range(check)]
+    worst = max(errors)
+    if worst > RERENDER_TOLERANCE:
+        raise ValueError(
+            f"{src.path}: re-rendering the recorded particles differs from the recorded frames by {worst:.1f} grey "
+            f"levels on average (tolerance {RERENDER_TOLERANCE}): this scene config or simulator build does not "
+            "reproduce the data set's views"
+        )
+    return x0, errors
+
+
+def _mirror_spec(src: Dataset, x0: float, errors: list[float]) -> DatasetSpec:
+    """The output's spec: twice the episodes of ``src``, its params naming the source (``augment``)."""
+    e = src.num_episodes
+    params: dict[str, Any] = dict(src.params)
+    params["augment"] = {
+        "kind": "mirror_x",
+        "about_x": x0,
+        "source": src.path.name,
+        "source_sha256": src.content_sha256(),
+        "source_episodes": e,
+        "rerender_mean_abs_error": [round(v, 4) for v in errors],
+    }
+    images0 = src.episode_images(0)
+    return DatasetSpec(
+        scene=src.scene,
+        episodes=2 * e,
+        frames=src.num_frames,
+        image_size=tuple(images0.shape[1:3]),
+        num_particles=int(src.particles.shape[2]),
+        action_low=np.asarray(src.action_low, dtype=np.float64).tolist(),
+        action_high=np.asarray(src.action_high, dtype=np.float64).tolist(),
+        seeds=[int(s) for s in src.seeds] * 2,
+        params=params,
+    )
 
 
 # ---------------------------------------------------------------- command line
