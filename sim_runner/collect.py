@@ -26,6 +26,7 @@ import json
 import multiprocessing
 import sys
 from dataclasses import asdict, dataclass, field
+from multiprocessing.pool import Pool
 from pathlib import Path
 from typing import Any
 
@@ -182,29 +183,10 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
         initargs=(cfg.scene, scene_params, task),
         maxtasksperchild=1 if fresh else None,
     )
-    written = 0
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
     try:
-        # Rounds: the episodes that diverged in one round are redrawn in the next, each in a
-        # task of its own (so a cloth redraw too runs first in a fresh process).
-        while items:
-            redraw = []
-            for ep in pool.imap_unordered(_work, items, chunksize=1):
-                if isinstance(ep, Diverged):
-                    if ep.attempt >= MAX_REDRAWS:
-                        raise SimulationDiverged(
-                            f"episode {ep.index} diverged in {ep.attempt + 1} draws in a row; last: {ep.reason}. "
-                            "The scene's physics settings (--param) are likely unstable"
-                        )
-                    print(f"warning: episode {ep.index}: {ep.reason}; redrawing it", file=sys.stderr)
-                    redraw.append((ep.index, ep.attempt + 1))
-                    continue
-                writer.write_episode(ep.index, ep.images, ep.actions, ep.particles, seed=ep.seed)
-                written += 1
-                bar.update(1)
-                if stop_after is not None and written >= stop_after and writer.pending:
-                    return None
-            items = redraw
+        if not _write_episodes(pool, items, writer, bar, stop_after):
+            return None
         pool.close()
         return writer.finalize()
     finally:
@@ -213,6 +195,36 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
         pool.join()
         writer.close()
 
+
+
+def _write_episodes(pool: Pool, items: list[tuple[int, int]], writer: DatasetWriter, bar: Any, stop_after: int | None) -> bool:
+    """Record ``items`` (episode index, attempt) in ``pool`` and write each episode as it comes;
+    False when ``stop_after`` new episodes were written with some still pending.
+
+    Raises :class:`SimulationDiverged` when an episode diverges ``MAX_REDRAWS`` + 1 times in a row.
+    """
+    written = 0
+    # Rounds: the episodes that diverged in one round are redrawn in the next, each in a
+    # task of its own (so a cloth redraw too runs first in a fresh process).
+    while items:
+        redraw = []
+        for ep in pool.imap_unordered(_work, items, chunksize=1):
+            if isinstance(ep, Diverged):
+                if ep.attempt >= MAX_REDRAWS:
+                    raise SimulationDiverged(
+                        f"episode {ep.index} diverged in {ep.attempt + 1} draws in a row; last: {ep.reason}. "
+                        "The scene's physics settings (--param) are likely unstable"
+                    )
+                print(f"warning: episode {ep.index}: {ep.reason}; redrawing it", file=sys.stderr)
+                redraw.append((ep.index, ep.attempt + 1))
+                continue
+            writer.write_episode(ep.index, ep.images, ep.actions, ep.particles, seed=ep.seed)
+            written += 1
+            bar.update(1)
+            if stop_after is not None and written >= stop_after and writer.pending:
+                return False
+        items = redraw
+    return True
 
 # ---------------------------------------------------------------- command line
 def _param(text: str) -> tuple[str, Any]:
