@@ -7,10 +7,9 @@ from wmvae.data.dataset import (
     DatasetError,
     DatasetMismatchError,
     DatasetSpec,
-    DatasetWriter,
     open_dataset,
-    write_data_set,
 )
+from wmvae.data.writer import DatasetWriter, write_data_set
 
 __all__ = [
     "ACTION_DIM",

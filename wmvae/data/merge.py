@@ -20,7 +20,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
-from wmvae.data.dataset import Dataset, DatasetSpec, open_dataset, write_data_set
+from wmvae.data.dataset import Dataset, DatasetSpec, open_dataset
+from wmvae.data.writer import write_data_set
 
 SHARED_PARAMS = ("scene_config",)
 """Collection parameters that must be equal across the sources (the rest is kept per source)."""
