@@ -17,7 +17,7 @@ import numpy as np
 from wmvae.data import Dataset
 
 from sim_runner.metrics import chamfer_distance
-from sim_runner.scenes.base import Goal
+from sim_runner.scenes.config import Goal
 
 START_TOLERANCE_M = 1e-3
 """Largest |reset particle - recorded frame-0 particle| accepted, metres (a particle's

@@ -35,7 +35,7 @@ from gymnasium import spaces
 
 from sim_runner.metrics import chamfer_distance
 from sim_runner.scenes import SCENES, make_scene
-from sim_runner.scenes.base import FLUNG_ABOVE_M, SUNK_BELOW_M, Goal
+from sim_runner.scenes.config import FLUNG_ABOVE_M, SUNK_BELOW_M, Goal
 
 ENV_IDS = {"granular": "wmvae/Granular-v0", "rope": "wmvae/Rope-v0", "cloth": "wmvae/Cloth-v0"}
 MAX_EPISODE_STEPS = 20

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_runner.scenes.base import Scene, Workspace
+from sim_runner.scenes.base import Scene
+from sim_runner.scenes.config import Workspace
 
 
 @dataclass

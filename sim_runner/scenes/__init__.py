@@ -9,7 +9,8 @@ from __future__ import annotations
 from typing import Any
 
 from sim_runner.scenes.cloth import ClothConfig, ClothScene
-from sim_runner.scenes.base import CameraConfig, Goal, RigidScene, Scene, SceneConfig, SimulationDiverged, Workspace, check_action
+from sim_runner.scenes.base import RigidScene, Scene
+from sim_runner.scenes.config import CameraConfig, Goal, SceneConfig, SimulationDiverged, Workspace, check_action
 from sim_runner.scenes.granular import GranularConfig, GranularScene
 from sim_runner.scenes.rope import RopeConfig, RopeScene
 

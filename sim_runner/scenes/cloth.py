@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 import pybullet
 
-from sim_runner.scenes.base import CameraConfig, Goal, Scene, SceneConfig, Workspace
+from sim_runner.scenes.base import Scene
+from sim_runner.scenes.config import CameraConfig, Goal, SceneConfig, Workspace
 
 
 @dataclass

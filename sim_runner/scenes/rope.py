@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet
 
-from sim_runner.scenes.base import CameraConfig, Goal, RigidScene, SceneConfig, Workspace
+from sim_runner.scenes.base import RigidScene
+from sim_runner.scenes.config import CameraConfig, Goal, SceneConfig, Workspace
 
 
 @dataclass

@@ -116,7 +116,7 @@ def test_a_scene_that_always_diverges_stops_the_cli_with_a_clear_error(tmp_path)
 
 
 def test_divergence_names_what_left_the_scene():
-    from sim_runner.scenes.base import divergence
+    from sim_runner.scenes.config import divergence
 
     ok = np.zeros((4, 3))
     assert divergence(ok, 0.6) is None
