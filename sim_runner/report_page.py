@@ -283,7 +283,7 @@ def write_page(bench: str | Path, runs: list[str | Path] = (), out: str | Path |
     body = [
         f"<h1>WM-VAE benchmark: {html.escape(', '.join(summary.get('scenes', [])))}</h1>",
         f'<p class="note">Encoder weights: {note}.'
-        + (f" <b>RANDOM-INIT encoder, not a pretrained DINOv2</b> ({html.escape(', '.join(random_init))})." if random_init else "")
+        + (f" <b>RANDOM-INIT encoder, not pretrained weights</b> ({html.escape(', '.join(random_init))})." if random_init else "")
         + "</p>",
         markdown_to_html(table_path.read_text()),
         "<h2>Paired statistics</h2>",

@@ -106,7 +106,7 @@ def encoder_note(encoders: dict[str, str]) -> str:
         groups.setdefault(label, []).append(scene)
     parts = "; ".join(f"{', '.join(scenes)}: {label}" for label, scenes in groups.items()) or "unknown"
     if any("RANDOM-INIT" in label for label in encoders.values()):
-        return f"RANDOM-INIT encoder, not a pretrained DINOv2 ({parts})"
+        return f"RANDOM-INIT encoder, not pretrained weights ({parts})"
     return f"encoder {parts}"
 
 
