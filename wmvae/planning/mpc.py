@@ -173,6 +173,7 @@ class MPCController:
         plan_many = getattr(planner, "plan", None)
         self._plan: PlanFn = (lambda problem: plan_many([problem])[0]) if callable(plan_many) else planner
         self.execute = execute
+        # No budget, and each problem brings its own horizon (act passes it to every turn).
         self.schedule = RecedingHorizon(horizon=1, execute=execute)
         self.warm_start: np.ndarray | None = None
         """(T, A) normalised warm start of the next plan, or None before the first plan."""
