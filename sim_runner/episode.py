@@ -38,8 +38,8 @@ import numpy as np
 
 from client import PlannerClient
 from client.results import PlanResult
-from wmvae.data import ACTION_DIM
 from sim_runner.episode_spec import CD_UNITS_PER_METRE, EpisodeSpec, start_goal_seeds
+from wmvae.data import ACTION_DIM
 from wmvae.planning.mpc import Turn
 
 if TYPE_CHECKING:

@@ -8,7 +8,8 @@ import torch
 
 from wmvae import cli
 from wmvae.config import tiny_config
-from wmvae.evaluation import EvalConfig, _bootstrap_skill, evaluate
+from wmvae.evaluation import EvalConfig, evaluate
+from wmvae.evaluation.heldout import _bootstrap_skill
 from wmvae.models.predictor import InferencePredictor
 from wmvae.training import TrainConfig, train
 

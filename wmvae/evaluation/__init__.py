@@ -20,7 +20,6 @@ Outputs in OUT (default RUN_DIR/eval-<data stem>/): ``eval.json``, ``eval.md``,
 ``skill.png`` and ``strip_epNNN.png``.
 """
 
-from wmvae.evaluation import heldout
 from wmvae.evaluation.heldout import (
     EVAL_JSON,
     EVAL_MD,
@@ -44,6 +43,3 @@ __all__ = [
     "evaluate",
     "summary_lines",
 ]
-
-# Not public, but the tests check the bootstrap interval on its own.
-_bootstrap_skill = heldout._bootstrap_skill
