@@ -162,6 +162,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+    parser.add_argument(
+        "--record-data", type=Path, default=None, metavar="FILE.h5",
+        help="also write the MPC episodes as a training data set (on-policy data; one scene; frames = budget x frameskip + 1; "
+        "see sim_runner.bench_record)",
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -186,6 +193,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         seed=args.seed, clients=args.clients, settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
         gif=args.gif, video=args.video, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
         goals=args.goals, goal_data=tuple(args.goal_data), goal_steps=args.goal_steps, baselines=args.baselines,
+        record_data=args.record_data,
     )
 
 

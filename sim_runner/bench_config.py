@@ -46,6 +46,8 @@ class BenchConfig:
     """Episode goals: K, the goal is frame K of the held-out episode."""
     baselines: bool = True
     """Also run the planner-free baselines on the same start/goal pairs."""
+    record_data: Path | None = None
+    """Also write the MPC episodes as a training data set here (:mod:`sim_runner.bench_record`)."""
     _goal_sources: dict[str, GoalSource] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def goal_sources(self) -> dict[str, GoalSource]:

@@ -17,6 +17,7 @@ from client import PlannerClient, RetryPolicy
 from client.results import ModelInfo
 from sim_runner.baselines import BaselineSpec, run_baseline
 from sim_runner.bench_config import BenchConfig, env_actions_per_episode
+from sim_runner.bench_record import check_record_data, write_recorded_data
 from sim_runner.bench_report import BenchReport, write_report
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results
 from sim_runner.episode import run_episode
@@ -27,11 +28,13 @@ log = logging.getLogger("sim_runner.bench")
 
 
 def _isolated_episode(
-    url: str, client_kwargs: dict, spec: EpisodeSpec, out: str, figures: bool, gif: bool, video: bool, label: str
+    url: str, client_kwargs: dict, spec: EpisodeSpec, out: str, figures: bool, gif: bool, video: bool, label: str, record_data: bool
 ) -> dict:
     """Run one episode in this (fresh) process: for scenes that replay exactly only there."""
     with client.connect(url, **client_kwargs) as planner:
-        return run_episode(planner, spec, out_dir=Path(out), figures=figures, gif=gif, video=video, encoder_label=label).to_dict()
+        return run_episode(
+            planner, spec, out_dir=Path(out), figures=figures, gif=gif, video=video, encoder_label=label, record_data=record_data,
+        ).to_dict()
 
 
 def _isolated_baseline(spec: BaselineSpec) -> dict:
@@ -101,6 +104,7 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
     t_start = time.perf_counter()
     # Goal data are checked before the server is contacted: a bad file needs no server to be told.
     cfg.goal_sources()
+    check_record_data(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     retry = RetryPolicy(max_attempts=max(1, cfg.retries))
     client_kwargs = {"timeout_s": cfg.timeout_s, "retry": retry}
@@ -125,6 +129,9 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
         t_run = time.perf_counter()
         failed = _run_episodes(cfg, planner, todo, writer, encoders, client_kwargs)
         run_wall = time.perf_counter() - t_run
+        if cfg.record_data is not None and not failed:
+            info = models.get(cfg.scenes[0])
+            write_recorded_data(cfg, model={"name": info.name, "checkpoint": Path(info.checkpoint).name, "encoder_weights": info.encoder_weights} if info else {})
 
         report = write_report(
             cfg, encoders, {k: v for k, v in models.items()}, run_wall_s=run_wall, ran=len(todo) - failed, failed=failed, skipped=skipped,
@@ -172,8 +179,13 @@ def _episode_record(cfg: BenchConfig, planner: PlannerClient, spec: EpisodeSpec,
     if _needs_fresh_process(spec.scene):
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-            return pool.submit(_isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out), cfg.figures, cfg.gif, cfg.video, label).result()
-    return run_episode(planner, spec, out_dir=cfg.out, figures=cfg.figures, gif=cfg.gif, video=cfg.video, encoder_label=label).to_dict()
+            return pool.submit(
+                _isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out), cfg.figures, cfg.gif, cfg.video, label, cfg.record_data is not None,
+            ).result()
+    return run_episode(
+        planner, spec, out_dir=cfg.out, figures=cfg.figures, gif=cfg.gif, video=cfg.video, encoder_label=label,
+        record_data=cfg.record_data is not None,
+    ).to_dict()
 
 
 def _run_episodes(

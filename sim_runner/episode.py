@@ -242,12 +242,14 @@ def run_episode(
     video: bool = False,
     encoder_label: str = "",
     scene: Any = None,
+    record_data: bool = False,
 ) -> EpisodeResult:
     """Run one MPC episode of ``spec`` against ``planner``; save its record and figures in ``out_dir``.
 
     ``scene`` may be an already built scene of ``spec.scene`` (it is reset, not closed).
     Figures need one extra ``rollout`` call per plan (decoded predictions of the executed
-    actions from the observation that plan started from).
+    actions from the observation that plan started from). ``record_data`` also saves the
+    episode as training data, ``episodes/SCENE/wW/epNNN.npz`` (see :mod:`sim_runner.bench_record`).
     """
     timings = EpisodeTimings()
     t_start = time.perf_counter()
@@ -257,7 +259,10 @@ def run_episode(
         t0 = time.perf_counter()
         start = start_and_goal(spec, scene)
         timings.setup_s = time.perf_counter() - t0
-        trace = _Trace(frames=[start.observation], goal_image=start.goal.image, goal_particles=np.asarray(start.goal.particles))
+        trace = _Trace(
+            frames=[start.observation], goal_image=start.goal.image, goal_particles=np.asarray(start.goal.particles),
+            env_frames=[start.observation], env_particles=[np.asarray(start.particles, dtype=np.float32)],
+        )
         schedule = spec.settings.schedule()
         while not schedule.done:
             turn = schedule.turn()
@@ -283,6 +288,8 @@ def run_episode(
             encoder=encoder_label,
             clipped_actions=trace.clipped,
         )
+        if out_dir is not None and record_data:
+            _save_data(result, trace, Path(out_dir))
         if out_dir is not None:
             t2 = time.perf_counter()
             _save(planner, result, trace.frames, trace.plan_starts, start.goal.image, Path(out_dir), figures=figures, gif=gif, model=result.model, video=video)
@@ -311,6 +318,10 @@ class _Trace:
     novelty: list[float] = field(default_factory=list)
     plans: list[PlanRecord] = field(default_factory=list)
     clipped: int = 0
+    env_frames: list[np.ndarray] = field(default_factory=list)
+    """The observation before the first action, then after every environment action."""
+    env_particles: list[np.ndarray] = field(default_factory=list)
+    """(P, 3) particles of every ``env_frames`` entry."""
 
 
 def _plan_turn(planner: PlannerClient, spec: EpisodeSpec, turn: Turn, trace: _Trace, timings: EpisodeTimings) -> PlanResult:
@@ -342,6 +353,8 @@ def _execute(scene: Any, plan: PlanResult, k: int, trace: _Trace, timings: Episo
             timings.sim_s += time.perf_counter() - t1
             trace.clipped += int(bool(info.get("clipped", False)))
             trace.executed.append(np.asarray(info.get("action", action), dtype=np.float32))
+            trace.env_frames.append(obs)
+            trace.env_particles.append(np.asarray(info["particles"], dtype=np.float32))
         trace.cds.append(_chamfer(info["particles"], trace.goal_particles))
         trace.frames.append(obs)
         trace.novelty.append(float(plan.novelty[i]) if i < len(plan.novelty) else float("nan"))
@@ -362,6 +375,24 @@ def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1))
     tmp.replace(path)
+
+
+def _save_data(result: EpisodeResult, trace: _Trace, out_dir: Path) -> None:
+    """The episode as a data set's episode (images (T, H, W, 3) uint8, actions (T - 1, 4),
+    particles (T, P, 3), the reset seed), one frame per environment action."""
+    rel = (Path("episodes") / episode_stem(result.spec)).with_suffix(".npz")
+    path = out_dir / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(
+        tmp,
+        images=np.stack(trace.env_frames).astype(np.uint8),
+        actions=np.stack(trace.executed).astype(np.float32),
+        particles=np.stack(trace.env_particles).astype(np.float32),
+        reset_seed=np.int64(result.reset_seed),
+    )
+    tmp.replace(path)
+    result.files["data"] = str(rel)
 
 
 def _save(

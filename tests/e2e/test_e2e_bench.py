@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from wmvae.cli import main
@@ -71,6 +72,37 @@ def test_bench_on_reachable_goals_from_held_out_episodes(live_server, tmp_path: 
     assert main(args + ["--no-baselines"]) == 0
     printed = capsys.readouterr().out
     assert "0 episodes run, 1 reused" in printed and "baseline episodes" not in printed and "(oracle)" not in printed
+
+
+def test_bench_records_its_episodes_as_a_data_set_that_merges_with_the_collection(live_server, tmp_path: Path, capsys):
+    from sim_runner.collect import CollectConfig, collect
+    from wmvae.data import open_dataset
+
+    data = tmp_path / "train.h5"
+    fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
+    collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
+    out, recorded = tmp_path / "bench", tmp_path / "onpolicy.h5"
+    settings = [a if a != "1" or TINY[i - 1] != "--budget" else "2" for i, a in enumerate(TINY)]
+    args = ["bench", "--server", live_server["http"], "--scenes", "granular", "--weights", "0", "--episodes", "2", "--out", str(out),
+            "--no-figures", "--no-baselines", "--goals", "episode", "--goal-data", str(data), "--goal-steps", "1", *settings]
+    assert main(args + ["--record-data", str(recorded)]) == 0
+    records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    with open_dataset(recorded) as ds, open_dataset(data) as source:
+        assert (ds.num_episodes, ds.num_frames, ds.image_shape) == (2, 3, source.image_shape)
+        assert ds.params["policy"]["kind"] == "mpc" and ds.params["scene_config"] == source.params["scene_config"]
+        assert [int(s) for s in ds.seeds] == [int(s) for s in source.seeds]  # the starts are the collection's
+        by_episode = {r["episode"]: r for r in records}
+        for e in range(2):
+            assert np.allclose(ds.actions[e], by_episode[e]["actions"], atol=1e-6)
+            assert ds.frame(e, 0).tobytes() == source.frame(e, 0).tobytes()  # the re-simulated start is the recorded one
+    assert main(["data", "merge", str(data), str(recorded), "--out", str(tmp_path / "merged.h5")]) == 0
+    with open_dataset(tmp_path / "merged.h5") as merged:
+        assert merged.num_episodes == 4
+
+    # The file is written once: an existing path is refused before any planning.
+    capsys.readouterr()
+    assert main(args + ["--record-data", str(recorded)]) == 2
+    assert f"--record-data {recorded} exists" in capsys.readouterr().err
 
 
 def test_unreachable_server_is_a_clear_error(tmp_path: Path, capsys):
