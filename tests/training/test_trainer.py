@@ -266,3 +266,47 @@ def test_the_vae_can_also_learn_the_models_own_predictions(tmp_path, tiny_h5, mo
     assert result.config.novelty_train_mean > 0
     vae = [r for r in _records(tmp_path / "run") if r["stage"] == "vae"]
     assert vae and vae[0]["samples_per_second"] > 0
+
+
+def test_init_from_starts_from_the_source_run_and_keeps_its_action_normalisation(first_run, tmp_path, make_dataset):
+    from wmvae.training.finetune import init_from_run
+
+    source = load_checkpoint(first_run[0])
+    fresh = WorldModel.build(tiny_config(source.config.scene), encoder=source.encoder)
+    init_from_run(fresh, first_run[0])
+    for part in ("transition", "vae", "decoder"):
+        for name, tensor in getattr(source, part).state_dict().items():
+            torch.testing.assert_close(getattr(fresh, part).state_dict()[name], tensor, msg=f"{part}.{name}")
+    torch.testing.assert_close(fresh.action_std, source.action_std)
+
+    # A fine-tuning run on new data keeps the source's action statistics (new ones would move
+    # every action the action encoder learned) and records where it started.
+    new_data = make_dataset(tmp_path / "more.h5", seed=5)
+    cfg = _quick(tmp_path)
+    cfg.epochs = cfg.vae_epochs = cfg.decoder_epochs = 1
+    cfg.init_from = str(first_run[0])
+    result = train(new_data, tmp_path / "tuned", tiny_config(), cfg)
+    tuned = load_checkpoint(result.run_dir)
+    torch.testing.assert_close(tuned.action_mean, source.action_mean)
+    info = json.loads((result.run_dir / "training" / "run.json").read_text())
+    assert info["train"]["init_from"] == str(first_run[0])
+
+    # Resuming it from another run is refused.
+    cfg.init_from = str(tmp_path / "tuned")
+    with pytest.raises(ValueError, match="init_from was"):
+        train(new_data, tmp_path / "tuned", tiny_config(), cfg)
+
+
+def test_init_from_a_run_that_does_not_fit_is_a_clear_error(first_run, tmp_path, other_scene_h5, tiny_h5):
+    cfg = _quick(tmp_path)
+    cfg.epochs = cfg.vae_epochs = cfg.decoder_epochs = 1
+    cfg.init_from = str(first_run[0])
+    deeper = tiny_config()
+    deeper.predictor.depth = 3
+    with pytest.raises(ValueError, match=r"--init-from .*predictor.depth: 2 -> 3"):
+        train(tiny_h5, tmp_path / "deeper", deeper, cfg)
+    with pytest.raises(ValueError, match=r"--init-from .* is a 'test' model; this data set is 'other'"):
+        train(other_scene_h5, tmp_path / "other", tiny_config(), cfg)
+    cfg.init_from = str(tmp_path / "absent")
+    with pytest.raises(ValueError, match=r"--init-from .*absent.*does not exist"):
+        train(tiny_h5, tmp_path / "absent-run", tiny_config(), cfg)

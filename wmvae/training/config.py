@@ -82,6 +82,12 @@ class TrainConfig:
     encode_batch_size: int = doc("images per encoder call when the latent cache is built", 32)
     device: str = doc("torch device to train on: cpu, cuda, cuda:N, or auto (cuda when available)", "auto")
     val_rollouts: int = doc("validation windows of the open-loop rollout metric (evenly spaced)", 128)
+    init_from: str = doc(
+        "a trained run directory whose transition model, VAE and decoder start this run (fine-tuning, e.g. on data "
+        "with the planner's own episodes added); same architecture and encoder weights; its action normalisation "
+        "is kept (empty: a fresh initialisation)",
+        "",
+    )
     cache_dir: str = doc("latent cache directory (empty: $WMVAE_CACHE, else ~/.cache/wmvae/latents)", "")
     threads: int = doc("torch intra-op threads (0: torch's default)", 0)
     progress: bool = doc("show tqdm progress bars", True)

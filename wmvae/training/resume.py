@@ -33,8 +33,8 @@ DERIVED_FIELDS = (
     "novelty_train_mean",
     "data_sha256",
 )
-# Changing these on resume would change the split, and with it the action statistics.
-RESUME_FIXED_TRAIN_FIELDS = ("seed", "val_fraction")
+# Changing these on resume would change the split or the initial weights, and with them the action statistics.
+RESUME_FIXED_TRAIN_FIELDS = ("seed", "val_fraction", "init_from")
 
 
 def architecture(config: WorldModelConfig) -> dict[str, Any]:

@@ -45,6 +45,7 @@ from wmvae.training.config import TrainConfig
 from wmvae.training.data import TrainingData, open_training_data
 from wmvae.training.fit import TrainingRun
 from wmvae.training.report import CURVES_FILE, STRIP_FILE, finite_or_none, plot_curves, save_strip
+from wmvae.training.finetune import init_from_run
 from wmvae.training.resume import architecture, check_resume
 from wmvae.training.stages import Targets, train_decoder, train_transition, train_vae
 from wmvae.training.state import write_run_info
@@ -186,8 +187,11 @@ def _prepare(
             f"(at most {fit} model steps fit after {config.history} history frames)"
         )
     split = split_episodes(data.num_episodes, tc.val_fraction, tc.seed, groups=data.episode_groups)
-    mean, std = action_stats(data.actions, split.train, config.frameskip)
-    model.set_action_stats(mean.to(device), std.to(device))
+    if tc.init_from:
+        init_from_run(model, tc.init_from)  # its weights and its action statistics
+    else:
+        mean, std = action_stats(data.actions, split.train, config.frameskip)
+        model.set_action_stats(mean.to(device), std.to(device))
     if data.action_low is not None and data.action_high is not None:
         model.set_action_bounds(list(data.action_low), list(data.action_high))
     config.data_sha256 = data.sha256
