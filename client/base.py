@@ -85,6 +85,8 @@ class PlanSettings:
     """'cem', 'icem', 'mppi' or 'gd' (None: the server's default, cem)."""
     planner_options: Mapping[str, float] | None = None
     """The planner's own settings by name, e.g. ``{"noise_beta": 2.0}`` for icem."""
+    novelty_scale: str | None = None
+    """How ``novelty_weight`` is read: 'raw' (eq. 4), 'train_mean' or 'calibrated' (None: the server's, raw)."""
 
     def numeric_options(self) -> dict[str, int | float]:
         """The numeric options that are set, typed as the wire wants them."""
@@ -135,14 +137,17 @@ class PlannerClient(abc.ABC):
         warm_start: np.ndarray | None = None,
         planner: str | None = None,
         planner_options: Mapping[str, float] | None = None,
+        novelty_scale: str | None = None,
         timeout_s: float | None = None,
     ) -> PlanResult:
         """Plan from ``observation`` to ``goal`` with the eq. 4 cost (weight ``novelty_weight``).
 
         ``warm_start`` (T', 4) scene units seeds the sampling mean (e.g. the previous plan's
         unexecuted remainder); the server pads or truncates it to the horizon. ``planner``
-        ('cem', 'icem', 'mppi', 'gd') and its ``planner_options`` are checked by the server. Settings left
-        None take the server's defaults.
+        ('cem', 'icem', 'mppi', 'gd') and its ``planner_options`` are checked by the server.
+        ``novelty_scale`` says how ``novelty_weight`` is read: 'raw' (the paper's eq. 4),
+        'train_mean' or 'calibrated' (one w for every scene; see ``wmvae.planning.NOVELTY_SCALES``).
+        Settings left None take the server's defaults.
         """
         if warm_start is not None:
             warm_start = check_actions(warm_start, "warm_start")
@@ -150,7 +155,8 @@ class PlannerClient(abc.ABC):
         if planner_options:
             options = {str(k): float(v) for k, v in planner_options.items()}
         settings = PlanSettings(
-            model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start, planner or None, options
+            model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start, planner or None, options,
+            novelty_scale or None,
         )
         return self._plan(observation, goal, settings, timeout_s)
 

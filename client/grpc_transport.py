@@ -93,6 +93,7 @@ class GrpcPlannerClient(PlannerClient):
             req.warm_start.CopyFrom(_tensor_pb(settings.warm_start))
         req.planner = settings.planner or ""
         req.planner_options.update(settings.planner_options or {})
+        req.novelty_scale = settings.novelty_scale or ""
         resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
         actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
         return PlanResult(

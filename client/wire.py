@@ -56,7 +56,7 @@ def plan_request_json(observation: np.ndarray, goal: np.ndarray, settings: PlanS
     _optional(body, **settings.numeric_options(), deadline_s=deadline_s)
     if settings.warm_start is not None:
         body["warm_start"] = settings.warm_start.astype(float).tolist()
-    _optional(body, planner=settings.planner, planner_options=settings.planner_options)
+    _optional(body, planner=settings.planner, planner_options=settings.planner_options, novelty_scale=settings.novelty_scale)
     return body
 
 

@@ -89,7 +89,7 @@ def plan_input(req: pb.PlanRequest, received_at: float) -> PlanInput:
         iterations=_optional(req, "iterations"), novelty_weight=_optional(req, "novelty_weight"),
         seed=_optional(req, "seed"), warm_start=_matrix(req, "warm_start", required=False),
         planner=req.planner or None, planner_options=dict(req.planner_options) or None,
-        deadline_s=_optional(req, "deadline_s"), received_at=received_at,
+        novelty_scale=req.novelty_scale or None, deadline_s=_optional(req, "deadline_s"), received_at=received_at,
     )
 
 

@@ -60,7 +60,7 @@ def plan_problem(model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goa
     return PlanProblem(
         z_start=history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
         topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
-        warm_start=warm, planner=inp.planner, options=inp.planner_options,
+        warm_start=warm, planner=inp.planner, options=inp.planner_options, novelty_scale=inp.novelty_scale or "raw",
     )
 
 

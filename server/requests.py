@@ -51,6 +51,8 @@ class PlanInput:
     """A name of :data:`wmvae.planning.PLANNERS` (None: 'cem')."""
     planner_options: Mapping[str, Any] | None = None
     """That planner's own settings by name (None: its defaults)."""
+    novelty_scale: str | None = None
+    """How ``novelty_weight`` is read: one of :data:`wmvae.planning.NOVELTY_SCALES` (None: 'raw')."""
     deadline_s: float | None = None
     received_at: float = field(default_factory=time.perf_counter)
     """perf_counter() when the request arrived (timings and deadlines count from here)."""

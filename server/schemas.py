@@ -88,6 +88,10 @@ class PlanRequest(_Strict):
     planner_options: dict[str, float] | None = Field(
         None, description=f"the planner's own settings by name (default: its defaults): {req.PLANNER_OPTIONS_DOC}"
     )
+    novelty_scale: str | None = Field(
+        None, description="how novelty_weight is read: raw (default, eq. 4), train_mean (in units of the model's mean "
+        "training novelty) or calibrated (w x the start's goal cost per step of typical novelty: one w for every scene)",
+    )
     deadline_s: float | None = Field(None, description="seconds the caller will wait")
 
     def to_input(self, received_at: float) -> req.PlanInput:
@@ -102,7 +106,7 @@ class PlanRequest(_Strict):
             model=self.model, start=start, goal=goal, horizon=self.horizon, samples=self.samples, topk=self.topk,
             iterations=self.iterations, novelty_weight=self.novelty_weight, seed=self.seed,
             warm_start=_matrix(self.warm_start, "warm_start"), planner=self.planner, planner_options=self.planner_options,
-            deadline_s=self.deadline_s, received_at=received_at,
+            novelty_scale=self.novelty_scale, deadline_s=self.deadline_s, received_at=received_at,
         )
 
 

@@ -28,7 +28,7 @@ from server.requests import (
     PlanInput,
 )
 from server.settings import EngineSettings, Limits
-from wmvae.planning import parse_options, planner_spec
+from wmvae.planning import NOVELTY_SCALES, parse_options, planner_spec
 from wmvae.planning.sampling import OptionError
 from wmvae.world_model import WorldModel
 
@@ -55,6 +55,11 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
     w = DEFAULT_NOVELTY_WEIGHT if inp.novelty_weight is None else inp.novelty_weight
     if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
         raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
+    novelty_scale = inp.novelty_scale or NOVELTY_SCALES[0]
+    if novelty_scale not in NOVELTY_SCALES:
+        raise InvalidArgument("novelty_scale", f"must be one of {', '.join(NOVELTY_SCALES)}, got {inp.novelty_scale!r}")
+    if novelty_scale != "raw" and w > 0 and not model.novelty_train_mean > 0:
+        raise InvalidArgument("novelty_scale", f"{novelty_scale!r} needs the model's novelty_train_mean > 0 (a trained VAE); this model has {model.novelty_train_mean!r}")
     planner = inp.planner or DEFAULT_PLANNER
     try:
         planner_spec(planner)
@@ -74,7 +79,7 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
     return PlanInput(
         model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
         novelty_weight=float(w), seed=seed, warm_start=warm, planner=planner, planner_options=options,
-        deadline_s=inp.deadline_s, received_at=inp.received_at,
+        novelty_scale=novelty_scale, deadline_s=inp.deadline_s, received_at=inp.received_at,
     )
 
 

@@ -68,6 +68,7 @@ from sim_runner.bench_report import (
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results, strict_json
 from sim_runner.bench_run import check_models, run_baselines, run_bench
 from sim_runner.episode_spec import GOAL_MODES, PlannerSettings
+from wmvae.planning.problem import NOVELTY_SCALES
 from wmvae.planning.registry import PLANNERS, parse_options
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -131,6 +132,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="an option of the planner, e.g. noise_beta=2 for icem; repeatable",
     )
     add_settings_arguments(parser, d)
+    parser.add_argument(
+        "--novelty-scale", choices=NOVELTY_SCALES, default=d.novelty_scale,
+        help="how the server reads each w: raw (eq. 4, the paper's; default), train_mean (in units of the model's mean "
+        "training novelty) or calibrated (w x the start's goal cost per step of typical novelty: one w for every scene)",
+    )
     parser.add_argument("--shrink-horizon", action="store_true",
                         help="plan only as far as the budget left (horizon min(--horizon, actions left)); default: fixed, as DINO-WM")
     parser.add_argument("--image-size", type=int, default=None, help="render the scenes at this size (default: the scene's; match the training data)")
@@ -181,7 +187,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     except ValueError as exc:
         raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
     settings = settings_from_args(
-        args, planner=args.planner, shrink_horizon=args.shrink_horizon,
+        args, planner=args.planner, shrink_horizon=args.shrink_horizon, novelty_scale=args.novelty_scale,
         planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
     )
     params = dict(args.scene_param)

@@ -333,6 +333,7 @@ def _plan_turn(planner: PlannerClient, spec: EpisodeSpec, turn: Turn, trace: _Tr
         trace.frames[-1], trace.goal_image, model=spec.model or spec.scene, novelty_weight=spec.novelty_weight,
         horizon=turn.horizon, samples=s.samples, topk=s.topk, iterations=s.iterations, seed=plan_seed,
         warm_start=turn.warm_start, planner=s.planner, planner_options=dict(s.planner_options) or None,
+        novelty_scale=None if s.novelty_scale == "raw" else s.novelty_scale,
     )
     timings.plan_round_trip_s += plan.timings.round_trip_s
     timings.planning_s += plan.timings.server_total_s

@@ -45,6 +45,8 @@ class PlannerSettings:
     shrink_horizon: bool = False
     """Plan only as far as the budget left: horizon min(horizon, budget - executed). With a
     fixed horizon (DINO-WM) the last plans aim at a goal they have no actions left to reach."""
+    novelty_scale: str = "raw"
+    """How the server reads w: 'raw' (eq. 4), 'train_mean' or 'calibrated' (wmvae.planning.NOVELTY_SCALES)."""
 
     @property
     def key_payload(self) -> dict[str, Any]:
@@ -57,6 +59,8 @@ class PlannerSettings:
             out["planner_options"] = [list(kv) for kv in self.planner_options]
         if not self.shrink_horizon:
             del out["shrink_horizon"]
+        if self.novelty_scale == "raw":
+            del out["novelty_scale"]
         return out
 
     def schedule(self) -> RecedingHorizon:
@@ -67,7 +71,8 @@ class PlannerSettings:
         """One line for tables: the planner, its budget and options."""
         options = "".join(f", {k} {v:g}" for k, v in self.planner_options)
         horizon = f"horizon {self.horizon}" + (" (shrinking to the budget left)" if self.shrink_horizon else "")
-        return f"{self.planner.upper()}: {horizon}, {self.samples} samples, top-{self.topk}, {self.iterations} iterations{options}"
+        scale = "" if self.novelty_scale == "raw" else f", w {self.novelty_scale}"
+        return f"{self.planner.upper()}: {horizon}, {self.samples} samples, top-{self.topk}, {self.iterations} iterations{options}{scale}"
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):

@@ -29,7 +29,7 @@ class Timings(_message.Message):
     def __init__(self, queue_s: _Optional[float] = ..., encode_s: _Optional[float] = ..., compute_s: _Optional[float] = ..., total_s: _Optional[float] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("model", "start_image", "start_latent", "goal_image", "goal_latent", "horizon", "samples", "topk", "iterations", "novelty_weight", "seed", "warm_start", "deadline_s", "planner", "planner_options")
+    __slots__ = ("model", "start_image", "start_latent", "goal_image", "goal_latent", "horizon", "samples", "topk", "iterations", "novelty_weight", "seed", "warm_start", "deadline_s", "planner", "planner_options", "novelty_scale")
     class PlannerOptionsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -52,6 +52,7 @@ class PlanRequest(_message.Message):
     DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
     PLANNER_FIELD_NUMBER: _ClassVar[int]
     PLANNER_OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    NOVELTY_SCALE_FIELD_NUMBER: _ClassVar[int]
     model: str
     start_image: bytes
     start_latent: Tensor
@@ -67,7 +68,8 @@ class PlanRequest(_message.Message):
     deadline_s: float
     planner: str
     planner_options: _containers.ScalarMap[str, float]
-    def __init__(self, model: _Optional[str] = ..., start_image: _Optional[bytes] = ..., start_latent: _Optional[_Union[Tensor, _Mapping]] = ..., goal_image: _Optional[bytes] = ..., goal_latent: _Optional[_Union[Tensor, _Mapping]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., topk: _Optional[int] = ..., iterations: _Optional[int] = ..., novelty_weight: _Optional[float] = ..., seed: _Optional[int] = ..., warm_start: _Optional[_Union[Tensor, _Mapping]] = ..., deadline_s: _Optional[float] = ..., planner: _Optional[str] = ..., planner_options: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    novelty_scale: str
+    def __init__(self, model: _Optional[str] = ..., start_image: _Optional[bytes] = ..., start_latent: _Optional[_Union[Tensor, _Mapping]] = ..., goal_image: _Optional[bytes] = ..., goal_latent: _Optional[_Union[Tensor, _Mapping]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., topk: _Optional[int] = ..., iterations: _Optional[int] = ..., novelty_weight: _Optional[float] = ..., seed: _Optional[int] = ..., warm_start: _Optional[_Union[Tensor, _Mapping]] = ..., deadline_s: _Optional[float] = ..., planner: _Optional[str] = ..., planner_options: _Optional[_Mapping[str, float]] = ..., novelty_scale: _Optional[str] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
     __slots__ = ("model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "seed", "timings")

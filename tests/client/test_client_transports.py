@@ -47,7 +47,7 @@ def test_plan_with_images_and_warm_start(fake):
     with client.connect(url, retry=FAST_RETRY) as c:
         plan = c.plan(
             _image(0), _image(1), model="granular", novelty_weight=0.25, horizon=3, samples=16, topk=4, iterations=2, seed=7,
-            warm_start=warm, planner="icem", planner_options={"noise_beta": 1.5},
+            warm_start=warm, planner="icem", planner_options={"noise_beta": 1.5}, novelty_scale="calibrated",
         )
     assert isinstance(plan, PlanResult)
     assert plan.actions.shape == (3, 4) and plan.actions.dtype == np.float32
@@ -60,11 +60,11 @@ def test_plan_with_images_and_warm_start(fake):
     req = script.requests[-1]
     if isinstance(req, dict):  # HTTP: PNG images, the fields of the proto
         assert req["novelty_weight"] == 0.25 and req["samples"] == 16 and req["seed"] == 7
-        assert req["planner"] == "icem" and req["planner_options"] == {"noise_beta": 1.5}
+        assert req["planner"] == "icem" and req["planner_options"] == {"noise_beta": 1.5} and req["novelty_scale"] == "calibrated"
         assert plan.extra["start_shape"] == [32, 32, 3]
     else:
         assert req.novelty_weight == 0.25 and req.samples == 16 and req.start_image[:4] == b"\x89PNG"
-        assert req.planner == "icem" and dict(req.planner_options) == {"noise_beta": 1.5}
+        assert req.planner == "icem" and dict(req.planner_options) == {"noise_beta": 1.5} and req.novelty_scale == "calibrated"
 
 
 def test_plan_with_latents(fake):

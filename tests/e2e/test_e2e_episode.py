@@ -106,3 +106,12 @@ def test_a_shrinking_horizon_plans_only_as_far_as_the_budget_left(fast_scene):
     fixed = PlannerSettings(horizon=3, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=3)
     assert "shrink_horizon" not in fixed.key_payload and settings.key_payload["shrink_horizon"] is True
     assert "shrinking" in settings.describe() and "shrinking" not in fixed.describe()
+    assert all(c.novelty_scale is None for c in planner.calls)  # raw, the server's default, is not sent
+
+
+def test_a_calibrated_novelty_scale_is_asked_of_every_plan(fast_scene):
+    planner = RecordingPlanner()
+    settings = PlannerSettings(horizon=2, samples=8, topk=2, iterations=1, actions_per_plan=1, budget=2, novelty_scale="calibrated")
+    run_episode(planner, EpisodeSpec("granular", 0.5, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
+    assert [c.novelty_scale for c in planner.calls] == ["calibrated", "calibrated"]
+    assert "w calibrated" in settings.describe()

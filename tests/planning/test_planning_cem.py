@@ -150,10 +150,28 @@ def test_normalized_novelty_divides_by_the_training_mean():
     model.novelty_train_mean = 2.0
     planner = CEMPlanner(model)
     base = dict(horizon=2, samples=32, topk=4, iterations=5, seed=3)
-    normalized = planner.plan([PlanProblem(START, GOAL, novelty_weight=1.0, normalize_novelty=True, **base)])[0]
+    normalized = planner.plan([PlanProblem(START, GOAL, novelty_weight=1.0, novelty_scale="train_mean", **base)])[0]
     halved = planner.plan([PlanProblem(START, GOAL, novelty_weight=0.5, **base)])[0]
     np.testing.assert_array_equal(normalized.actions, halved.actions)
     assert normalized.novelty_cost == halved.novelty_cost
+
+
+def test_calibrated_novelty_weighs_by_the_start_goal_cost_per_step_of_typical_novelty():
+    model = _arc_toy()
+    model.novelty_train_mean = 2.0
+    planner = CEMPlanner(model)
+    base = dict(horizon=2, samples=32, topk=4, iterations=5, seed=3)
+    g0 = float((torch.as_tensor(START, dtype=torch.float32).reshape(-1, *GOAL.shape)[-1] - torch.as_tensor(GOAL)).pow(2).mean())
+    assert g0 > 0
+    calibrated = planner.plan([PlanProblem(START, GOAL, novelty_weight=0.5, novelty_scale="calibrated", **base)])[0]
+    raw = planner.plan([PlanProblem(START, GOAL, novelty_weight=0.5 * g0 / (2 * 2.0), **base)])[0]
+    np.testing.assert_allclose(calibrated.actions, raw.actions, rtol=1e-6)
+    assert calibrated.novelty_cost == pytest.approx(raw.novelty_cost, rel=1e-6)
+    # A start that is its goal has nothing to trade: no novelty term.
+    same = planner.plan([PlanProblem(GOAL, GOAL, novelty_weight=0.5, novelty_scale="calibrated", **base)])[0]
+    assert same.novelty_cost == 0.0
+    with pytest.raises(ValueError, match="novelty_scale must be one of raw, train_mean, calibrated, got 'bogus'"):
+        PlanProblem(START, GOAL, novelty_scale="bogus", **base)
 
 
 # --- batching ---------------------------------------------------------------------------------
@@ -381,7 +399,7 @@ def test_invalid_problems_raise_value_errors_naming_the_field(change, field):
         (dict(z_start=torch.zeros(2, 1, 2)), "z_start"),  # history H = 1
         (dict(warm_start=torch.zeros(3, 3)), "warm_start"),
         (dict(action_low=torch.zeros(3), action_high=torch.ones(3)), "action_low"),
-        (dict(novelty_weight=1.0, normalize_novelty=True), "normalize_novelty"),
+        (dict(novelty_weight=1.0, novelty_scale="train_mean"), "novelty_scale"),
     ],
 )
 def test_problems_that_do_not_fit_the_model_raise_value_errors(change, field):

@@ -196,12 +196,43 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),
         ({"planner": "icem", "planner_options": {"population_decay": float("nan")}}, "planner_options.population_decay"),
         ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options
+        ({"novelty_scale": "per_scene"}, "novelty_scale"),
+        ({"novelty_weight": 0.5, "novelty_scale": "calibrated"}, "novelty_scale"),  # an untrained VAE has no training mean
     ],
 )
 def test_invalid_plans_name_the_field(engine, overrides, field):
     with pytest.raises(InvalidArgument) as info:
         engine.submit_plan(_plan(0, **overrides))
     assert info.value.field == field and field in info.value.message
+
+
+def test_a_calibrated_weight_reaches_the_planner_as_the_raw_weight_it_stands_for():
+    import torch
+
+    from server.engine import Engine
+    from wmvae.config import tiny_config
+    from wmvae.world_model import WorldModel
+
+    torch.manual_seed(0)
+    model = WorldModel.build(tiny_config("test")).eval()
+    model.set_action_bounds([-1.0] * 4, [1.0] * 4)
+    model.config.novelty_train_mean = 0.5
+    z = np.random.default_rng(3).normal(size=(2, 16, 32)).astype(np.float32)
+    g0 = float(np.mean((z[0] - z[1]) ** 2))
+    engine = Engine({"test": model}).start()
+    try:
+        def plan(**fields):
+            inp = PlanInput("test", Observation("start_latent", latent=z[0]), Observation("goal_latent", latent=z[1]), seed=7, **{**SMALL_PLAN, **fields})
+            return engine.submit_plan(inp).future.result(60).plan
+
+        calibrated = plan(novelty_weight=0.3, novelty_scale="calibrated")
+        raw = plan(novelty_weight=0.3 * g0 / (SMALL_PLAN["horizon"] * 0.5))
+        unscaled = plan(novelty_weight=0.3)
+    finally:
+        engine.close(drain=False)
+    np.testing.assert_allclose(calibrated.actions, raw.actions, rtol=1e-5, atol=1e-6)
+    assert calibrated.novelty_cost == pytest.approx(raw.novelty_cost, rel=1e-5)
+    assert calibrated.novelty_cost != pytest.approx(unscaled.novelty_cost, rel=1e-3)
 
 
 def test_wrong_latent_shapes_are_refused(engine):

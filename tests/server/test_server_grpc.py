@@ -132,6 +132,7 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"deadline_s": 1e9}, "deadline_s"),
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
+        ({"novelty_scale": "per_scene"}, "novelty_scale"),
     ],
 )
 def test_bad_inputs_are_invalid_argument_naming_the_field(stub, overrides, field):

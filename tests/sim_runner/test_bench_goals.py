@@ -146,14 +146,15 @@ def test_result_keys_differ_between_goal_modes(heldout):
     teleport = EpisodeSpec("granular", 0.25, 0, seed=0, settings=SETTINGS)
     # Teleport keys are what they were before goal modes existed (old results files resume).
     # So do CEM keys since the planner and the horizon mode became selectable: the settings as they were then.
-    legacy_settings = {k: v for k, v in asdict(SETTINGS).items() if k not in ("planner", "planner_options", "shrink_horizon")}
+    legacy_settings = {k: v for k, v in asdict(SETTINGS).items() if k not in ("planner", "planner_options", "shrink_horizon", "novelty_scale")}
     legacy = {"scene": "granular", "w": 0.25, "episode": 0, "seed": 0, "settings": legacy_settings, "scene_kwargs": [], "model": "granular"}
     digest = hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:16]
     assert teleport.key == f"granular-w0.25-e0-s0-{digest}"
     icem = replace(SETTINGS, planner="icem")
     icem_beta = replace(SETTINGS, planner="icem", planner_options=(("noise_beta", 1.0),))
-    planner_keys = {EpisodeSpec("granular", 0.25, 0, seed=0, settings=s).key for s in (SETTINGS, icem, icem_beta)}
-    assert len(planner_keys) == 3
+    calibrated = replace(SETTINGS, novelty_scale="calibrated")
+    planner_keys = {EpisodeSpec("granular", 0.25, 0, seed=0, settings=s).key for s in (SETTINGS, icem, icem_beta, calibrated)}
+    assert len(planner_keys) == 4
 
     g2, g1 = source(heldout, 2), source(heldout, 1)
     keys = {teleport.key}

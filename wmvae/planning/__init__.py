@@ -19,7 +19,7 @@ _EXPORTS = {
     "wmvae.planning.cem": ("CEMPlanner", "PlannerStats", "PlanState"),
     "wmvae.planning.gradient": ("GDOptions", "GDState", "GradientPlanner"),
     "wmvae.planning.mpc": ("MPCController", "MPCStep", "RecedingHorizon", "Turn", "split_plan"),
-    "wmvae.planning.problem": ("Plan", "PlanProblem"),
+    "wmvae.planning.problem": ("NOVELTY_SCALES", "Plan", "PlanProblem"),
     "wmvae.planning.protocol": ("PlanningModel",),
     "wmvae.planning.registry": ("DEFAULT_PLANNER", "PLANNERS", "PlannerSpec", "option_fields", "parse_options", "planner_spec"),
     "wmvae.planning.sampling": ("CEMOptions", "ICEMOptions", "MPPIOptions"),
@@ -37,6 +37,7 @@ __all__ = [
     "MPCController",
     "MPCStep",
     "MPPIOptions",
+    "NOVELTY_SCALES",
     "PLANNERS",
     "Plan",
     "PlanProblem",
@@ -71,7 +72,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
     from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
     from wmvae.planning.gradient import GDOptions, GDState, GradientPlanner
     from wmvae.planning.mpc import MPCController, MPCStep, RecedingHorizon, Turn, split_plan
-    from wmvae.planning.problem import Plan, PlanProblem
+    from wmvae.planning.problem import NOVELTY_SCALES, Plan, PlanProblem
     from wmvae.planning.protocol import PlanningModel
     from wmvae.planning.registry import DEFAULT_PLANNER, PLANNERS, PlannerSpec, option_fields, parse_options, planner_spec
     from wmvae.planning.sampling import CEMOptions, ICEMOptions, MPPIOptions

@@ -121,7 +121,7 @@ class PlanState(PlanProgress):
     _sample_high: Tensor | None = field(default=None, repr=False)
     _low: Tensor | None = field(default=None, repr=False)  # (A,) scene units, for the returned actions
     _high: Tensor | None = field(default=None, repr=False)
-    _novelty_scale: float = field(default=1.0, repr=False)
+    _novelty_divisor: float = field(default=1.0, repr=False)
     _generator: torch.Generator | None = field(default=None, repr=False)
 
     @property
@@ -244,7 +244,7 @@ class CEMPlanner:
             sample_high = torch.full((a,), math.inf, device=dev)
         mean = torch.minimum(torch.maximum(initial_mean(problem, a, dev), sample_low), sample_high)
         std = torch.full((t, a), problem.init_std, device=dev)
-        scale = float(self.model.novelty_train_mean) if problem.normalize_novelty else 1.0
+        divisor = problem.novelty_divisor(self.model)
         generator = torch.Generator(device="cpu")
         generator.manual_seed(problem.seed)
         return PlanState(
@@ -258,7 +258,7 @@ class CEMPlanner:
             _sample_high=sample_high,
             _low=low,
             _high=high,
-            _novelty_scale=scale,
+            _novelty_divisor=divisor,
             _generator=generator,
             _t_start=time.perf_counter(),
         )
@@ -388,7 +388,7 @@ class CEMPlanner:
         costs_of = ChunkCosts(
             torch.stack([s._z_start for s in states]), torch.stack([s._z_goal for s in states]), s_list,
             torch.tensor(t_list, device=self.device),
-            [w / s._novelty_scale for w, s in zip(weights, states)], need_novelty, self._cost_dtype,
+            [w / s._novelty_divisor for w, s in zip(weights, states)], need_novelty, self._cost_dtype,
         )
         chunk = self._chunk_rows(rows)
         for r0 in range(0, rows, chunk):

@@ -68,7 +68,7 @@ class GDState(PlanProgress):
     _high: Tensor | None = field(default=None, repr=False)
     _scene_low: Tensor | None = field(default=None, repr=False)
     _scene_high: Tensor | None = field(default=None, repr=False)
-    _novelty_scale: float = field(default=1.0, repr=False)
+    _novelty_divisor: float = field(default=1.0, repr=False)
 
     def result(self) -> Plan:
         if self.best_actions is None:
@@ -120,10 +120,10 @@ class GradientPlanner:
         noise = torch.randn(problem.samples, t, a, generator=generator).to(dev) * problem.init_std
         noise[0] = 0.0  # restart 0 is the warm start itself
         actions = torch.minimum(torch.maximum(mean + noise, norm_low), norm_high)
-        scale = float(self.model.novelty_train_mean) if problem.normalize_novelty else 1.0
+        divisor = problem.novelty_divisor(self.model)
         return GDState(
             problem=problem, actions=actions, _planner=self, _m=torch.zeros_like(actions), _v=torch.zeros_like(actions),
-            _low=norm_low, _high=norm_high, _scene_low=low, _scene_high=high, _novelty_scale=scale, _t_start=time.perf_counter(),
+            _low=norm_low, _high=norm_high, _scene_low=low, _scene_high=high, _novelty_divisor=divisor, _t_start=time.perf_counter(),
         )
 
     def step(self, states: Sequence[GDState]) -> None:
@@ -164,7 +164,7 @@ class GradientPlanner:
                                 for s, n in zip(states, counts)])
             z_goal = torch.cat([s.problem.z_goal.to(self.device)[None].expand(n, *s.problem.z_goal.shape)
                                 for s, n in zip(states, counts)])
-            w = torch.cat([torch.full((n,), s.problem.novelty_weight / s._novelty_scale, device=self.device)
+            w = torch.cat([torch.full((n,), s.problem.novelty_weight / s._novelty_divisor, device=self.device)
                            for s, n in zip(states, counts)])
             autocast = torch.autocast(self.device.type, dtype=dtype) if dtype != torch.float32 else nullcontext()
             with torch.enable_grad(), autocast:

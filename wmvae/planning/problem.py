@@ -19,6 +19,20 @@ from torch import Tensor
 if TYPE_CHECKING:
     from wmvae.planning.protocol import PlanningModel
 
+NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
+"""How ``novelty_weight`` is read (:meth:`PlanProblem.novelty_divisor`):
+
+- ``raw``: the paper's eq. 4, ``w * sum_t L_r(z_t)``; the right w differs by scene and model,
+  since each VAE scores in its own units.
+- ``train_mean``: ``w * sum_t L_r(z_t) / mu``, ``mu`` the model's mean score on its training
+  latents (``novelty_train_mean``): w in units of a typical in-distribution score.
+- ``calibrated``: ``w * G0 / (T * mu) * sum_t L_r(z_t)``, ``G0`` the goal cost of the start
+  (MSE(z_start, z_goal)): a plan whose every predicted state is as novel as a typical
+  training latent pays ``w`` times the start's distance to the goal, so one w means the
+  same trade-off for every scene, model, horizon and goal distance. It is still eq. 4, with
+  a weight fixed per problem.
+"""
+
 STOP_ITERATIONS = "iterations"
 """Stop reason: the iteration limit was reached (the default, as in DINO-WM)."""
 STOP_STD = "std_tol"
@@ -79,8 +93,8 @@ class PlanProblem:
     """Override of the model's lower action bound in scene units, (A,) or (action_dim,)."""
     action_high: Tensor | None = None
     """Override of the model's upper action bound in scene units, (A,) or (action_dim,)."""
-    normalize_novelty: bool = False
-    """Divide L_r by the model's ``novelty_train_mean`` (the paper does not)."""
+    novelty_scale: str = "raw"
+    """How ``novelty_weight`` is read: one of :data:`NOVELTY_SCALES` (``raw`` is the paper's)."""
     init_std: float = 1.0
     """Initial std of the sampling distribution in normalised units (Algorithm 1: N(0, 1))."""
     clip_samples: bool = True
@@ -137,6 +151,8 @@ class PlanProblem:
             setattr(self, name, value)
         if self.init_std == 0:
             raise ValueError("PlanProblem.init_std must be > 0")
+        if self.novelty_scale not in NOVELTY_SCALES:
+            raise ValueError(f"PlanProblem.novelty_scale must be one of {', '.join(NOVELTY_SCALES)}, got {self.novelty_scale!r}")
         if self.patience is not None:
             if isinstance(self.patience, bool) or not isinstance(self.patience, (int, np.integer)) or self.patience < 1:
                 raise ValueError(f"PlanProblem.patience must be None or an integer >= 1, got {self.patience!r}")
@@ -207,13 +223,24 @@ class PlanProblem:
                 f"PlanProblem.action_low/action_high must have A = {a} entries or a divisor of A "
                 f"(one environment action, tiled frameskip times), got {self.action_low.numel()}"
             )
-        if self.normalize_novelty:
+        if self.novelty_scale != "raw":
             scale = float(getattr(model, "novelty_train_mean", 0.0) or 0.0)
             if not math.isfinite(scale) or scale <= 0:
                 raise ValueError(
-                    "PlanProblem.normalize_novelty needs the model's novelty_train_mean > 0, "
+                    f"PlanProblem.novelty_scale {self.novelty_scale!r} needs the model's novelty_train_mean > 0, "
                     f"got {getattr(model, 'novelty_train_mean', None)!r}"
                 )
+
+    def novelty_divisor(self, model: "PlanningModel") -> float:
+        """What ``novelty_weight`` is divided by to give eq. 4's raw weight (see :data:`NOVELTY_SCALES`);
+        ``inf`` (no novelty term) for a calibrated problem whose start is its goal."""
+        if self.novelty_scale == "raw":
+            return 1.0
+        mu = float(model.novelty_train_mean)
+        if self.novelty_scale == "train_mean":
+            return mu
+        start_goal_cost = float((self.z_start[-1] - self.z_goal).pow(2).mean())
+        return self.horizon * mu / start_goal_cost if start_goal_cost > 0 else math.inf
 
 
 @dataclass
@@ -235,7 +262,7 @@ class Plan:
     goal_cost: float
     """L_g = MSE(z_T, z_goal) of the returned trajectory."""
     novelty_cost: float
-    """w * sum_t L_r(z_t) (divided by novelty_train_mean when normalised); 0 when w = 0."""
+    """w * sum_t L_r(z_t), w as the problem's ``novelty_scale`` reads it; 0 when w = 0."""
     novelty: np.ndarray
     """(T,) raw L_r of each predicted latent z_1..z_T of the returned trajectory."""
     iterations: int
