@@ -73,3 +73,27 @@ def test_damaged_entry_is_rebuilt(encoder, tmp_path):
     LatentCache(tmp_path).path(info.key).write_bytes(b"not a safetensors file")
     latents, info2 = cached_latents(encoder, images, data_sha256="abc", cache_dir=tmp_path, precision="float32", batch_size=4)
     assert not info2.hit and latents.shape[:2] == (2, 3)
+
+
+def test_a_new_data_set_encodes_only_the_episodes_no_entry_holds(encoder, tmp_path, monkeypatch):
+    images = _images(e=3)
+    first, _ = cached_latents(encoder, images, data_sha256="collection", cache_dir=tmp_path, precision="float32", batch_size=4)
+    # A merge of that collection with one new episode, in another order: one episode to encode.
+    new = np.random.default_rng(1).integers(0, 256, (1, 3, 40, 40, 3), dtype=np.uint8)
+    merged = np.concatenate([images[[2, 0]], new, images[[1]]])
+    encoded: list[int] = []
+    real = encoder.encode_images
+
+    def counting(frames, **kwargs):
+        encoded.append(len(frames))
+        return real(frames, **kwargs)
+
+    monkeypatch.setattr(encoder, "encode_images", counting)
+    latents, info = cached_latents(encoder, merged, data_sha256="merged", cache_dir=tmp_path, precision="float32", batch_size=4)
+    assert not info.hit and info.reused_episodes == 3 and encoded == [3]
+    for row, source in ((0, 2), (1, 0), (3, 1)):
+        assert torch.equal(latents[row], first[source])
+    torch.testing.assert_close(latents[2], real(new[0]).float())
+    # The merged entry records its episodes too: a later data set reuses from it as well.
+    again, info2 = cached_latents(encoder, merged[[2]], data_sha256="only-new", cache_dir=tmp_path, precision="float32", batch_size=4)
+    assert info2.reused_episodes == 1 and encoded == [3] and torch.equal(again[0], latents[2])

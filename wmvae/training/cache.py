@@ -12,6 +12,12 @@ sha256, the image size and the encoding precision. The cache directory is
 temporary name and renamed, so a reader never sees a half-written file and two runs
 racing to build the same entry both end with a valid one.
 
+A new data set often repeats episodes the cache already holds: a merge of two collections,
+a mirrored copy, a collection with the planner's own episodes added. Each entry records the
+sha256 of every episode's frames, and a data set that misses the cache takes the latents of
+such episodes from the entries of the same encoder, image size and precision; only the
+episodes never seen are encoded.
+
 Encoding in bfloat16 (CPU autocast) is used only where the CPU has native bf16 matmuls
 (AMX or avx512_bf16) and a sample of frames encodes within ``BF16_TOLERANCE`` relative
 error of float32; otherwise float32.
@@ -89,32 +95,14 @@ class CacheInfo:
     hit: bool
     encode_seconds: float = 0.0
     bf16_relative_error: float | None = None
+    reused_episodes: int = 0
+    """Episodes of a missed data set whose latents came from other entries (not encoded again)."""
 
 
-def encode_frames(
-    encoder: torch.nn.Module,
-    images: Sequence[np.ndarray] | np.ndarray,
-    *,
-    batch_size: int,
-    precision: str = "float32",
-    progress: bool = False,
-) -> torch.Tensor:
-    """Encode every frame of ``images`` (E, T, H, W, 3) uint8, one episode at a time.
-
-    ``images`` may be anything that yields (T, H, W, 3) uint8 arrays by episode index (an
-    HDF5 dataset reads one episode at a time, so memory stays bounded). Returns float32
-    latents (E, T, N, D) on the CPU.
-    """
-    episodes = len(images)
-    out: list[torch.Tensor] = []
-    bar = tqdm(total=episodes, desc=f"encoding latents ({precision})", unit="episode", disable=not progress, leave=False)
-    with torch.no_grad(), autocast_context(precision, getattr(encoder, "device", "cpu")):
-        for e in range(episodes):
-            frames = np.asarray(images[e])
-            out.append(encoder.encode_images(frames, batch_size=batch_size).float().cpu())
-            bar.update(1)
-    bar.close()
-    return torch.stack(out)
+def episode_sha256(frames: np.ndarray) -> str:
+    """sha256 of one episode's frames (T, H, W, 3) uint8: what its latents are a function of
+    (with the encoder, image size and precision that key the entry)."""
+    return hashlib.sha256(np.ascontiguousarray(frames, dtype=np.uint8).tobytes()).hexdigest()
 
 
 def bf16_relative_error(encoder: torch.nn.Module, frames: np.ndarray, batch_size: int) -> float:
@@ -149,6 +137,32 @@ class LatentCache:
             log.warning("latent cache entry %s is unreadable (%s); re-encoding", path, exc)
             return None
         return latents, meta
+
+    def episode_rows(self, encoder_name: str, weights_sha256: str, image_size: int, precision: str) -> dict[str, tuple[Path, int]]:
+        """Every episode the entries of this encoder, image size and precision hold, by its
+        :func:`episode_sha256`: (entry path, row). Reads the entries' headers only."""
+        want = {"format": CACHE_FORMAT_VERSION, "encoder": encoder_name, "weights_sha256": weights_sha256, "image_size": int(image_size), "precision": precision}
+        rows: dict[str, tuple[Path, int]] = {}
+        for path in sorted(self.root.glob("*.safetensors")) if self.root.is_dir() else []:
+            try:
+                with safe_open(str(path), framework="pt") as handle:
+                    meta = json.loads((handle.metadata() or {}).get("wmvae", "{}"))
+            except (SafetensorError, OSError, ValueError, RuntimeError, json.JSONDecodeError):
+                continue
+            if any(meta.get(k) != v for k, v in want.items()):
+                continue
+            for row, digest in enumerate(meta.get("episode_sha256") or []):
+                rows.setdefault(str(digest), (path, row))
+        return rows
+
+    def load_row(self, path: Path, row: int) -> torch.Tensor | None:
+        """Row ``row`` (T, N, D) of the entry at ``path``, or None if it cannot be read."""
+        try:
+            with safe_open(str(path), framework="pt") as handle:
+                return handle.get_slice("latents")[row : row + 1][0].float()
+        except (SafetensorError, OSError, ValueError, RuntimeError, IndexError) as exc:
+            log.warning("latent cache entry %s is unreadable (%s); encoding its episode again", path, exc)
+            return None
 
     def save(self, key: str, latents: torch.Tensor, meta: dict[str, Any]) -> Path:
         """Store ``latents`` (E, T, N, D) atomically under ``key``."""
@@ -197,7 +211,8 @@ def cached_latents(
     chosen, rel_err = _encode_precision(encoder, images, precision, batch_size)
     key = cache_key(data_sha256, name, sha, size, chosen)
     t0 = time.perf_counter()
-    latents = encode_frames(encoder, images, batch_size=batch_size, precision=chosen, progress=progress)
+    known = cache.episode_rows(name, sha, size, chosen)
+    latents, digests, reused = _encode_new_episodes(encoder, images, cache, known, batch_size=batch_size, precision=chosen, progress=progress)
     seconds = time.perf_counter() - t0
     meta = {
         "format": CACHE_FORMAT_VERSION,
@@ -210,10 +225,46 @@ def cached_latents(
         "bf16_relative_error": rel_err,
         "shape": list(latents.shape),
         "encode_seconds": round(seconds, 3),
+        "episode_sha256": digests,
+        "reused_episodes": reused,
     }
     path = cache.save(key, latents, meta)
-    log.info("encoded %d frames in %.1f s (%s) -> %s", latents.shape[0] * latents.shape[1], seconds, chosen, path)
-    return latents, CacheInfo(str(path), key, chosen, False, seconds, rel_err)
+    frames = (latents.shape[0] - reused) * latents.shape[1]
+    log.info("encoded %d frames in %.1f s (%s; %d of %d episodes taken from other entries) -> %s", frames, seconds, chosen, reused, latents.shape[0], path)
+    return latents, CacheInfo(str(path), key, chosen, False, seconds, rel_err, reused)
+
+
+def _encode_new_episodes(
+    encoder: torch.nn.Module,
+    images: Sequence[np.ndarray] | np.ndarray,
+    cache: LatentCache,
+    known: dict[str, tuple[Path, int]],
+    *,
+    batch_size: int,
+    precision: str,
+    progress: bool,
+) -> tuple[torch.Tensor, list[str], int]:
+    """Latents (E, T, N, D) float32 of ``images``, each episode read once: hashed, then taken from
+    ``known`` (see :meth:`LatentCache.episode_rows`) or encoded. Returns the latents, every
+    episode's sha256 and how many episodes were taken from other entries."""
+    out: list[torch.Tensor] = []
+    digests: list[str] = []
+    reused = 0
+    bar = tqdm(total=len(images), desc=f"encoding latents ({precision})", unit="episode", disable=not progress, leave=False)
+    with torch.no_grad(), autocast_context(precision, getattr(encoder, "device", "cpu")):
+        for e in range(len(images)):
+            frames = np.asarray(images[e])
+            digest = episode_sha256(frames)
+            digests.append(digest)
+            row = cache.load_row(*known[digest]) if digest in known else None
+            if row is not None and row.shape[0] == frames.shape[0]:
+                out.append(row)
+                reused += 1
+            else:
+                out.append(encoder.encode_images(frames, batch_size=batch_size).float().cpu())
+            bar.update(1)
+    bar.close()
+    return torch.stack(out), digests, reused
 
 
 def _encode_precision(
