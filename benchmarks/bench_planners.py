@@ -1,7 +1,7 @@
 """Plan quality against compute: CEM, iCEM, MPPI and gradient descent on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
-        [--episodes 24] [--weight 0] [--json OUT.json]
+        [--episodes 24] [--weight 0] [--novelty-scale raw] [--json OUT.json]
 
 Problems: for each held-out episode e and start frame s (``--starts``), the start latent is
 frame s and the goal frame s + K (``--steps``), which the recorded actions reach; horizon K.
@@ -31,7 +31,7 @@ import torch
 
 from wmvae.checkpoint import load_checkpoint
 from wmvae.data import open_dataset
-from wmvae.planning import PLANNERS, PlanProblem
+from wmvae.planning import NOVELTY_SCALES, PLANNERS, PlanProblem
 
 # (label, planner, samples, topk, iterations, options)
 CONFIGS = [
@@ -82,26 +82,27 @@ def load_problems(model, path: str, steps: int, starts: list[int], episodes: int
     return problems
 
 
-def recorded_costs(model, problems, weight: float) -> list[float]:
-    """The eq. 4 cost of each problem's recorded actions, for scale."""
+def recorded_costs(model, problems, steps: int, weight: float, novelty_scale: str) -> list[float]:
+    """The eq. 4 cost of each problem's recorded actions (w read as the planners read it), for scale."""
     out = []
     with torch.no_grad():
         for z0, zg, actions in problems:
             z = model.rollout(z0[None], actions[None])
             cost = float((z[0, -1].float() - zg).pow(2).mean())
             if weight > 0:
-                cost += weight * float(model.novelty(z)[0].sum())
+                divisor = PlanProblem(z0, zg, horizon=steps, novelty_scale=novelty_scale).novelty_divisor(model)
+                cost += weight / divisor * float(model.novelty(z)[0].sum())
             out.append(cost)
     return out
 
 
-def run_config(model, problems, steps: int, weight: float, config) -> dict:
+def run_config(model, problems, steps: int, weight: float, config, novelty_scale: str = "raw") -> dict:
     """Plan every problem with one configuration, all batched in one planner."""
     label, name, samples, topk, iterations, options = config
     planner = PLANNERS[name].planner_class(model)
     batch = [
         PlanProblem(z0, zg, horizon=steps, samples=samples, topk=topk, iterations=iterations,
-                    novelty_weight=weight, seed=1000 + i, planner=name, options=options)
+                    novelty_weight=weight, seed=1000 + i, planner=name, options=options, novelty_scale=novelty_scale)
         for i, (z0, zg, _) in enumerate(problems)
     ]
     t0 = time.perf_counter()
@@ -144,6 +145,7 @@ def main() -> int:
     p.add_argument("--starts", default="0,5,10", help="comma-separated start frames within each episode")
     p.add_argument("--episodes", type=int, default=24)
     p.add_argument("--weight", type=float, default=0.0, help="w of eq. 4 (the same for every configuration)")
+    p.add_argument("--novelty-scale", default="raw", choices=NOVELTY_SCALES, help="how --weight is read (wmvae.planning.NOVELTY_SCALES)")
     p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
     p.add_argument("--precision", default="auto")
     p.add_argument("--json", default="", help="results file; configurations already in it are not rerun (resumable)")
@@ -155,17 +157,19 @@ def main() -> int:
     if len(problems) < 20:
         raise SystemExit(f"only {len(problems)} problems from {args.data}: need >= 20 (more --episodes or --starts)")
     key = {k: getattr(args, k) for k in ("run_dir", "data", "steps", "starts", "episodes", "weight", "precision")}
+    if args.novelty_scale != "raw":  # raw keys as before the option existed
+        key["novelty_scale"] = args.novelty_scale
     results: dict = {}
     if args.json and Path(args.json).is_file():
         old = json.loads(Path(args.json).read_text())
         if old.get("key") == key:
             results = old["results"]
-    recorded = recorded_costs(model, problems, args.weight)
-    header = f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g}"
+    recorded = recorded_costs(model, problems, args.steps, args.weight, args.novelty_scale)
+    header = f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g} ({args.novelty_scale})"
     for config in [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]:
         if config[0] in results:
             continue
-        results[config[0]] = r = run_config(model, problems, args.steps, args.weight, config)
+        results[config[0]] = r = run_config(model, problems, args.steps, args.weight, config, args.novelty_scale)
         print(f"{config[0]}: median cost {np.median(r['costs']):.5f}, {r['rows_per_plan']:.0f} rows per plan, "
               f"{r['seconds']:.1f} s", flush=True)
         if args.json:
