@@ -3,9 +3,11 @@ setting): per scene and w, the final / start CD ratio of each, and B - A per epi
 t-interval and the two-sided Wilcoxon signed-rank p.
 
     python benchmarks/compare_benches.py bench_fixed bench_shrink
+    python benchmarks/compare_benches.py bench_w0 bench_calibrated --weights 0:0.5   # w = 0 in A against w = 0.5 in B
 
-Episodes pair by (scene, w, episode index); a pair whose start CDs differ is refused, since the
-two runs then did not start from the same scene (other goals, seeds or goal data).
+Episodes pair by (scene, w, episode index), or with ``--weights WA:WB`` A's rows at w = WA with
+B's at w = WB (A and B may be the same folder); a pair whose start CDs differ is refused, since
+the two runs then did not start from the same scene (other goals, seeds or goal data).
 """
 
 from __future__ import annotations
@@ -40,10 +42,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("a", type=Path, help="the first bench folder (the reference)")
     parser.add_argument("b", type=Path, help="the second bench folder")
+    parser.add_argument("--weights", default="", metavar="WA:WB", help="pair A's episodes at w = WA with B's at w = WB")
     args = parser.parse_args(argv)
     from scipy import stats
 
     a, b = mpc_ratios(args.a), mpc_ratios(args.b)
+    if args.weights:
+        try:
+            wa, wb = (float(v) for v in args.weights.split(":"))
+        except ValueError:
+            print(f"error: --weights must be WA:WB, two numbers, got {args.weights!r}", file=sys.stderr)
+            return 2
+        # Both sides keyed by A's w, so that the table's w column reads "WA" and the pairs line up.
+        a = {k: v for k, v in a.items() if k[1] == wa}
+        b = {(s, wa, e): v for (s, w, e), v in b.items() if w == wb}
     common = sorted(set(a) & set(b))
     if not common:
         print(f"error: {args.a} and {args.b} have no MPC episode in common", file=sys.stderr)
@@ -52,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     if moved:
         print(f"error: start CDs differ for {len(moved)} pairs (first {moved[0]}): not the same episodes", file=sys.stderr)
         return 1
-    print(f"A = {args.a}, B = {args.b}; final / start CD, mean [95% CI]; B - A paired")
+    what = f" (A at w = {wa:g}, B at w = {wb:g})" if args.weights else ""
+    print(f"A = {args.a}, B = {args.b}{what}; final / start CD, mean [95% CI]; B - A paired")
     print("\n| scene | w | n | A | B | B - A [95% CI] | Wilcoxon p | B nearer the goal |")
     print("|---|---|---|---|---|---|---|---|")
     for scene, w in sorted({(s, w) for s, w, _ in common}):
