@@ -27,7 +27,6 @@ server's time: serialisation, HTTP/gRPC, PNG coding); figures are timed apart.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -38,7 +37,8 @@ import numpy as np
 
 from client import PlannerClient
 from client.results import PlanResult
-from sim_runner.episode_spec import CD_UNITS_PER_METRE, EpisodeSpec, start_goal_seeds
+from sim_runner.episode_files import save_episode_data, save_figures, write_json
+from sim_runner.episode_spec import EpisodeSpec, start_goal_seeds
 from wmvae.data import ACTION_DIM
 from wmvae.planning.mpc import Turn
 
@@ -249,7 +249,8 @@ def run_episode(
     ``scene`` may be an already built scene of ``spec.scene`` (it is reset, not closed).
     Figures need one extra ``rollout`` call per plan (decoded predictions of the executed
     actions from the observation that plan started from). ``record_data`` also saves the
-    episode as training data, ``episodes/SCENE/wW/epNNN.npz`` (see :mod:`sim_runner.bench_record`).
+    episode as training data, ``episodes/SCENE/wW/epNNN.npz`` (see :mod:`sim_runner.bench_record`); what an episode leaves
+    in ``out_dir`` is :mod:`sim_runner.episode_files`'.
     """
     timings = EpisodeTimings()
     t_start = time.perf_counter()
@@ -289,14 +290,16 @@ def run_episode(
             clipped_actions=trace.clipped,
         )
         if out_dir is not None and record_data:
-            _save_data(result, trace, Path(out_dir))
+            result.files["data"] = save_episode_data(
+                Path(out_dir), spec, trace.env_frames, trace.executed, trace.env_particles, start.reset_seed,
+            )
         if out_dir is not None:
             t2 = time.perf_counter()
-            _save(planner, result, trace.frames, trace.plan_starts, start.goal.image, Path(out_dir), figures=figures, gif=gif, model=result.model, video=video)
+            save_figures(planner, result, trace.frames, trace.plan_starts, start.goal.image, Path(out_dir), figures=figures, gif=gif, video=video)
             timings.figure_s = time.perf_counter() - t2
         result.finished_at = time.time()
         if out_dir is not None:
-            _write_json(Path(out_dir) / result.files["json"], result.to_dict())
+            write_json(Path(out_dir) / result.files["json"], result.to_dict())
         return result
     finally:
         if own_scene:
@@ -365,82 +368,3 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
     from sim_runner.metrics import chamfer_distance  # scipy: only needed to simulate
 
     return float(chamfer_distance(a, b))
-
-
-def episode_stem(spec: EpisodeSpec) -> str:
-    return f"{spec.scene}/w{spec.novelty_weight:g}/ep{spec.episode:03d}"
-
-
-def _write_json(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
-
-
-def _save_data(result: EpisodeResult, trace: _Trace, out_dir: Path) -> None:
-    """The episode as a data set's episode (images (T, H, W, 3) uint8, actions (T - 1, 4),
-    particles (T, P, 3), the reset seed), one frame per environment action."""
-    rel = (Path("episodes") / episode_stem(result.spec)).with_suffix(".npz")
-    path = out_dir / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(
-        tmp,
-        images=np.stack(trace.env_frames).astype(np.uint8),
-        actions=np.stack(trace.executed).astype(np.float32),
-        particles=np.stack(trace.env_particles).astype(np.float32),
-        reset_seed=np.int64(result.reset_seed),
-    )
-    tmp.replace(path)
-    result.files["data"] = str(rel)
-
-
-def _save(
-    planner: PlannerClient,
-    result: EpisodeResult,
-    frames: list[np.ndarray],
-    plan_starts: list[tuple[int, np.ndarray]],
-    goal_image: np.ndarray,
-    out_dir: Path,
-    *,
-    figures: bool,
-    gif: bool,
-    model: str,
-    video: bool = False,
-) -> None:
-    # Paths in the record are relative to out_dir, so that a results folder can be moved.
-    rel = Path("episodes") / episode_stem(result.spec)
-    stem = out_dir / rel
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    result.files["json"] = str(rel.with_suffix(".json"))
-    if not figures:
-        return
-    from sim_runner.figures import episode_gif, episode_strip, episode_video
-
-    # Fig. 6's bottom row: what the model predicted for the executed actions, each plan's
-    # prediction starting from the observation that plan was made from.
-    predicted: list[np.ndarray | None] = [None]
-    for frame_index, actions in plan_starts:
-        rollout = planner.rollout(frames[frame_index], actions, model=model, decode=True)
-        if rollout.images is None:
-            predicted.extend([None] * len(actions))
-        else:
-            predicted.extend(list(rollout.images))
-    spec = result.spec
-    title = (
-        f"{spec.scene} w={spec.novelty_weight:g} episode {spec.episode}: CD {result.initial_cd * CD_UNITS_PER_METRE:.1f} -> "
-        f"{result.final_cd * CD_UNITS_PER_METRE:.1f} mm"
-        + (f"   [{result.encoder}]" if result.encoder else "")
-    )
-    labels = ["start"] + [f"a{i + 1} {cd * CD_UNITS_PER_METRE:.1f}" for i, cd in enumerate(result.cd_per_step)]
-    strip = episode_strip(frames, predicted, goal_image, title=title, labels=labels)
-    png = stem.with_suffix(".png")
-    strip.save(png)
-    result.files["png"] = str(rel.with_suffix(".png"))
-    if gif:
-        episode_gif(frames, predicted, goal_image, stem.with_suffix(".gif"))
-        result.files["gif"] = str(rel.with_suffix(".gif"))
-    if video:
-        episode_video(frames, predicted, goal_image, stem.with_suffix(".webm"))
-        result.files["video"] = str(rel.with_suffix(".webm"))
