@@ -129,7 +129,9 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
         t_run = time.perf_counter()
         failed = _run_episodes(cfg, planner, todo, writer, encoders, client_kwargs)
         run_wall = time.perf_counter() - t_run
-        if cfg.record_data is not None and not failed:
+        if cfg.record_data is not None and failed:
+            log.warning("--record-data %s not written: %d episode(s) failed; rerun the same command to finish them", cfg.record_data, failed)
+        elif cfg.record_data is not None:
             info = models.get(cfg.scenes[0])
             write_recorded_data(cfg, model={"name": info.name, "checkpoint": Path(info.checkpoint).name, "encoder_weights": info.encoder_weights} if info else {})
 
