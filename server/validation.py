@@ -29,6 +29,7 @@ from server.requests import (
 )
 from server.settings import EngineSettings, Limits
 from wmvae.planning import NOVELTY_SCALES, parse_options, planner_spec
+from wmvae.planning.problem import check_novelty_scale
 from wmvae.planning.sampling import OptionError
 from wmvae.world_model import WorldModel
 
@@ -56,10 +57,10 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
     if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
         raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
     novelty_scale = inp.novelty_scale or NOVELTY_SCALES[0]
-    if novelty_scale not in NOVELTY_SCALES:
-        raise InvalidArgument("novelty_scale", f"must be one of {', '.join(NOVELTY_SCALES)}, got {inp.novelty_scale!r}")
-    if novelty_scale != "raw" and w > 0 and not model.novelty_train_mean > 0:
-        raise InvalidArgument("novelty_scale", f"{novelty_scale!r} needs the model's novelty_train_mean > 0 (a trained VAE); this model has {model.novelty_train_mean!r}")
+    try:
+        check_novelty_scale(novelty_scale, float(w), model.novelty_train_mean)
+    except ValueError as exc:
+        raise InvalidArgument("novelty_scale", str(exc)) from None
     planner = inp.planner or DEFAULT_PLANNER
     try:
         planner_spec(planner)

@@ -33,6 +33,19 @@ NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
   a weight fixed per problem.
 """
 
+
+
+def check_novelty_scale(scale: str, novelty_weight: float, novelty_train_mean: float) -> None:
+    """The one rule for ``novelty_scale`` (the server checks requests with it too): a name of
+    :data:`NOVELTY_SCALES`, and a model with a VAE training mean > 0 when a scaled w is > 0.
+    Raises ValueError with the message, without a field name."""
+    if scale not in NOVELTY_SCALES:
+        raise ValueError(f"must be one of {', '.join(NOVELTY_SCALES)}, got {scale!r}")
+    mu = float(novelty_train_mean or 0.0)
+    if scale != "raw" and novelty_weight > 0 and not (math.isfinite(mu) and mu > 0):
+        raise ValueError(f"{scale!r} needs the model's novelty_train_mean > 0 (a trained VAE), got {novelty_train_mean!r}")
+
+
 STOP_ITERATIONS = "iterations"
 """Stop reason: the iteration limit was reached (the default, as in DINO-WM)."""
 STOP_STD = "std_tol"
@@ -151,8 +164,10 @@ class PlanProblem:
             setattr(self, name, value)
         if self.init_std == 0:
             raise ValueError("PlanProblem.init_std must be > 0")
-        if self.novelty_scale not in NOVELTY_SCALES:
-            raise ValueError(f"PlanProblem.novelty_scale must be one of {', '.join(NOVELTY_SCALES)}, got {self.novelty_scale!r}")
+        try:  # the name only: the model's half of the rule waits for validate()
+            check_novelty_scale(self.novelty_scale, 0.0, 0.0)
+        except ValueError as exc:
+            raise ValueError(f"PlanProblem.novelty_scale {exc}") from None
         if self.patience is not None:
             if isinstance(self.patience, bool) or not isinstance(self.patience, (int, np.integer)) or self.patience < 1:
                 raise ValueError(f"PlanProblem.patience must be None or an integer >= 1, got {self.patience!r}")
@@ -223,18 +238,15 @@ class PlanProblem:
                 f"PlanProblem.action_low/action_high must have A = {a} entries or a divisor of A "
                 f"(one environment action, tiled frameskip times), got {self.action_low.numel()}"
             )
-        if self.novelty_scale != "raw":
-            scale = float(getattr(model, "novelty_train_mean", 0.0) or 0.0)
-            if not math.isfinite(scale) or scale <= 0:
-                raise ValueError(
-                    f"PlanProblem.novelty_scale {self.novelty_scale!r} needs the model's novelty_train_mean > 0, "
-                    f"got {getattr(model, 'novelty_train_mean', None)!r}"
-                )
+        try:
+            check_novelty_scale(self.novelty_scale, self.novelty_weight, getattr(model, "novelty_train_mean", 0.0))
+        except ValueError as exc:
+            raise ValueError(f"PlanProblem.novelty_scale {exc}") from None
 
     def novelty_divisor(self, model: "PlanningModel") -> float:
         """What ``novelty_weight`` is divided by to give eq. 4's raw weight (see :data:`NOVELTY_SCALES`);
         ``inf`` (no novelty term) for a calibrated problem whose start is its goal."""
-        if self.novelty_scale == "raw":
+        if self.novelty_scale == "raw" or self.novelty_weight == 0:
             return 1.0
         mu = float(model.novelty_train_mean)
         if self.novelty_scale == "train_mean":
