@@ -268,3 +268,8 @@ def test_close_drains_running_plans_then_refuses(world_model):
     with pytest.raises(Unavailable):
         engine.submit_plan(_plan(0))
     assert not engine.ready
+
+
+def test_a_scaled_novelty_weight_of_zero_needs_no_trained_vae(engine):
+    plan = engine.submit_plan(_plan(0, novelty_scale="calibrated")).future.result(30).plan
+    assert plan.novelty_cost == 0.0 and np.isfinite(plan.total_cost)
