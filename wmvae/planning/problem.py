@@ -34,7 +34,6 @@ NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
 """
 
 
-
 def check_novelty_scale(scale: str, novelty_weight: float, novelty_train_mean: float) -> None:
     """The one rule for ``novelty_scale`` (the server checks requests with it too): a name of
     :data:`NOVELTY_SCALES`, and a model with a VAE training mean > 0 when a scaled w is > 0.
