@@ -15,7 +15,6 @@ import argparse
 import json
 
 import numpy as np
-import pybullet
 
 from sim_runner.metrics import chamfer_distance
 from sim_runner.policy import RandomPolicy
@@ -25,15 +24,9 @@ PUSHES = 3
 NUDGE_M = 1e-7
 
 
-def _place(scene, particles: np.ndarray) -> None:
-    for body, p in zip(scene._ids, particles):
-        pybullet.resetBasePositionAndOrientation(body, list(map(float, p)), [0, 0, 0, 1], physicsClientId=scene._cid)
-        pybullet.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=scene._cid)
-
-
 def _replay(scene, seed: int, start: np.ndarray, actions: list, mirror: bool) -> list:
     scene.reset(seed)
-    _place(scene, start)
+    scene.place_particles(start)
     out = []
     for a in actions:
         a = a.copy()

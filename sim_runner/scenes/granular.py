@@ -95,6 +95,17 @@ class GranularScene(RigidScene):
             raise ValueError(f"particles must have shape ({len(self._ids)}, 3), got {particles.shape}")
         return self._render_teleported(particles, [[0, 0, 0, 1]] * len(particles))
 
+    def place_particles(self, particles: np.ndarray) -> None:
+        """Put the spheres at ``particles`` (P, 3) metres, at rest: a recorded state to replay
+        actions from (a sphere's orientation does not change how it looks or collides)."""
+        self._require_reset()
+        particles = np.asarray(particles, dtype=np.float64)
+        if particles.shape != (len(self._ids), 3) or not np.isfinite(particles).all():
+            raise ValueError(f"particles must be finite with shape ({len(self._ids)}, 3), got {particles.shape}")
+        for body, pos in zip(self._ids, particles):
+            self._call(pybullet.resetBasePositionAndOrientation, body, pos.tolist(), [0, 0, 0, 1])
+            self._call(pybullet.resetBaseVelocity, body, [0, 0, 0], [0, 0, 0])
+
     def sample_goal(self, seed: int) -> Goal:
         """The current heap shrunk by U(goal_scale) about its centroid and shifted, rendered.
 

@@ -187,3 +187,22 @@ def test_cloth_pick_and_place_and_goal():
         assert goal.image.shape == (32, 32, 3) and goal.particles.shape == (225, 3)
         assert chamfer_distance(goal.particles, before) > 0.001
         np.testing.assert_array_equal(cloth.particles, before)
+
+
+def test_granular_place_particles_restores_a_recorded_state():
+    with make_scene("granular", **SMALL["granular"]) as scene:
+        scene.reset(3)
+        start = scene.particles
+        push = push_through_centre(scene)
+        recorded = scene.step(push)[4]["particles"]
+        scene.reset(4)  # another layout, then the recorded one put back
+        scene.place_particles(start)
+        np.testing.assert_allclose(scene.particles, start, atol=1e-7)
+        replayed = scene.step(push)[4]["particles"]
+        # The same push from the placed state moves the heap as the recording did, to well
+        # within the push's own displacement (a heap is chaotic: not bit for bit).
+        assert chamfer_distance(replayed, recorded) < 0.25 * chamfer_distance(recorded, start)
+        with pytest.raises(ValueError, match="shape"):
+            scene.place_particles(start[:-1])
+        with pytest.raises(ValueError, match="finite"):
+            scene.place_particles(np.full_like(start, np.nan))
