@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 import logging
 import time
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, TypeVar
 
@@ -65,12 +66,17 @@ def check_actions(actions: Any, name: str = "actions") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+_NOT_SCALAR = ("model", "warm_start", "planner_options")
+"""The PlanSettings fields each wire writes in its own form."""
+
+
 @dataclass(frozen=True)
 class PlanSettings:
     """What a plan request asks besides its start and goal; None takes the server's default.
 
     The one list of plan options: :meth:`PlannerClient.plan` builds it, each transport only
-    writes it on its wire (a new option is a field here plus its line in each wire format)."""
+    writes it on its wire; a new option that is one number or name is a field here and a keyword
+    of ``plan``, and the transports write it by name (:meth:`scalar_options`)."""
 
     model: str | None = None
     novelty_weight: float = 0.0
@@ -88,10 +94,18 @@ class PlanSettings:
     novelty_scale: str | None = None
     """How ``novelty_weight`` is read: 'raw' (eq. 4), 'train_mean' or 'calibrated' (None: the server's, raw)."""
 
-    def numeric_options(self) -> dict[str, int | float]:
-        """The numeric options that are set, typed as the wire wants them."""
-        ints = {k: int(v) for k in ("horizon", "samples", "topk", "iterations", "seed") if (v := getattr(self, k)) is not None}
-        return {**ints, "novelty_weight": float(self.novelty_weight)}
+    def scalar_options(self) -> dict[str, int | float | str]:
+        """The options that are one number or name and are set, by their wire names (the proto's
+        and the JSON body's alike), typed as the wire wants them: each transport writes these by
+        name, so a new scalar option is a field here and nothing in the transports."""
+        out: dict[str, int | float | str] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in _NOT_SCALAR or value is None:
+                continue
+            kind = str(f.type)  # the annotation, e.g. "int | None"
+            out[f.name] = str(value) if "str" in kind else float(value) if "float" in kind else int(value)
+        return out
 
 
 @dataclass(frozen=True)
@@ -155,8 +169,8 @@ class PlannerClient(abc.ABC):
         if planner_options:
             options = {str(k): float(v) for k, v in planner_options.items()}
         settings = PlanSettings(
-            model, novelty_weight, horizon, samples, topk, iterations, seed, warm_start, planner or None, options,
-            novelty_scale or None,
+            model=model, novelty_weight=novelty_weight, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
+            seed=seed, warm_start=warm_start, planner=planner or None, planner_options=options, novelty_scale=novelty_scale or None,
         )
         return self._plan(observation, goal, settings, timeout_s)
 

@@ -87,13 +87,11 @@ class GrpcPlannerClient(PlannerClient):
         req = pb.PlanRequest(model=settings.model or "")
         _set_state(req, "start", encode_state(observation, "observation"))
         _set_state(req, "goal", encode_state(goal, "goal"))
-        for name, value in settings.numeric_options().items():
+        for name, value in settings.scalar_options().items():
             setattr(req, name, value)
         if settings.warm_start is not None:
             req.warm_start.CopyFrom(_tensor_pb(settings.warm_start))
-        req.planner = settings.planner or ""
         req.planner_options.update(settings.planner_options or {})
-        req.novelty_scale = settings.novelty_scale or ""
         resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
         actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
         return PlanResult(

@@ -53,10 +53,10 @@ def plan_request_json(observation: np.ndarray, goal: np.ndarray, settings: PlanS
     _optional(body, model=settings.model or None)
     _state_json(body, "start", encode_state(observation, "observation"))
     _state_json(body, "goal", encode_state(goal, "goal"))
-    _optional(body, **settings.numeric_options(), deadline_s=deadline_s)
+    _optional(body, **settings.scalar_options(), deadline_s=deadline_s)
     if settings.warm_start is not None:
         body["warm_start"] = settings.warm_start.astype(float).tolist()
-    _optional(body, planner=settings.planner, planner_options=settings.planner_options, novelty_scale=settings.novelty_scale)
+    _optional(body, planner_options=settings.planner_options)
     return body
 
 

@@ -33,6 +33,7 @@ from server.requests import (
     ModelInfo,
     NoveltyInput,
     NoveltyOutput,
+    PLAN_SCALAR_FIELDS,
     PlanInput,
     PlanOutput,
     RolloutInput,
@@ -82,14 +83,18 @@ def _matrix(req: Any, name: str, required: bool) -> np.ndarray | None:
     return decode_tensor(getattr(req, name).data, list(getattr(req, name).shape), name, getattr(req, name).dtype)
 
 
+def _scalar(req: Any, name: str) -> Any:
+    """A scalar field, None when unset: absent where it has presence (``optional``), else empty."""
+    if req.DESCRIPTOR.fields_by_name[name].has_presence:
+        return _optional(req, name)
+    return getattr(req, name) or None
+
+
 def plan_input(req: pb.PlanRequest, received_at: float) -> PlanInput:
     return PlanInput(
         model=req.model, start=_observation(req, "start"), goal=_observation(req, "goal"),
-        horizon=_optional(req, "horizon"), samples=_optional(req, "samples"), topk=_optional(req, "topk"),
-        iterations=_optional(req, "iterations"), novelty_weight=_optional(req, "novelty_weight"),
-        seed=_optional(req, "seed"), warm_start=_matrix(req, "warm_start", required=False),
-        planner=req.planner or None, planner_options=dict(req.planner_options) or None,
-        novelty_scale=req.novelty_scale or None, deadline_s=_optional(req, "deadline_s"), received_at=received_at,
+        warm_start=_matrix(req, "warm_start", required=False), planner_options=dict(req.planner_options) or None,
+        received_at=received_at, **{name: _scalar(req, name) for name in PLAN_SCALAR_FIELDS},
     )
 
 

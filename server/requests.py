@@ -58,6 +58,14 @@ class PlanInput:
     """perf_counter() when the request arrived (timings and deadlines count from here)."""
 
 
+PLAN_SCALAR_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(PlanInput) if f.name not in ("model", "start", "goal", "warm_start", "planner_options", "received_at")
+)
+"""The plan options that are one number or name: each transport copies them by these names (the
+JSON schema's fields and the proto's are named alike; a test holds them to it), so a new option
+needs no line in either."""
+
+
 @dataclass
 class RolloutInput:
     """A rollout request, decoded."""

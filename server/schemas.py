@@ -103,10 +103,9 @@ class PlanRequest(_Strict):
             "goal", _image(self.goal_image, "goal_image"), self.goal_latent and self.goal_latent.wire("goal_latent")
         )
         return req.PlanInput(
-            model=self.model, start=start, goal=goal, horizon=self.horizon, samples=self.samples, topk=self.topk,
-            iterations=self.iterations, novelty_weight=self.novelty_weight, seed=self.seed,
-            warm_start=_matrix(self.warm_start, "warm_start"), planner=self.planner, planner_options=self.planner_options,
-            novelty_scale=self.novelty_scale, deadline_s=self.deadline_s, received_at=received_at,
+            model=self.model, start=start, goal=goal, warm_start=_matrix(self.warm_start, "warm_start"),
+            planner_options=self.planner_options, received_at=received_at,
+            **{name: getattr(self, name) for name in req.PLAN_SCALAR_FIELDS},
         )
 
 

@@ -56,3 +56,26 @@ def test_the_proto_and_the_openapi_document_state_the_defaults_the_engine_applie
         comment = re.search(rf"//([^\n]*)\n\s*optional \w+ {field_name} =", proto)
         assert comment and f"(default {value:g}" in comment.group(1), (field_name, comment and comment.group(1))
         assert f"(default {value:g})" in PlanRequest.model_fields[field_name].description, field_name
+
+
+@pytest.mark.unit
+def test_the_scalar_plan_options_are_named_alike_on_every_wire():
+    """Each transport copies the scalar plan options by name: a field the JSON schema, the proto
+    or the client's settings lacks (or spells differently) would be dropped silently."""
+    from client.base import PlanSettings
+    from protos.grpc_gen import planner_pb2
+    from server.requests import PLAN_SCALAR_FIELDS
+    from server.schemas import PlanRequest
+
+    assert {"horizon", "samples", "novelty_weight", "planner", "novelty_scale", "deadline_s"} <= set(PLAN_SCALAR_FIELDS)
+    proto_fields = planner_pb2.PlanRequest.DESCRIPTOR.fields_by_name
+    for name in PLAN_SCALAR_FIELDS:
+        assert name in PlanRequest.model_fields, name
+        assert name in proto_fields, name
+        field = proto_fields[name]
+        repeated = field.is_repeated if hasattr(field, "is_repeated") else field.label == field.LABEL_REPEATED
+        assert not repeated, name
+        # Without presence, unset is the zero value: only names may be read so (a number's 0 is a value).
+        assert field.has_presence or field.type == field.TYPE_STRING, name
+    client_scalars = set(PlanSettings(horizon=3, samples=8, topk=2, iterations=1, seed=1, planner="cem", novelty_scale="raw").scalar_options())
+    assert client_scalars <= set(PLAN_SCALAR_FIELDS), client_scalars - set(PLAN_SCALAR_FIELDS)
