@@ -125,7 +125,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=5, help="start/goal pairs per (scene, w) (default 5, as the paper)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the start/goal pairs and of the CEM (default 0)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"), help="output folder; its results.jsonl makes the run resumable (default bench_out)")
-    parser.add_argument("--clients", type=int, default=1, help="episodes in flight at once, sharing the server's batches (default 1)")
+    parser.add_argument(
+        "--clients", type=int, default=None,
+        help="episodes in flight at once, sharing the server's batches (default 1; with --ray, the cluster's CPUs)",
+    )
     parser.add_argument("--planner", default=d.planner, help=f"the server's planner: {', '.join(PLANNERS)} (default {d.planner})")
     parser.add_argument(
         "--planner-option", type=_param, action="append", default=[], metavar="KEY=VALUE",
@@ -166,19 +169,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also run the planner-free baselines (no action, random policy, recorded actions with episode goals) "
         "on the same start/goal pairs (default on)",
     )
-
-
     parser.add_argument(
         "--record-data", type=Path, default=None, metavar="FILE.h5",
         help="also write the MPC episodes as a training data set (on-policy data; one scene; frames = budget x frameskip + 1; "
         "see sim_runner.bench_record)",
+    )
+    parser.add_argument(
+        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+        help="run the episodes as Ray tasks over a cluster's CPUs (the results are the same): ADDRESS of a running "
+        "cluster (e.g. 10.0.0.1:6379), or none for RAY_ADDRESS's, else a local one. Every node must reach --server, "
+        "and share --out if the episodes write files (figures, --gif, --video, --record-data)",
     )
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.clients < 1:
+    if args.clients is not None and args.clients < 1:
         raise ValueError(f"--clients must be >= 1, got {args.clients}")
     if args.video and importlib.util.find_spec("cv2") is None:
         raise ValueError('--video needs opencv-python-headless: pip install -e ".[video]"')
@@ -196,10 +203,11 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     scene_kwargs = tuple(sorted(params.items()))
     return BenchConfig(
         server=args.server, out=args.out, scenes=tuple(args.scenes), weights=tuple(args.weights), episodes=args.episodes,
-        seed=args.seed, clients=args.clients, settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
+        seed=args.seed, clients=args.clients if args.clients is not None else (0 if args.ray else 1),
+        settings=settings, scene_kwargs=scene_kwargs, figures=not args.no_figures,
         gif=args.gif, video=args.video, timeout_s=args.timeout, retries=args.retries, wait_s=args.wait,
         goals=args.goals, goal_data=tuple(args.goal_data), goal_steps=args.goal_steps, baselines=args.baselines,
-        record_data=args.record_data,
+        record_data=args.record_data, ray=args.ray,
     )
 
 

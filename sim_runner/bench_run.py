@@ -1,10 +1,11 @@
 """The run loop of ``wmvae bench``: the served models checked, the missing baselines and MPC
-episodes run (``--clients`` at once, in a fresh process for scenes that need one) and
-appended to the results file, then the report written."""
+episodes run (``--clients`` at once, in a fresh process for scenes that need one, or as Ray
+tasks with ``--ray``) and appended to the results file, then the report written."""
 
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import logging
 import multiprocessing
 import threading
@@ -22,6 +23,7 @@ from sim_runner.bench_report import BenchReport, write_report
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results
 from sim_runner.episode import run_episode
 from sim_runner.episode_spec import CD_UNITS_PER_METRE, EpisodeSpec
+from sim_runner.fanout import RayFanout
 
 # The command's logger: its lines read the same whichever module of it writes them.
 log = logging.getLogger("sim_runner.bench")
@@ -69,27 +71,41 @@ def check_models(planner: PlannerClient, scenes: Iterable[str]) -> dict[str, Mod
     return found
 
 
-def run_baselines(cfg: BenchConfig, specs: list[BaselineSpec], writer: ResultsWriter) -> tuple[int, int]:
-    """Run the baseline episodes ``specs`` and append their records; returns (ran, failed).
+def _baseline_outcome(spec: BaselineSpec, isolate: bool = True) -> tuple[BaselineSpec, dict | None, Exception | None]:
+    """Run one baseline (with ``isolate``, in a fresh process for the scenes that need one):
+    (spec, record, None) or (spec, None, its error)."""
+    try:
+        if isolate and _needs_fresh_process(spec.scene):
+            ctx = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                return spec, pool.submit(_isolated_baseline, spec).result(), None
+        return spec, run_baseline(spec).to_dict(), None
+    except Exception as exc:
+        return spec, None, exc
+
+
+def run_baselines(cfg: BenchConfig, specs: list[BaselineSpec], writer: ResultsWriter, fanout: RayFanout | None = None) -> tuple[int, int]:
+    """Run the baseline episodes ``specs`` (here, or as Ray tasks on ``fanout``) and append their
+    records; returns (ran, failed).
 
     A ValueError (a start that does not match its recording, a bad data set) is raised at
     once: every other episode would fail the same way.
     """
+    if fanout is None:
+        outcomes = map(_baseline_outcome, specs)
+    else:
+        # A Ray task of a scene that needs a fresh process gets one (max_calls=1): no nested pool.
+        fresh = any(_needs_fresh_process(s.scene) for s in specs)
+        outcomes = fanout.map_unordered(_baseline_outcome, [(s, False) for s in specs], fresh=fresh)
     ran = failed = 0
-    for i, spec in enumerate(specs):
-        try:
-            if _needs_fresh_process(spec.scene):
-                ctx = multiprocessing.get_context("spawn")
-                with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                    record = pool.submit(_isolated_baseline, spec).result()
-            else:
-                record = run_baseline(spec).to_dict()
-        except ValueError:
-            raise
-        except Exception as exc:  # a simulator failure of one episode: record it, go on
+    for i, (spec, record, exc) in enumerate(outcomes):
+        if isinstance(exc, ValueError):
+            raise exc
+        if exc is not None:  # a simulator failure of one episode: record it, go on
             failed += 1
             log.error("%s %s baseline, episode %d failed: %s", spec.scene, spec.method, spec.episode, exc)
             continue
+        assert record is not None
         writer.append(record)
         ran += 1
         log.info(
@@ -110,6 +126,12 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
     client_kwargs = {"timeout_s": cfg.timeout_s, "retry": retry}
     own = planner is None
     planner = planner or client.connect(cfg.server, **client_kwargs)
+    fanout = None
+    if cfg.ray is not None:
+        fanout = RayFanout(cfg.ray)
+        if cfg.clients == 0:
+            cfg = dataclasses.replace(cfg, clients=fanout.cpus)
+        log.info("episodes as Ray tasks: %d CPUs in the cluster, %d episodes in flight", fanout.cpus, cfg.clients)
     try:
         models = _served_models(planner, cfg)
         encoders = {scene: info.encoder_label for scene, info in models.items()}
@@ -119,7 +141,7 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
         writer = ResultsWriter(results_path)
         # Baselines first: seconds of simulation, and a start that does not match its
         # recording shows up before any planning time is spent.
-        baseline_runs = _run_missing_baselines(cfg, models, done, writer)
+        baseline_runs = _run_missing_baselines(cfg, models, done, writer, fanout)
 
         specs = cfg.specs()
         todo = [s for s in specs if s.key not in done]
@@ -127,7 +149,7 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
         if skipped:
             log.info("resuming: %d of %d episodes already in %s", skipped, len(specs), results_path)
         t_run = time.perf_counter()
-        failed = _run_episodes(cfg, planner, todo, writer, encoders, client_kwargs)
+        failed = _run_episodes(cfg, planner, todo, writer, encoders, client_kwargs, fanout)
         run_wall = time.perf_counter() - t_run
         if cfg.record_data is not None and failed:
             log.warning("--record-data %s not written: %d episode(s) failed; rerun the same command to finish them", cfg.record_data, failed)
@@ -140,6 +162,8 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
             baseline_runs=baseline_runs,
         )
         report.wall_s = time.perf_counter() - t_start
+        for line in fanout.throughput_lines("tasks") if fanout else []:
+            log.info("%s", line)
         return report
     finally:
         if own:
@@ -164,20 +188,31 @@ def _served_models(planner: PlannerClient, cfg: BenchConfig) -> dict[str, ModelI
     return models
 
 
-def _run_missing_baselines(cfg: BenchConfig, models: dict[str, ModelInfo], done: dict[str, dict], writer: ResultsWriter) -> dict[str, float]:
+def _run_missing_baselines(
+    cfg: BenchConfig, models: dict[str, ModelInfo], done: dict[str, dict], writer: ResultsWriter, fanout: RayFanout | None
+) -> dict[str, float]:
     """Run the baselines not yet in the results file; returns the counts and wall time that
     summary.json records under ``baseline_runs``."""
     env_actions = env_actions_per_episode(cfg.settings, models)
     baseline_specs = cfg.baseline_specs(env_actions)
     baseline_todo = [b for b in baseline_specs if b.key not in done]
     t_base = time.perf_counter()
-    baselines_ran, baselines_failed = run_baselines(cfg, baseline_todo, writer)
+    baselines_ran, baselines_failed = run_baselines(cfg, baseline_todo, writer, fanout)
     baseline_wall = time.perf_counter() - t_base
     return {"ran": baselines_ran, "skipped": len(baseline_specs) - len(baseline_todo), "failed": baselines_failed, "wall_s": baseline_wall}
 
 
-def _episode_record(cfg: BenchConfig, planner: PlannerClient, spec: EpisodeSpec, client_kwargs: dict, label: str) -> dict:
-    """Run one MPC episode: in a fresh process for the scenes that need one, else on ``planner``."""
+def _episode_record(
+    cfg: BenchConfig, planner: PlannerClient, spec: EpisodeSpec, client_kwargs: dict, label: str, fanout: RayFanout | None
+) -> dict:
+    """Run one MPC episode: as a Ray task on ``fanout`` (with its own client), in a fresh process
+    for the scenes that need one, else on ``planner``."""
+    if fanout is not None:
+        # An absolute --out: a Ray worker does not run in this process's working directory.
+        return fanout.run(
+            _isolated_episode, cfg.server, client_kwargs, spec, str(cfg.out.resolve()), cfg.figures, cfg.gif, cfg.video, label,
+            cfg.record_data is not None, fresh=_needs_fresh_process(spec.scene),
+        )
     if _needs_fresh_process(spec.scene):
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
@@ -191,7 +226,8 @@ def _episode_record(cfg: BenchConfig, planner: PlannerClient, spec: EpisodeSpec,
 
 
 def _run_episodes(
-    cfg: BenchConfig, planner: PlannerClient, todo: list[EpisodeSpec], writer: ResultsWriter, encoders: dict[str, str], client_kwargs: dict
+    cfg: BenchConfig, planner: PlannerClient, todo: list[EpisodeSpec], writer: ResultsWriter, encoders: dict[str, str], client_kwargs: dict,
+    fanout: RayFanout | None = None,
 ) -> int:
     """Run the MPC episodes ``todo``, ``cfg.clients`` in flight at once, appending each record as
     it ends; returns how many failed. An error that every other episode would share (the server
@@ -200,7 +236,7 @@ def _run_episodes(
     progress = {"n": 0}
 
     def one(spec: EpisodeSpec) -> dict:
-        record = _episode_record(cfg, planner, spec, client_kwargs, encoders.get(spec.scene, ""))
+        record = _episode_record(cfg, planner, spec, client_kwargs, encoders.get(spec.scene, ""), fanout)
         writer.append(record)
         with lock:
             progress["n"] += 1

@@ -26,15 +26,17 @@ import json
 import multiprocessing
 import sys
 from dataclasses import asdict, dataclass, field
-from multiprocessing.pool import Pool
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
 from sim_runner.policy import PolicyConfig, RandomPolicy
 from sim_runner.scenes import SCENES, Scene, SimulationDiverged, make_scene
 from wmvae.data import DatasetError, DatasetSpec, DatasetWriter
+
+if TYPE_CHECKING:
+    from sim_runner.fanout import RayFanout
 
 
 @dataclass
@@ -51,6 +53,9 @@ class CollectConfig:
     scene_params: dict = field(default_factory=dict)  # overrides of the scene's config fields
     random_fraction: float = PolicyConfig.random_fraction
     compression: str = "gzip"
+    ray: str | None = None
+    """Run the episodes as Ray tasks on this cluster (an address, or ``sim_runner.fanout.LOCAL``)
+    instead of ``workers`` local processes; the data set is the same."""
 
     def __post_init__(self) -> None:
         if self.scene not in SCENES:
@@ -126,6 +131,15 @@ def _init_worker(scene: str, scene_params: dict, task: dict) -> None:
     _task = task
 
 
+def _work_on(scene: str, scene_params: dict, task: dict, item: tuple[int, int]) -> Episode | Diverged:
+    """:func:`_work` in a Ray worker, whose scene is built on its first episode (or again, for another)."""
+    if _scene is None or _task != task or _scene.name != scene:
+        if _scene is not None:
+            _scene.close()
+        _init_worker(scene, scene_params, task)
+    return _work(item)
+
+
 def _work(item: tuple[int, int]) -> Episode | Diverged:
     index, attempt = item
     assert _scene is not None
@@ -165,6 +179,11 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
     with make_scene(cfg.scene, **scene_params) as probe:
         spec = _spec(cfg, probe, policy)
         fresh = probe.fresh_process_per_episode
+    fanout = None
+    if cfg.ray is not None:  # connect first: a bad address is refused before any file is made
+        from sim_runner.fanout import RayFanout
+
+        fanout = RayFanout(cfg.ray)
     writer = DatasetWriter(cfg.out, spec, compression=cfg.compression)
     if writer.discarded_partial:
         print(f"warning: {writer.discarded_partial}", file=sys.stderr)
@@ -174,18 +193,20 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
     pending = writer.pending
     if len(pending) < cfg.episodes:
         print(f"resuming {writer.partial}: {cfg.episodes - len(pending)} of {cfg.episodes} episodes already written", file=sys.stderr)
-    task = {"frames": cfg.frames, "policy": asdict(policy), "seed": cfg.seed}
-    ctx = multiprocessing.get_context("spawn")
+    task = {"frames": cfg.frames, "policy": asdict(policy), "seed": cfg.seed, "scene_params": scene_params}
     items = [(i, 0) for i in pending]  # (episode index, attempt)
+    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
+    if fanout is not None:
+        return _collect_on_ray(fanout, cfg, scene_params, task, fresh, items, writer, bar, stop_after)
+    ctx = multiprocessing.get_context("spawn")
     pool = ctx.Pool(
         min(cfg.workers, len(items)) or 1,
         initializer=_init_worker,
         initargs=(cfg.scene, scene_params, task),
         maxtasksperchild=1 if fresh else None,
     )
-    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
     try:
-        if not _write_episodes(pool, items, writer, bar, stop_after):
+        if not _write_episodes(lambda todo: pool.imap_unordered(_work, todo, chunksize=1), items, writer, bar, stop_after):
             return None
         pool.close()
         return writer.finalize()
@@ -196,10 +217,34 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
         writer.close()
 
 
+def _collect_on_ray(
+    fanout: "RayFanout", cfg: CollectConfig, scene_params: dict, task: dict, fresh: bool, items: list[tuple[int, int]],
+    writer: DatasetWriter, bar: Any, stop_after: int | None,
+) -> Path | None:
+    """:func:`collect`'s episodes as Ray tasks on ``fanout``; the parent writes them as they come."""
+    print(f"collecting on Ray: {fanout.cpus} CPUs", file=sys.stderr)
 
-def _write_episodes(pool: Pool, items: list[tuple[int, int]], writer: DatasetWriter, bar: Any, stop_after: int | None) -> bool:
-    """Record ``items`` (episode index, attempt) in ``pool`` and write each episode as it comes;
-    False when ``stop_after`` new episodes were written with some still pending.
+    def record(todo: list[tuple[int, int]]) -> Any:
+        return fanout.map_unordered(_work_on, [(cfg.scene, scene_params, task, item) for item in todo], fresh=fresh)
+
+    try:
+        if not _write_episodes(record, items, writer, bar, stop_after):
+            return None
+        return writer.finalize()
+    finally:
+        bar.close()
+        writer.close()
+        for line in fanout.throughput_lines("episodes"):
+            print(line, file=sys.stderr)
+
+
+def _write_episodes(
+    record: Callable[[list[tuple[int, int]]], Iterator[Episode | Diverged]], items: list[tuple[int, int]], writer: DatasetWriter,
+    bar: Any, stop_after: int | None,
+) -> bool:
+    """Record ``items`` (episode index, attempt) with ``record`` (the local pool's or Ray's map,
+    yielding episodes as they finish) and write each episode as it comes; False when
+    ``stop_after`` new episodes were written with some still pending.
 
     Raises :class:`SimulationDiverged` when an episode diverges ``MAX_REDRAWS`` + 1 times in a row.
     """
@@ -208,7 +253,7 @@ def _write_episodes(pool: Pool, items: list[tuple[int, int]], writer: DatasetWri
     # task of its own (so a cloth redraw too runs first in a fresh process).
     while items:
         redraw = []
-        for ep in pool.imap_unordered(_work, items, chunksize=1):
+        for ep in record(items):
             if isinstance(ep, Diverged):
                 if ep.attempt >= MAX_REDRAWS:
                     raise SimulationDiverged(
@@ -256,6 +301,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--random-fraction", type=float, default=PolicyConfig.random_fraction, help="share of uniformly random actions")
     parser.add_argument("--compression", choices=["gzip", "lzf"], default="gzip", help="image chunk compression")
+    parser.add_argument(
+        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+        help="run the episodes as Ray tasks over a cluster's CPUs instead of --workers processes (the data set is "
+        "the same): ADDRESS of a running cluster (e.g. 10.0.0.1:6379), or none for RAY_ADDRESS's, else a local one",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     # Stops after N new episodes, leaving OUT.partial as an interruption would (for tests).
     parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -275,6 +325,7 @@ def run(args: argparse.Namespace) -> int:
             scene_params=dict(args.param),
             random_fraction=args.random_fraction,
             compression=args.compression,
+            ray=args.ray,
         )
         path = collect(cfg, progress=not args.no_progress, stop_after=args.stop_after)
     except (ValueError, TypeError, DatasetError) as exc:
