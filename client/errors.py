@@ -22,7 +22,8 @@ class PlannerError(ClientError):
     """
 
     def __init__(
-        self, status: int, message: str, *, code: str = "", url: str = "", attempts: int = 1, retry_after_s: float | None = None
+        self, status: int, message: str, *, code: str = "", url: str = "", attempts: int = 1, retry_after_s: float | None = None,
+        from_gateway: bool = False,
     ) -> None:
         super().__init__(status, message)
         self.status = int(status)
@@ -31,11 +32,16 @@ class PlannerError(ClientError):
         self.url = str(url)
         self.attempts = int(attempts)
         self.retry_after_s = retry_after_s
+        self.from_gateway = bool(from_gateway)
+        """The answer lacks the server's JSON error body: a proxy in front of it gave it."""
 
     @property
     def retryable(self) -> bool:
-        """True for overload answers (429 / 503) that a later attempt may get past."""
-        return self.status in (429, 503)
+        """True for overload answers (429 / 503) that a later attempt may get past, and for a
+        proxy's 500 / 502 / 504 (a load balancer, or Ray Serve's proxy whose replica died):
+        every call of this API is a pure function of its request, so resending it is safe. The
+        server's own 500s (with its JSON error body) are not retried: they would repeat."""
+        return self.status in (429, 503) or (self.from_gateway and self.status in (500, 502, 504))
 
     def __str__(self) -> str:
         where = f" from {self.url}" if self.url else ""

@@ -179,7 +179,8 @@ def _error_from_response(response: httpx.Response, url: str) -> PlannerError:
                 f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg', d)}" if isinstance(d, dict) else str(d) for d in detail
             )
         message = str(detail)
-    return PlannerError(response.status_code, message, code=code, url=url, retry_after_s=retry_after)
+    from_gateway = not (isinstance(body, dict) and isinstance(body.get("error"), dict))
+    return PlannerError(response.status_code, message, code=code, url=url, retry_after_s=retry_after, from_gateway=from_gateway)
 
 
 __all__ = ["HttpPlannerClient", "ClientError"]

@@ -1,8 +1,10 @@
 """Retries with exponential backoff and full jitter, honouring the server's Retry-After.
 
-Only overload answers are retried (HTTP 429 / 503, gRPC RESOURCE_EXHAUSTED / UNAVAILABLE)
-and, optionally, failed connections: the server rejected the request before doing any
-work, so sending it again is safe even for a non-idempotent call.
+Overload answers are retried (HTTP 429 / 503, gRPC RESOURCE_EXHAUSTED / UNAVAILABLE), a
+proxy's 500 / 502 / 504 (one without the server's JSON error body: a load balancer, or Ray
+Serve's proxy whose replica died), and, optionally, failed connections. Every call of this
+API is a pure function of its request (a plan with its seed included), so sending one again
+is safe; the server's own 500s are not retried, as they would repeat.
 """
 
 from __future__ import annotations

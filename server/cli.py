@@ -7,6 +7,7 @@ import asyncio
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -14,6 +15,9 @@ from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
 from wmvae.config import PRECISIONS
+
+if TYPE_CHECKING:
+    from server.engine import Engine
 
 log = logging.getLogger("server")
 
@@ -65,6 +69,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoder-weights", help="where to find the encoder weights, if not where the checkpoint says")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
+    parser.add_argument(
+        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+        help="serve HTTP as a Ray Serve application of --ray-replicas engines (each with its own batching) on this "
+        "cluster (ADDRESS, or none: RAY_ADDRESS's, else a local one); no gRPC (server/ray_serve.py)",
+    )
+    parser.add_argument("--ray-replicas", type=int, default=1, metavar="N", help="with --ray: replicas, or the fewest when autoscaling")
+    parser.add_argument("--ray-max-replicas", type=int, default=None, metavar="N",
+                        help="with --ray: autoscale between --ray-replicas and N on the requests queued per replica")
+    parser.add_argument("--ray-target-requests", type=float, default=8.0, metavar="R",
+                        help="with --ray autoscaling: requests in flight per replica to scale towards (default 8)")
+    parser.add_argument("--ray-replica-cpus", type=float, default=1.0, metavar="C", help="with --ray: CPUs each replica reserves (default 1)")
 
 
 def read_token(path: Path) -> str:
@@ -121,10 +136,9 @@ def _host_list(text: str | None) -> tuple[str, ...] | None:
     return names
 
 
-def run(args: argparse.Namespace) -> int:
-    """Serve until SIGTERM / Ctrl-C; 0 after a clean drain."""
+def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
+    """The started, warmed-up engine of ``wmvae serve``'s options, and the server settings."""
     from server.engine import Engine
-    from server.runtime import PlannerServer
 
     if getattr(args, "inference_chunk", 0) < 0:
         raise ValueError(f"--inference-chunk must be >= 0 (0: one call per batch), got {args.inference_chunk}")
@@ -159,6 +173,19 @@ def run(args: argparse.Namespace) -> int:
         engine.mark_ready()
     else:
         engine.warmup()
+    return engine, settings
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGTERM / Ctrl-C; 0 after a clean drain."""
+    from server.runtime import PlannerServer
+
+    if getattr(args, "ray", None) is not None:
+        from server.ray_serve import serve_on_ray
+
+        return serve_on_ray(args)
+    engine, settings = build_engine(args)
+    engine_settings = engine.settings
     server = PlannerServer(engine, settings, access_log=args.access_log)
 
     async def main() -> None:

@@ -49,7 +49,7 @@ class BenchConfig:
     record_data: Path | None = None
     """Also write the MPC episodes as a training data set here (:mod:`sim_runner.bench_record`)."""
     ray: str | None = None
-    """Run the episodes as Ray tasks on this cluster (an address, or ``sim_runner.fanout.LOCAL``);
+    """Run the episodes as Ray tasks on this cluster (an address, or ``wmvae.cluster.LOCAL``);
     ``clients`` 0 then means one episode in flight per CPU of the cluster."""
     _goal_sources: dict[str, GoalSource] = field(default_factory=dict, init=False, repr=False, compare=False)
 

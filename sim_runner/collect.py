@@ -54,7 +54,7 @@ class CollectConfig:
     random_fraction: float = PolicyConfig.random_fraction
     compression: str = "gzip"
     ray: str | None = None
-    """Run the episodes as Ray tasks on this cluster (an address, or ``sim_runner.fanout.LOCAL``)
+    """Run the episodes as Ray tasks on this cluster (an address, or ``wmvae.cluster.LOCAL``)
     instead of ``workers`` local processes; the data set is the same."""
 
     def __post_init__(self) -> None:

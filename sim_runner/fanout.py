@@ -16,32 +16,11 @@ Every node needs the project installed, and for ``bench`` it must reach the serv
 
 from __future__ import annotations
 
-import socket
 import time
 from collections import Counter
 from typing import Any, Callable, Iterable, Iterator
 
-LOCAL = "local"
-"""``--ray`` without an address: the cluster RAY_ADDRESS names, else a new one on this machine."""
-
-INSTALL_HINT = 'pip install -e ".[ray]"'
-
-
-_connected_to: str | None = None
-"""The ``--ray`` address this process's Ray connection was made with."""
-
-CONNECT_TIMEOUT_S = 5.0
-
-
-def _check_reachable(address: str) -> None:
-    """Refuse at once a HOST:PORT nothing listens on (``ray.init`` would retry for minutes)."""
-    host, sep, port = address.rpartition(":")
-    if address == LOCAL or "://" in address or not sep or not port.isdigit():
-        return  # a local cluster, "auto", or a ray:// client address: Ray resolves those
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
-    except OSError as exc:
-        raise ValueError(f"--ray {address}: no Ray cluster answers there ({exc}); start one with `ray start --head`") from None
+from wmvae.cluster import connect_ray
 
 
 def _on_node(fn: Callable[..., Any], args: tuple) -> tuple[str, Any]:
@@ -55,21 +34,7 @@ class RayFanout:
     """Runs functions as one-CPU Ray tasks and counts, per node, the tasks it ran."""
 
     def __init__(self, address: str) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise ValueError(f"--ray needs Ray, which is not installed: {INSTALL_HINT}") from None
-        self._ray = ray
-        global _connected_to
-        if ray.is_initialized() and _connected_to != address:
-            ray.shutdown()  # connected elsewhere (an earlier command in this process)
-        if not ray.is_initialized():
-            _check_reachable(address)
-            try:
-                ray.init(address=None if address == LOCAL else address, include_dashboard=False, log_to_driver=False)
-            except (ConnectionError, ValueError, RuntimeError) as exc:
-                raise ValueError(f"--ray {address}: cannot connect to the Ray cluster: {exc}") from None
-            _connected_to = address
+        self._ray = ray = connect_ray(address)
         self._plain = ray.remote(num_cpus=1)(_on_node)
         self._fresh = ray.remote(num_cpus=1, max_calls=1)(_on_node)
         self.tasks_per_node: Counter[str] = Counter()

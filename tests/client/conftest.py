@@ -20,7 +20,7 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from PIL import Image
 
 N_PATCH, D_LAT = 4, 3
@@ -37,6 +37,8 @@ class Script:
     calls: list[tuple[float, str]] = field(default_factory=list)
     requests: list[Any] = field(default_factory=list)
     delay_s: float = 0.0
+    plain: bool = False
+    """HTTP: fail with a plain-text body, as a proxy in front of the server does."""
 
     def should_fail(self, path: str) -> bool:
         self.calls.append((time.monotonic(), path))
@@ -99,8 +101,10 @@ MODEL = {
 def make_http_app(script: Script):
     app = FastAPI()
 
-    def failure() -> JSONResponse:
+    def failure() -> Response:
         headers = {"retry-after": script.retry_after} if script.retry_after is not None else {}
+        if script.plain:
+            return PlainTextResponse("Internal Server Error", status_code=script.status)
         code = "RESOURCE_EXHAUSTED" if script.status == 429 else "UNAVAILABLE"
         return JSONResponse({"error": {"code": code, "message": script.message}}, status_code=script.status, headers=headers)
 

@@ -123,6 +123,18 @@ def test_retries_on_overload_then_succeeds(fake, status):
     assert len([p for _, p in script.calls if p == "plan"]) == 3
 
 
+def test_a_proxys_500_is_retried_and_the_servers_own_is_not(_http_server, script):
+    url, holder = _http_server
+    holder["script"] = script
+    script.fail, script.status, script.plain = 2, 500, True  # e.g. Ray Serve's proxy, its replica gone
+    with client.connect(url, retry=FAST_RETRY) as c:
+        assert c.plan(_image(), _image(), horizon=2).timings.attempts == 3
+        script.fail, script.plain = 1, False  # the server's JSON error: a bug that would repeat
+        with pytest.raises(PlannerError) as info:
+            c.plan(_image(), _image(), horizon=2)
+    assert info.value.status == 500 and info.value.attempts == 1 and not info.value.retryable
+
+
 def test_retry_after_is_honoured(fake):
     url, script = fake
     script.fail, script.status, script.retry_after = 1, 429, "0.3"

@@ -125,3 +125,65 @@ def test_ray_errors_name_the_address(tmp_path: Path, capsys):
                  "--out", str(tmp_path / "x.h5"), "--no-progress", "--ray", address])
     assert code == 2
     assert f"--ray {address}" in capsys.readouterr().err
+
+
+def test_serve_on_ray_replicas_answer_plans_and_a_killed_replica_loses_no_request(cluster, live_server, tmp_path: Path):
+    import signal
+    import threading
+    import time
+
+    import httpx
+    import numpy as np
+
+    import client
+
+    port = _free_port()
+    log_path = tmp_path / "serve.log"
+    cmd = [sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", live_server["checkpoint"], "--ray", cluster,
+           "--ray-replicas", "2", "--ray-replica-cpus", "0.5", "--http-port", str(port), "--threads", "1"]
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 300
+        while True:  # the proxy answers once the application is deployed and its replicas warm
+            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()[-3000:]
+            try:
+                if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(1)
+        replicas = {httpx.get(f"{url}/readyz", timeout=10).headers["x-replica"] for _ in range(20)}
+        assert len(replicas) == 2, replicas  # both replicas answer, each with its own engine
+
+        planner = client.connect(url, retry=client.RetryPolicy(max_attempts=6))
+        model = planner.models()[0]
+        image = np.zeros((model.image_size, model.image_size, 3), np.uint8)
+        done, errors = [0], []
+
+        def plans() -> None:
+            for _ in range(10):
+                try:
+                    planner.plan(image, image, model=model.name, horizon=2, samples=8, topk=2, iterations=1)
+                    done[0] += 1
+                except Exception as exc:  # noqa: BLE001 - every failure is counted
+                    errors.append(repr(exc))
+
+        threads = [threading.Thread(target=plans) for _ in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(1.0)
+        victim = sorted(replicas)[0]
+        os.kill(int(victim.rsplit(":", 1)[1]), signal.SIGKILL)  # one replica dies mid-load
+        for t in threads:
+            t.join(timeout=180)
+        assert errors == [] and done[0] == 30
+        planner.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            assert proc.wait(timeout=120) == 0, log_path.read_text()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
