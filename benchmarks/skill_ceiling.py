@@ -75,6 +75,53 @@ def _bootstrap(num: np.ndarray, den: np.ndarray, episode_of: np.ndarray, draws: 
     return [float(v) for v in np.percentile(vals, [2.5, 97.5])]
 
 
+def _window_errors(model, data, w: dict, samples: int) -> dict:  # noqa: ANN001 - a WorldModel, a Dataset
+    """Per step k of one replayed window: the latent MSEs to the recording of copy-last, the
+    model, one replay (mean over the replays) and the replays' spread sigma^2, and the Chamfer
+    distances (mm) the recording moved and the replays ended from it; each (K,)."""
+    e, t, k_steps = w["episode"], w["start"], len(w["actions"])
+    z_rec = model.encode(data.episode_images(e)[t : t + k_steps + 1])  # (K+1, N, D)
+    z_rep = model.encode(w["frames"].reshape(-1, *w["frames"].shape[2:])).reshape(samples, k_steps, *z_rec.shape[1:])
+    acts = model.normalize_actions(torch.as_tensor(w["actions"], dtype=torch.float32))[None]
+    pred = model.rollout(z_rec[None, :1], acts).float()[0]  # (K, N, D)
+    target = z_rec[1:]
+    draws = torch.cat([z_rep, target[None]])  # (S+1, K, N, D): the replays and the recording
+    particles = np.asarray(data.particles[e, t : t + k_steps + 1], dtype=np.float64)
+    return {
+        "copy": (z_rec[:1] - target).pow(2).mean(dim=(1, 2)).numpy(),
+        "model": (pred - target).pow(2).mean(dim=(1, 2)).numpy(),
+        "replay": (z_rep - target[None]).pow(2).mean(dim=(2, 3)).mean(0).numpy(),
+        "sigma2": draws.var(dim=0, unbiased=True).mean(dim=(1, 2)).numpy(),
+        "moved_mm": np.array([chamfer_distance(particles[k + 1], particles[0]) * 1e3 for k in range(k_steps)]),
+        "replay_mm": np.array(
+            [np.mean([chamfer_distance(w["replayed"][i, k], particles[k + 1]) * 1e3 for i in range(samples)]) for k in range(k_steps)]
+        ),
+    }
+
+
+def _rows(per_window: list[dict], episode_of: np.ndarray) -> list[dict]:
+    """One row per step k: the MSEs, the skills with their intervals, the distances."""
+    stack = {key: np.stack([w[key] for w in per_window]).astype(np.float64) for key in per_window[0]}
+    rows = []
+    for k in range(stack["copy"].shape[1]):
+        copy = stack["copy"][:, k]
+        rows.append({
+            "k": k + 1,
+            "mse_copy": float(copy.mean()),
+            "mse_model": float(stack["model"][:, k].mean()),
+            "mse_replay": float(stack["replay"][:, k].mean()),
+            "sigma2": float(stack["sigma2"][:, k].mean()),
+            "skill_model": float(1 - stack["model"][:, k].mean() / copy.mean()),
+            "skill_model_ci": _bootstrap(stack["model"][:, k], copy, episode_of),
+            "skill_one_replay": float(1 - stack["replay"][:, k].mean() / copy.mean()),
+            "ceiling": float(1 - stack["sigma2"][:, k].mean() / copy.mean()),
+            "ceiling_ci": _bootstrap(stack["sigma2"][:, k], copy, episode_of),
+            "moved_mm": float(np.median(stack["moved_mm"][:, k])),
+            "replay_off_mm": float(np.median(stack["replay_mm"][:, k])),
+        })
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
@@ -98,78 +145,29 @@ def main() -> None:
     data = open_dataset(args.data)
     if data.scene != model.config.scene:
         raise SystemExit(f"{args.data} is {data.scene}, the model {model.config.scene}")
-    frames = data.num_frames
-    if max(starts) + args.horizon >= frames:
-        raise SystemExit(f"--starts {args.starts} with --horizon {args.horizon} run past the {frames} frames of an episode")
-    config = recorded_scene_config(data)
+    if max(starts) + args.horizon >= data.num_frames:
+        raise SystemExit(f"--starts {args.starts} with --horizon {args.horizon} run past the {data.num_frames} frames of an episode")
     windows = [
-        {
-            "episode": e,
-            "start": t,
-            "particles": np.asarray(data.particles[e, t], dtype=np.float64),
-            "actions": np.asarray(data.actions[e, t : t + args.horizon], dtype=np.float64),
-        }
+        {"episode": e, "start": t, "particles": np.asarray(data.particles[e, t], dtype=np.float64),
+         "actions": np.asarray(data.actions[e, t : t + args.horizon], dtype=np.float64)}
         for e in range(min(args.episodes, data.num_episodes))
         for t in starts
     ]
+    config = recorded_scene_config(data)
     jobs = [(data.scene, config, windows[i :: args.workers], args.samples, args.nudge, args.seed) for i in range(args.workers)]
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(args.workers) as pool:
-        done = [w for part in pool.map(_replay_windows, jobs) for w in part]
-    done.sort(key=lambda w: (w["episode"], w["start"]))
+        done = sorted((w for part in pool.map(_replay_windows, jobs) for w in part), key=lambda w: (w["episode"], w["start"]))
     sim_s = time.perf_counter() - t0
-
-    k_steps, s = args.horizon, args.samples
-    per_window = []
     with torch.no_grad():
-        for w in done:
-            e, t = w["episode"], w["start"]
-            recorded = data.episode_images(e)[t : t + k_steps + 1]  # (K+1, H, W, 3)
-            z_rec = model.encode(recorded)  # (K+1, N, D)
-            z_rep = model.encode(w["frames"].reshape(-1, *w["frames"].shape[2:])).reshape(s, k_steps, *z_rec.shape[1:])
-            acts = model.normalize_actions(torch.as_tensor(w["actions"], dtype=torch.float32))[None]
-            pred = model.rollout(z_rec[None, :1], acts).float()[0]  # (K, N, D)
-            target = z_rec[1:]
-            draws = torch.cat([z_rep, target[None]])  # (S+1, K, N, D)
-            sigma2 = draws.var(dim=0, unbiased=True).mean(dim=(1, 2))  # (K,)
-            particles = np.asarray(data.particles[e, t : t + k_steps + 1], dtype=np.float64)
-            per_window.append(
-                {
-                    "episode": e,
-                    "copy": (z_rec[:1] - target).pow(2).mean(dim=(1, 2)).numpy(),
-                    "model": (pred - target).pow(2).mean(dim=(1, 2)).numpy(),
-                    "replay": (z_rep - target[None]).pow(2).mean(dim=(2, 3)).mean(0).numpy(),
-                    "sigma2": sigma2.numpy(),
-                    "moved_mm": np.array([chamfer_distance(particles[k + 1], particles[0]) * 1e3 for k in range(k_steps)]),
-                    "replay_mm": np.array(
-                        [np.mean([chamfer_distance(w["replayed"][i, k], particles[k + 1]) * 1e3 for i in range(s)]) for k in range(k_steps)]
-                    ),
-                }
-            )
+        per_window = [_window_errors(model, data, w, args.samples) for w in done]
     data.close()
 
-    episode_of = np.array([w["episode"] for w in per_window])
-    stack = {key: np.stack([w[key] for w in per_window]).astype(np.float64) for key in per_window[0] if key != "episode"}
-    rows = []
-    print(f"{len(per_window)} windows x {s} replays, nudge {args.nudge:g} m; simulation {sim_s:.0f} s on {args.workers} workers")
+    episode_of = np.array([w["episode"] for w in done])
+    rows = _rows(per_window, episode_of)
+    print(f"{len(done)} windows x {args.samples} replays, nudge {args.nudge:g} m; simulation {sim_s:.0f} s on {args.workers} workers")
     print("k | copy MSE | model MSE | replay MSE | sigma2 | skill model [95% CI] | one replay | ceiling [95% CI] | moved mm | replay off mm")
-    for k in range(k_steps):
-        copy = stack["copy"][:, k]
-        row = {
-            "k": k + 1,
-            "mse_copy": float(copy.mean()),
-            "mse_model": float(stack["model"][:, k].mean()),
-            "mse_replay": float(stack["replay"][:, k].mean()),
-            "sigma2": float(stack["sigma2"][:, k].mean()),
-            "skill_model": float(1 - stack["model"][:, k].mean() / copy.mean()),
-            "skill_model_ci": _bootstrap(stack["model"][:, k], copy, episode_of),
-            "skill_one_replay": float(1 - stack["replay"][:, k].mean() / copy.mean()),
-            "ceiling": float(1 - stack["sigma2"][:, k].mean() / copy.mean()),
-            "ceiling_ci": _bootstrap(stack["sigma2"][:, k], copy, episode_of),
-            "moved_mm": float(np.median(stack["moved_mm"][:, k])),
-            "replay_off_mm": float(np.median(stack["replay_mm"][:, k])),
-        }
-        rows.append(row)
+    for row in rows:
         print(
             f"{row['k']} | {row['mse_copy']:.5f} | {row['mse_model']:.5f} | {row['mse_replay']:.5f} | {row['sigma2']:.5f} | "
             f"{row['skill_model']:.3f} [{row['skill_model_ci'][0]:.3f}, {row['skill_model_ci'][1]:.3f}] | {row['skill_one_replay']:.3f} | "
@@ -177,9 +175,9 @@ def main() -> None:
         )
     if args.out:
         report = {
-            "run_dir": args.run_dir, "data": args.data, "windows": len(per_window),
-            "episodes": int(len(np.unique(episode_of))), "starts": starts, "samples": s, "nudge_m": args.nudge,
-            "encoder": model.config.encoder_weights_source, "simulation_s": round(sim_s, 1), "rows": rows,
+            "run_dir": args.run_dir, "data": args.data, "windows": len(done), "episodes": int(len(np.unique(episode_of))),
+            "starts": starts, "samples": args.samples, "nudge_m": args.nudge, "encoder": model.config.encoder_weights_source,
+            "simulation_s": round(sim_s, 1), "rows": rows,
         }
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
 
