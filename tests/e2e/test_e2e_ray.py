@@ -56,8 +56,9 @@ def cluster(tmp_path_factory) -> Iterator[str]:
     old = {k: os.environ.get(k) for k in ("RAY_AUTH_TOKEN_PATH", "RAY_USAGE_STATS_ENABLED")}
     try:
         subprocess.run(
+            # Ray's default temp dir: its socket paths must stay under the 107 characters Unix allows.
             [ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--include-dashboard=false",
-             "--temp-dir", str(root / "session"), *common], env=env, check=True, capture_output=True, timeout=120,
+             *common], env=env, check=True, capture_output=True, timeout=120,
         )
         subprocess.run(
             [ray_cli, "start", "--address", address, "--node-ip-address", "127.0.0.1", *common], env=env, check=True,
