@@ -127,12 +127,12 @@ def run_bench(cfg: BenchConfig, *, planner: PlannerClient | None = None) -> Benc
     own = planner is None
     planner = planner or client.connect(cfg.server, **client_kwargs)
     fanout = None
-    if cfg.ray is not None:
-        fanout = RayFanout(cfg.ray)
-        if cfg.clients == 0:
-            cfg = dataclasses.replace(cfg, clients=fanout.cpus)
-        log.info("episodes as Ray tasks: %d CPUs in the cluster, %d episodes in flight", fanout.cpus, cfg.clients)
     try:
+        if cfg.ray is not None:
+            fanout = RayFanout(cfg.ray)
+            if cfg.clients == 0:
+                cfg = dataclasses.replace(cfg, clients=fanout.cpus)
+            log.info("episodes as Ray tasks: %d CPUs in the cluster, %d episodes in flight", fanout.cpus, cfg.clients)
         models = _served_models(planner, cfg)
         encoders = {scene: info.encoder_label for scene, info in models.items()}
 

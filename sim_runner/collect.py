@@ -131,12 +131,13 @@ def _init_worker(scene: str, scene_params: dict, task: dict) -> None:
     _task = task
 
 
-def _work_on(scene: str, scene_params: dict, task: dict, item: tuple[int, int]) -> Episode | Diverged:
-    """:func:`_work` in a Ray worker, whose scene is built on its first episode (or again, for another)."""
+def _work_on(scene: str, task: dict, item: tuple[int, int]) -> Episode | Diverged:
+    """:func:`_work` in a Ray worker, whose scene is built on its first episode (or again, for
+    another collection's: ``task`` holds the scene parameters too)."""
     if _scene is None or _task != task or _scene.name != scene:
         if _scene is not None:
             _scene.close()
-        _init_worker(scene, scene_params, task)
+        _init_worker(scene, task["scene_params"], task)
     return _work(item)
 
 
@@ -197,7 +198,7 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
     items = [(i, 0) for i in pending]  # (episode index, attempt)
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(pending), unit="episode", disable=not progress, file=sys.stderr)
     if fanout is not None:
-        return _collect_on_ray(fanout, cfg, scene_params, task, fresh, items, writer, bar, stop_after)
+        return _collect_on_ray(fanout, cfg, task, fresh, items, writer, bar, stop_after)
     ctx = multiprocessing.get_context("spawn")
     pool = ctx.Pool(
         min(cfg.workers, len(items)) or 1,
@@ -218,14 +219,14 @@ def collect(cfg: CollectConfig, progress: bool = True, stop_after: int | None = 
 
 
 def _collect_on_ray(
-    fanout: "RayFanout", cfg: CollectConfig, scene_params: dict, task: dict, fresh: bool, items: list[tuple[int, int]],
-    writer: DatasetWriter, bar: Any, stop_after: int | None,
+    fanout: "RayFanout", cfg: CollectConfig, task: dict, fresh: bool, items: list[tuple[int, int]], writer: DatasetWriter,
+    bar: Any, stop_after: int | None,
 ) -> Path | None:
     """:func:`collect`'s episodes as Ray tasks on ``fanout``; the parent writes them as they come."""
     print(f"collecting on Ray: {fanout.cpus} CPUs", file=sys.stderr)
 
     def record(todo: list[tuple[int, int]]) -> Any:
-        return fanout.map_unordered(_work_on, [(cfg.scene, scene_params, task, item) for item in todo], fresh=fresh)
+        return fanout.map_unordered(_work_on, [(cfg.scene, task, item) for item in todo], fresh=fresh)
 
     try:
         if not _write_episodes(record, items, writer, bar, stop_after):
