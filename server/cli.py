@@ -14,6 +14,7 @@ import torch
 from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
+from wmvae.cluster import LOCAL
 from wmvae.config import PRECISIONS
 
 if TYPE_CHECKING:
@@ -70,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up plan per model (ready at once)")
     parser.add_argument("--access-log", action="store_true", help="log every HTTP request")
     parser.add_argument(
-        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+        "--ray", nargs="?", const=LOCAL, default=None, metavar="ADDRESS",
         help="serve HTTP as a Ray Serve application of --ray-replicas engines (each with its own batching) on this "
         "cluster (ADDRESS, or none: RAY_ADDRESS's, else a local one); no gRPC (server/ray_serve.py)",
     )

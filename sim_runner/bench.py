@@ -68,6 +68,7 @@ from sim_runner.bench_report import (
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results, strict_json
 from sim_runner.bench_run import check_models, run_baselines, run_bench
 from sim_runner.episode_spec import GOAL_MODES, PlannerSettings
+from sim_runner.fanout import add_ray_argument
 from wmvae.planning.problem import NOVELTY_SCALES
 from wmvae.planning.registry import PLANNERS, parse_options
 
@@ -125,10 +126,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=5, help="start/goal pairs per (scene, w) (default 5, as the paper)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the start/goal pairs and of the CEM (default 0)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"), help="output folder; its results.jsonl makes the run resumable (default bench_out)")
-    parser.add_argument(
-        "--clients", type=int, default=None,
-        help="episodes in flight at once, sharing the server's batches (default 1; with --ray, the cluster's CPUs)",
-    )
+    parser.add_argument("--clients", type=int, default=None,
+                        help="episodes in flight at once, sharing the server's batches (default 1; with --ray, the cluster's CPUs)")
     parser.add_argument("--planner", default=d.planner, help=f"the server's planner: {', '.join(PLANNERS)} (default {d.planner})")
     parser.add_argument(
         "--planner-option", type=_param, action="append", default=[], metavar="KEY=VALUE",
@@ -174,11 +173,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also write the MPC episodes as a training data set (on-policy data; one scene; frames = budget x frameskip + 1; "
         "see sim_runner.bench_record)",
     )
-    parser.add_argument(
-        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-        help="run the episodes as Ray tasks over a cluster's CPUs (the results are the same): ADDRESS of a running "
-        "cluster (e.g. 10.0.0.1:6379), or none for RAY_ADDRESS's, else a local one. Every node must reach --server, "
-        "and share --out if the episodes write files (figures, --gif, --video, --record-data)",
+    add_ray_argument(
+        parser, "every results row",
+        ". Every node must reach --server, and share --out if the episodes write files (figures, --gif, --video, --record-data)",
     )
 
 

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
+from sim_runner.fanout import add_ray_argument
 from sim_runner.policy import PolicyConfig, RandomPolicy
 from sim_runner.scenes import SCENES, Scene, SimulationDiverged, make_scene
 from wmvae.data import DatasetError, DatasetSpec, DatasetWriter
@@ -302,11 +303,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--random-fraction", type=float, default=PolicyConfig.random_fraction, help="share of uniformly random actions")
     parser.add_argument("--compression", choices=["gzip", "lzf"], default="gzip", help="image chunk compression")
-    parser.add_argument(
-        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-        help="run the episodes as Ray tasks over a cluster's CPUs instead of --workers processes (the data set is "
-        "the same): ADDRESS of a running cluster (e.g. 10.0.0.1:6379), or none for RAY_ADDRESS's, else a local one",
-    )
+    add_ray_argument(parser, "the data set", "; instead of --workers processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     # Stops after N new episodes, leaving OUT.partial as an interruption would (for tests).
     parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)

@@ -20,7 +20,17 @@ import time
 from collections import Counter
 from typing import Any, Callable, Iterable, Iterator
 
-from wmvae.cluster import connect_ray
+from wmvae.cluster import LOCAL, connect_ray
+
+
+def add_ray_argument(parser: Any, same: str, more: str = "") -> None:
+    """The ``--ray [ADDRESS]`` option of ``collect`` and ``bench``; ``same`` says what stays the
+    same as a local run, ``more`` what a cluster needs besides."""
+    parser.add_argument(
+        "--ray", nargs="?", const=LOCAL, default=None, metavar="ADDRESS",
+        help=f"run the episodes as Ray tasks over a cluster's CPUs ({same} is the same): ADDRESS of a running "
+        f"cluster (e.g. 10.0.0.1:6379), or none for RAY_ADDRESS's, else a local one{more}",
+    )
 
 
 def _on_node(fn: Callable[..., Any], args: tuple) -> tuple[str, Any]:
