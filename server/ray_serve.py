@@ -26,8 +26,11 @@ import logging
 import os
 import signal
 import threading
+from pathlib import Path
 from typing import Any, Callable
 
+from server.cli import checkpoint_dirs
+from wmvae.checkpoint import CONFIG_FILE
 from wmvae.cluster import connect_ray
 
 log = logging.getLogger("server")
@@ -87,9 +90,12 @@ def serve_on_ray(args: argparse.Namespace) -> int:
         raise ValueError("--http-port 0 cannot be used with --ray: Ray Serve's proxy needs a fixed port")
     # The replicas may run in another working directory, or on another machine with the same paths.
     args = argparse.Namespace(**vars(args))
-    args.checkpoint = [path.resolve() for path in args.checkpoint]
+    args.checkpoint = [path.resolve() for path in checkpoint_dirs(args.checkpoint)]
+    missing = [str(path) for path in args.checkpoint if not (path / CONFIG_FILE).is_file()]
+    if missing:  # here, not in a replica that Ray Serve would restart over and over
+        raise ValueError(f"no checkpoint at {', '.join(missing)} (no {CONFIG_FILE})")
     if args.token_file:
-        args.token_file = args.token_file.resolve() if hasattr(args.token_file, "resolve") else os.path.abspath(args.token_file)
+        args.token_file = Path(args.token_file).resolve()
     serve = connect_ray(args.ray, "ray.serve")
     serve.start(http_options={"host": args.host, "port": args.http_port})
     deployment = serve.deployment(serve.ingress(_app_builder(args))(), name="engine", **options)

@@ -30,8 +30,7 @@ def connect_ray(address: str, module: str = "ray") -> Any:
         ray = importlib.import_module("ray")
         wanted = importlib.import_module(module)
     except ImportError:
-        extra = INSTALL_HINT if module == "ray" else 'pip install "ray[serve]"'
-        raise ValueError(f"--ray needs {module}, which is not installed: {extra}") from None
+        raise ValueError(f"--ray needs {module}, which is not installed: {INSTALL_HINT}") from None
     if ray.is_initialized() and _connected_to != address:
         ray.shutdown()  # connected elsewhere (an earlier command in this process)
     if not ray.is_initialized():
