@@ -142,26 +142,11 @@ class GrpcPlannerClient(PlannerClient):
 
     def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
         resp, _ = self._call(self._stub.Models, pb.ModelsRequest(), timeout_s, "models")
-        out = []
-        for m in resp.models:
-            d = {
-                "name": m.name,
-                "encoder": m.encoder,
-                "encoder_weights_source": m.encoder_weights_source,
-                "encoder_weights_sha256": m.encoder_weights_sha256,
-                "encoder_random_init": m.encoder_random_init,
-                "image_size": m.image_size,
-                "latent_shape": list(m.latent_shape),
-                "action_dim": m.action_dim,
-                "step_action_dim": m.step_action_dim,
-                "action_low": list(m.action_low),
-                "action_high": list(m.action_high),
-                "history": m.history,
-                "frameskip": m.frameskip,
-                "novelty_train_mean": m.novelty_train_mean,
-            }
-            out.append(model_info_from_dict(d))
-        return out
+        # Every field by its proto name, as the JSON answer has them: one parser for both wires.
+        return [
+            model_info_from_dict({f.name: list(getattr(m, f.name)) if f.is_repeated else getattr(m, f.name) for f in m.DESCRIPTOR.fields})
+            for m in resp.models
+        ]
 
     def health(self, *, timeout_s: float | None = None) -> HealthStatus:
         # Imported here: only health checks need grpcio-health-checking.

@@ -115,6 +115,8 @@ class ModelInfo:
     action_low: np.ndarray | None = None
     action_high: np.ndarray | None = None
     checkpoint: str = ""
+    training_data_sha256: str = ""
+    """sha256 of the data set the model's last training run read ("" when the server does not say)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -174,6 +174,7 @@ def model_info_from_dict(d: dict) -> ModelInfo:
     known = {
         "name", "scene", "encoder", "encoder_weights_source", "encoder_weights_sha256", "encoder_random_init",
         "image_size", "latent_shape", "history", "action_dim", "action_low", "action_high", "checkpoint",
+        "training_data_sha256",
     }
     name = str(d.get("name", ""))
     return ModelInfo(
@@ -190,6 +191,7 @@ def model_info_from_dict(d: dict) -> ModelInfo:
         action_low=bounds("action_low"),
         action_high=bounds("action_high"),
         checkpoint=str(d.get("checkpoint", "")),
+        training_data_sha256=str(d.get("training_data_sha256", "") or ""),
         extra={k: v for k, v in d.items() if k not in known},
     )
 

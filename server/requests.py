@@ -146,6 +146,7 @@ class ModelInfo:
     history: int
     frameskip: int
     novelty_train_mean: float
+    training_data_sha256: str
 
 
 def model_info(name: str, model: WorldModel) -> ModelInfo:
@@ -159,4 +160,5 @@ def model_info(name: str, model: WorldModel) -> ModelInfo:
         action_dim=int(cfg.action_dim), step_action_dim=int(cfg.step_action_dim),
         action_low=tuple(float(v) for v in model.action_low), action_high=tuple(float(v) for v in model.action_high),
         history=int(cfg.history), frameskip=int(cfg.frameskip), novelty_train_mean=float(cfg.novelty_train_mean),
+        training_data_sha256=str(cfg.data_sha256 or ""),
     )

@@ -214,6 +214,7 @@ class ModelInfo(BaseModel):
     history: int
     frameskip: int
     novelty_train_mean: float
+    training_data_sha256: str = Field(description="sha256 of the data set of the model's last training run (empty: not recorded)")
 
     @classmethod
     def of(cls, info: req.ModelInfo) -> "ModelInfo":

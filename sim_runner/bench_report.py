@@ -68,7 +68,10 @@ def write_report(
     cells = _cells(cfg, mine)
     baselines = _baselines(cfg, models, records) if cfg.baselines else []
     sources = cfg.goal_sources()
-    table = markdown_table(cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources))
+    training = goals_from_training_data(sources, models)
+    table = markdown_table(
+        cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources, training)
+    )
     timing = timing_summary(mine, run_wall_s=run_wall_s, clients=cfg.clients, ran=ran)
     table += "\n" + timing_markdown(timing) + "\n"
     (cfg.out / TABLE_FILE).write_text(table)
@@ -146,6 +149,7 @@ def _summary_config(
     cfg: BenchConfig, encoders: dict[str, str], models: dict[str, ModelInfo], sources: dict[str, GoalSource]
 ) -> dict[str, Any]:
     """What summary.json records of the run's configuration, its models and its goals."""
+    training = goals_from_training_data(sources, models)
     return {
         "server": cfg.server,
         "scenes": list(cfg.scenes),
@@ -160,8 +164,15 @@ def _summary_config(
         "goals": {
             "mode": cfg.goals,
             "steps": cfg.goal_steps if cfg.goals == "episode" else None,
-            "sources": {scene: g.to_dict() for scene, g in sources.items()},
+            "sources": {scene: {**g.to_dict(), "training_data": scene in training} for scene, g in sources.items()},
         },
+    }
+
+
+def goals_from_training_data(sources: dict[str, GoalSource], models: dict[str, ModelInfo]) -> set[str]:
+    """The scenes whose episode goals come from the data set their served model was trained on."""
+    return {
+        scene for scene, g in sources.items() if scene in models and g.is_training_data(models[scene].training_data_sha256)
     }
 
 

@@ -19,7 +19,7 @@ from client.results import ModelInfo
 from sim_runner.baselines import BaselineSpec, run_baseline
 from sim_runner.bench_config import BenchConfig, env_actions_per_episode
 from sim_runner.bench_record import check_record_data, write_recorded_data
-from sim_runner.bench_report import BenchReport, write_report
+from sim_runner.bench_report import BenchReport, goals_from_training_data, write_report
 from sim_runner.bench_results import RESULTS_FILE, ResultsWriter, load_results
 from sim_runner.episode import run_episode
 from sim_runner.episode_spec import CD_UNITS_PER_METRE, EpisodeSpec
@@ -185,6 +185,11 @@ def _served_models(planner: PlannerClient, cfg: BenchConfig) -> dict[str, ModelI
     for scene, info in models.items():
         if info.random_init_encoder:
             log.warning("%s: the served model uses a RANDOM-INIT encoder (%s); results say so", scene, info.encoder_weights)
+    for scene in sorted(goals_from_training_data(cfg.goal_sources(), models)):
+        log.warning(
+            "%s: --goal-data %s is the data set the served model was trained on: its starts and goals are not "
+            "held out; results say so", scene, cfg.goal_sources()[scene].data,
+        )
     return models
 
 

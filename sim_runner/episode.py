@@ -350,8 +350,10 @@ def _plan_turn(planner: PlannerClient, spec: EpisodeSpec, turn: Turn, trace: _Tr
 def _execute(scene: Any, plan: PlanResult, k: int, trace: _Trace, timings: EpisodeTimings) -> None:
     """Execute the first ``k`` actions of ``plan``, recording the Chamfer distance after each."""
     for i, row in enumerate(plan.actions[:k]):
-        # One model step is frameskip environment actions of 4 numbers (the paper: 1).
-        for action in np.asarray(row).reshape(-1, ACTION_DIM):
+        # One model step is frameskip environment actions of 4 numbers (the paper: 1). Executed
+        # as stored (float32, as collection does; the wire is float32 already): a granular heap
+        # amplifies even float rounding, so a recorded episode replays exactly only if that ran.
+        for action in np.asarray(row, dtype=np.float32).reshape(-1, ACTION_DIM):
             t1 = time.perf_counter()
             obs, _, _, _, info = scene.step(action)
             timings.sim_s += time.perf_counter() - t1

@@ -112,6 +112,11 @@ class GoalSource:
     def is_episode(self) -> bool:
         return self.mode == "episode"
 
+    def is_training_data(self, training_data_sha256: str) -> bool:
+        """Episode goals from the very data set the model was trained on (by content hash), so
+        that its starts and goals are not held out."""
+        return self.is_episode and bool(self.data_sha256) and self.data_sha256 == training_data_sha256
+
     def key_payload(self) -> dict[str, Any]:
         """What of the source decides the results: the data's content (or, lacking a hash, its path) and K."""
         if not self.is_episode:

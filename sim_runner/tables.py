@@ -145,17 +145,20 @@ def _short_cell(c: CellStats | BaselineStats | None, bold: bool = False, note: s
     return f"{mean} ({ci}{'; ' + note if note else ''})"
 
 
-def goals_note(goals: dict[str, GoalSource]) -> str:
-    """One line on where the table's starts and goals come from."""
+def goals_note(goals: dict[str, GoalSource], training: Iterable[str] = ()) -> str:
+    """One line on where the table's starts and goals come from; ``training`` names the scenes
+    whose goal data set is the one their model was trained on."""
     episode = {scene: g for scene, g in goals.items() if g.is_episode}
     if not episode:
         return "Goals: teleported (the scene's sample_goal, DINO-WM's protocol; not necessarily reachable)."
     steps = sorted({g.steps for g in episode.values()})
     files = "; ".join(f"{scene}: {Path(g.data).name} (sha256 {g.data_sha256[:12]})" for scene, g in episode.items())
-    return (
-        f"Goals: reachable, frame K = {', '.join(map(str, steps))} of held-out episodes, each started from its recorded "
-        f"frame 0 ({files})."
+    trained_on = sorted(set(training) & set(episode))
+    origin = (
+        f"episodes of the models' TRAINING data for {', '.join(trained_on)} (not held out)" if trained_on else "held-out episodes"
     )
+    return f"Goals: reachable, frame K = {', '.join(map(str, steps))} of {origin}, each started from its recorded frame 0 ({files})."
+
 
 
 def markdown_table(

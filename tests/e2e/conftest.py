@@ -12,6 +12,8 @@ import pytest
 # The scene's physics is not under test: faster pushes and a shorter settling keep an
 # episode to seconds.
 FAST_SCENE = (("image_size", 56), ("lift_speed", 1.0), ("push_speed", 1.0), ("settle_steps", 40))
+# What the tiny checkpoint says it was trained on (it was not trained): the wires must carry it.
+TINY_TRAINING_DATA_SHA256 = "cd" * 32
 
 
 def make_tiny_checkpoint(run_dir: Path, scene: str = "granular") -> Path:
@@ -29,6 +31,7 @@ def make_tiny_checkpoint(run_dir: Path, scene: str = "granular") -> Path:
     model.set_action_bounds(ws.low.tolist(), ws.high.tolist())
     # Random pushes span the workspace: z-scoring with its half-width keeps CEM's N(0, 1) inside.
     model.set_action_stats(torch.zeros(4), torch.as_tensor((ws.high - ws.low) / 4.0))
+    model.config.data_sha256 = TINY_TRAINING_DATA_SHA256
     return save_checkpoint(model, run_dir)
 
 
@@ -48,4 +51,5 @@ def live_server(tmp_path_factory) -> Iterator[dict[str, str]]:
     log_path = root / "server.log"
     os.environ.setdefault("WMVAE_LOG", "WARNING")
     with serving([run_dir], transport="http", timeout_s=120, log_path=log_path, extra_args=["--threads", "1"]) as urls:
-        yield {"http": urls.http, "grpc": urls.grpc, "log": str(log_path), "checkpoint": str(run_dir)}
+        yield {"http": urls.http, "grpc": urls.grpc, "log": str(log_path), "checkpoint": str(run_dir),
+               "training_data_sha256": TINY_TRAINING_DATA_SHA256}

@@ -76,6 +76,8 @@ def test_bench_on_reachable_goals_from_held_out_episodes(live_server, tmp_path: 
 
 def test_bench_records_its_episodes_as_a_data_set_that_merges_with_the_collection(live_server, tmp_path: Path, capsys):
     from sim_runner.collect import CollectConfig, collect
+    from sim_runner.goals import episode_start, recorded_scene_config
+    from sim_runner.scenes import make_scene
     from wmvae.data import open_dataset
 
     data = tmp_path / "train.h5"
@@ -95,6 +97,17 @@ def test_bench_records_its_episodes_as_a_data_set_that_merges_with_the_collectio
         for e in range(2):
             assert np.allclose(ds.actions[e], by_episode[e]["actions"], atol=1e-6)
             assert ds.frame(e, 0).tobytes() == source.frame(e, 0).tobytes()  # the re-simulated start is the recorded one
+        # The stored actions are the ones that ran: replayed in a fresh scene, they reach the
+        # recorded last frame exactly (a granular heap amplifies even float rounding).
+        scene = make_scene("granular", **recorded_scene_config(ds))
+        try:
+            for e in range(2):
+                episode_start(scene, ds, e)
+                for action in ds.actions[e]:
+                    info = scene.step(action)[-1]
+                np.testing.assert_array_equal(np.asarray(info["particles"], dtype=np.float32), ds.particles[e, -1])
+        finally:
+            scene.close()
     assert main(["data", "merge", str(data), str(recorded), "--out", str(tmp_path / "merged.h5")]) == 0
     with open_dataset(tmp_path / "merged.h5") as merged:
         assert merged.num_episodes == 4

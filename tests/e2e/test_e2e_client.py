@@ -21,9 +21,10 @@ def _image(seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (64, 64, 3), dtype=np.uint8)
 
 
-def test_every_verb(planner):
+def test_every_verb(planner, live_server):
     (info,) = planner.models()
     assert info.name == "granular" and info.random_init_encoder and info.latent_shape == (16, 32)
+    assert info.training_data_sha256 == live_server["training_data_sha256"]  # on both wires
     assert planner.health().ready
     plan = planner.plan(_image(0), _image(1), horizon=3, samples=8, topk=2, iterations=2, novelty_weight=0.5, seed=4,
                         warm_start=np.zeros((2, 4), np.float32))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -64,9 +65,10 @@ def source(path: Path, steps: int) -> GoalSource:
 class FakePlanner(PlannerClient):
     """A served granular model with frameskip 2 whose every plan is a push through the heap."""
 
-    def __init__(self) -> None:
+    def __init__(self, training_data_sha256: str = "") -> None:
         super().__init__("fake://bench")
         self.plans = 0
+        self.training_data_sha256 = training_data_sha256
 
     def _plan(self, observation, goal, settings, timeout_s):
         self.plans += 1
@@ -81,7 +83,7 @@ class FakePlanner(PlannerClient):
         raise NotImplementedError
 
     def models(self, **kw):
-        return [ModelInfo(name="granular", scene="granular", extra={"frameskip": FRAMESKIP})]
+        return [ModelInfo(name="granular", scene="granular", training_data_sha256=self.training_data_sha256, extra={"frameskip": FRAMESKIP})]
 
     def health(self, **kw):
         return HealthStatus(live=True, ready=True)
@@ -207,6 +209,19 @@ def test_bench_with_episode_goals_and_baselines(heldout, tmp_path):
     assert (teleport.ran, teleport.skipped, teleport.baselines_ran) == (2, 0, 2)
     table = (out / "table.md").read_text()
     assert "random policy (baseline)" in table and "recorded actions" not in table and "teleported" in table
+
+
+def test_goals_from_the_models_training_data_are_not_called_held_out(heldout, tmp_path, caplog):
+    cfg = bench_config(tmp_path / "bench", goals="episode", goal_data=(heldout,), goal_steps=2, weights=(0.0,), baselines=False)
+    trained_on = cfg.goal_sources()["granular"].data_sha256
+    with caplog.at_level(logging.WARNING, logger="sim_runner.bench"):
+        run_bench(cfg, planner=FakePlanner(training_data_sha256=trained_on))
+    assert "is the data set the served model was trained on" in caplog.text
+    table = (tmp_path / "bench" / "table.md").read_text()
+    assert "TRAINING data for granular (not held out)" in table and "held-out episodes" not in table
+    summary = json.loads((tmp_path / "bench" / "summary.json").read_text())
+    assert summary["goals"]["sources"]["granular"]["training_data"] is True
+    assert summary["models"]["granular"]["training_data_sha256"] == trained_on
 
 
 def test_no_baselines_flag(tmp_path):
