@@ -18,13 +18,15 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import itertools
 import json
+import multiprocessing
 import random
 import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator
 
@@ -168,45 +170,70 @@ def run_fuzz(args: argparse.Namespace) -> None:
 
 
 # --- overload --------------------------------------------------------------------------------------
-def run_overload(args: argparse.Namespace) -> None:
+CLIENTS_PER_PROCESS = 8
+"""Load-generator threads per process: with 64 threads in one process, a refused client waits
+for that process's GIL behind the others, and the clock would count it as the server's time."""
+
+
+def overload_clients(base: str, info: dict, indices: list[int], deadline_s: float, start_at: float,
+                     seconds: float) -> tuple[list[float], list[float], list[float], int]:
+    """Clients ``indices`` (threads of this process) post small plans from ``start_at`` (epoch s)
+    for ``seconds``; 429s back off as the client library would. Returns the latencies (s) of the
+    completed plans, the 429s and the other errors, and the count of client timeouts."""
     import httpx
 
     from client.retry import RetryPolicy, parse_retry_after
 
     policy = RetryPolicy()
+    ok, refused, late, timeouts = [], [], [], [0]
+
+    def client(index: int) -> None:
+        nrng = np.random.default_rng(index)
+        bodies = [json.dumps(latent_body(info, nrng, deadline_s=deadline_s)).encode() for _ in range(4)]
+        time.sleep(max(0.0, start_at - time.time()))
+        end = time.perf_counter() + seconds
+        with httpx.Client(base_url=base, timeout=deadline_s + 10) as c:
+            for body in itertools.cycle(bodies):
+                if time.perf_counter() >= end:
+                    break
+                t0 = time.perf_counter()
+                try:
+                    r = c.post("/v1/plan", content=body, headers={"content-type": "application/json"})
+                except httpx.TimeoutException:
+                    timeouts[0] += 1
+                    continue
+                dt = time.perf_counter() - t0
+                if r.status_code == 200:
+                    ok.append(dt)
+                elif r.status_code == 429:
+                    refused.append(dt)
+                    time.sleep(policy.backoff(1, parse_retry_after(r.headers.get("retry-after"))))
+                else:
+                    late.append(dt)
+
+    with ThreadPoolExecutor(len(indices)) as pool:
+        list(pool.map(client, indices))
+    return ok, refused, late, timeouts[0]
+
+
+def run_overload(args: argparse.Namespace) -> None:
+    import httpx
+
     with serving(args) as (_, info, base):
         for clients in args.clients:
-            ok, refused, late, timeouts = [], [], [], [0]
-            end = time.perf_counter() + args.seconds
-
-            def client(index: int) -> None:
-                nrng = np.random.default_rng(index)
-                with httpx.Client(base_url=base, timeout=args.deadline + 10) as c:
-                    while time.perf_counter() < end:
-                        # The body is built and encoded before the clock starts: only the server's time counts.
-                        body = json.dumps(latent_body(info, nrng, deadline_s=args.deadline)).encode()
-                        t0 = time.perf_counter()
-                        try:
-                            r = c.post("/v1/plan", content=body, headers={"content-type": "application/json"})
-                        except httpx.TimeoutException:
-                            timeouts[0] += 1
-                            continue
-                        dt = time.perf_counter() - t0
-                        if r.status_code == 200:
-                            ok.append(dt)
-                        elif r.status_code == 429:
-                            refused.append(dt)
-                            time.sleep(policy.backoff(1, parse_retry_after(r.headers.get("retry-after"))))
-                        else:
-                            late.append(dt)
-
-            with ThreadPoolExecutor(clients) as pool:
-                list(pool.map(client, range(clients)))
-            print(f"overload {clients} clients, {args.seconds:.0f} s, deadline {args.deadline} s: "
+            groups = [list(range(i, min(i + CLIENTS_PER_PROCESS, clients))) for i in range(0, clients, CLIENTS_PER_PROCESS)]
+            start_at = time.time() + 2.0  # every process is up and has encoded its bodies by then
+            ok, refused, late, timeouts = [], [], [], 0
+            with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context("spawn")) as pool:
+                parts = [pool.submit(overload_clients, base, info, group, args.deadline, start_at, args.seconds) for group in groups]
+                for part in parts:
+                    o, r, la, t = part.result()
+                    ok, refused, late, timeouts = ok + o, refused + r, late + la, timeouts + t
+            print(f"overload {clients} clients ({len(groups)} processes), {args.seconds:.0f} s, deadline {args.deadline} s: "
                   f"{len(ok) / args.seconds:.2f} plans/s completed (p50 {percentile(ok, 50) * 1e3:.0f} ms, "
                   f"p99 {percentile(ok, 99) * 1e3:.0f} ms); {len(refused)} x 429 (p50 {percentile(refused, 50) * 1e3:.1f} ms, "
                   f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {len(late)} other errors "
-                  f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts[0]} client timeouts")
+                  f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts} client timeouts")
             reasons = [line for line in httpx.get(f"{base}/metrics", timeout=30).text.splitlines()
                        if line.startswith("wmvae_engine_rejected_total")]
             print("  server, so far: " + "; ".join(reasons))
