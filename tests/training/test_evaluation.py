@@ -107,6 +107,8 @@ def test_bad_options_are_clear_errors():
         EvalConfig(candidates=1)
     with pytest.raises(ValueError, match="horizon"):
         EvalConfig(horizon=0)
+    with pytest.raises(ValueError, match="dropout_samples"):
+        EvalConfig(dropout_samples=1)
 
 
 def test_the_report_measures_novelty_per_family_and_step(trained, tmp_path):
@@ -123,6 +125,40 @@ def test_the_report_measures_novelty_per_family_and_step(trained, tmp_path):
     assert "Novelty AUROC" in (tmp_path / "eval.md").read_text()
     # Without a VAE the section is skipped, not an error.
     assert evaluate(run_dir, heldout, tmp_path / "off", EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache), novelty=False)).novelty is None
+
+
+def test_dropout_disagreement_is_a_seeded_variance_that_needs_dropout(trained, tmp_path):
+    from wmvae.checkpoint import load_checkpoint
+    from wmvae.evaluation.heldout import _chunked
+    from wmvae.evaluation.novelty import dropout_scores
+
+    run_dir, _, heldout, cache = trained
+    report = evaluate(run_dir, heldout, tmp_path, EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache),
+                                                           bootstrap=20, novelty=False, dropout_samples=3))
+    nov = report.dropout_novelty
+    assert report.novelty is None and nov is not None and nov["score"].startswith("dropout disagreement over 3")
+    assert set(nov["families"]) == {"miss", "inside", "sweep", "beyond"} and nov["steps"] == 2
+    assert all(v > 0 for fam in nov["families"].values() for v in fam["mean_score"])
+    assert "dropout disagreement" in (tmp_path / "eval.md").read_text()
+
+    model = load_checkpoint(run_dir, parts=("transition",))
+    n, d = model.latent_shape
+    zh = torch.randn(5, model.history, n, d)
+    past = torch.zeros(5, model.history - 1, model.config.action_dim)
+    actions = torch.randn(5, 2, model.config.action_dim)
+    with torch.no_grad():
+        first = dropout_scores(model, zh, past, actions, _chunked, samples=4, seed=1)
+        again = dropout_scores(model, zh, past, actions, _chunked, samples=4, seed=1)
+        assert first.shape == (5, 2) and np.all(first > 0) and np.array_equal(first, again)
+        assert not model.transition.training  # put back in eval mode
+        for module in model.transition.modules():  # without dropout the samples agree exactly
+            if isinstance(module, torch.nn.Dropout):
+                module.p = 0.0
+            if hasattr(module, "dropout") and isinstance(module.dropout, float):
+                module.dropout = 0.0
+        assert np.allclose(dropout_scores(model, zh, past, actions, _chunked, samples=3), 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="dropout samples"):
+        dropout_scores(model, zh, past, actions, _chunked, samples=1)
 
 
 def test_ood_families_are_what_they_say():

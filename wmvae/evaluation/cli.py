@@ -28,12 +28,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the candidate actions and the bootstrap")
     parser.add_argument("--cache-dir", default="", help="latent cache directory (default: as wmvae train)")
     parser.add_argument("--no-novelty", action="store_true", help="skip the novelty AUROC of rollouts")
+    parser.add_argument(
+        "--dropout-samples", type=int, default=d.dropout_samples, metavar="S",
+        help="also measure the AUROCs of the predictor's own disagreement under dropout, over S >= 2 rollouts "
+        "(no VAE needed; costs S rollouts per family; default 0: off)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(
         horizon=args.horizon, candidates=args.candidates, transitions=args.transitions, strips=args.strips,
         seed=args.seed, precision=args.precision, cache_dir=args.cache_dir, novelty=not args.no_novelty,
+        dropout_samples=args.dropout_samples,
     )
     report = evaluate(args.run_dir, args.data, args.out, cfg)
     print("\n".join(summary_lines(report)))

@@ -4,6 +4,7 @@ and the decoded strips. :mod:`wmvae.evaluation` says what is measured and why.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -59,6 +60,8 @@ class EvalConfig:
     cache_dir: str = ""
     novelty: bool = True
     """Measure the novelty AUROC of rollouts (needs the run's VAE)."""
+    dropout_samples: int = 0
+    """With S >= 2, also the AUROCs of the predictor's dropout disagreement over S rollouts (0: off)."""
 
     def __post_init__(self) -> None:
         for name in ("horizon", "candidates", "transitions", "bootstrap"):
@@ -68,6 +71,8 @@ class EvalConfig:
             raise ValueError(f"candidates must be >= 2 (the recorded action and at least one other), got {self.candidates}")
         if self.strips < 0:
             raise ValueError(f"strips must be >= 0, got {self.strips}")
+        if self.dropout_samples < 0 or self.dropout_samples == 1:
+            raise ValueError(f"dropout_samples must be 0 (off) or >= 2 (a variance over samples), got {self.dropout_samples}")
 
 
 @dataclass
@@ -99,6 +104,8 @@ class EvalReport:
     targets: dict[str, dict[str, Any]] = field(default_factory=dict)
     novelty: dict[str, Any] | None = None
     """:func:`wmvae.evaluation.novelty.rollout_novelty`'s report; None without a VAE."""
+    dropout_novelty: dict[str, Any] | None = None
+    """The same report for the predictor's dropout disagreement; None unless asked for."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -153,13 +160,16 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
         zh, past, a, target = gather_rollouts(latents, acts, index, h, f, horizon)
         skill = _skill(model, zh, past, a, target, index[:, 0], cfg)
         ranks = _action_ranks(model, latents, acts, window_starts(episodes, frames, h, f), cfg)
-        novelty = None
-        if vae_ok:
+        novelty = dropout_novelty = None
+        if vae_ok or cfg.dropout_samples:
             particles = np.asarray(data.dataset.particles)
             start_particles = particles[index[:, 0], index[:, 1] + (h - 1) * f]  # (W, P, 3) at the last history frame
-            novelty = rollout_novelty(
-                model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap, chunked=_chunked
+            probe = functools.partial(
+                rollout_novelty, model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap,
+                chunked=_chunked,
             )
+            novelty = probe() if vae_ok else None
+            dropout_novelty = probe(dropout_samples=cfg.dropout_samples) if cfg.dropout_samples else None
         files = {"json": EVAL_JSON, "markdown": EVAL_MD, "skill": SKILL_PNG}
         if decoder_ok:
             files.update(_save_strips(model, data, latents, acts, episodes[: cfg.strips], horizon, out))
@@ -169,6 +179,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
         encoder=f"{getattr(model.encoder, 'readout_name', mcfg.encoder.name)} ({mcfg.encoder_weights_source})",
         encoder_random_init=model.encoder_random_init, episodes=int(len(episodes)), windows=int(len(index)),
         horizon=int(horizon), **skill, **ranks, same_data_as_training=same_data, files=files, novelty=novelty,
+        dropout_novelty=dropout_novelty,
     )
     report.targets = _targets(report)
     _write(report, out)
@@ -297,12 +308,14 @@ def summary_lines(r: EvalReport) -> list[str]:
         f"  recorded action among {r.rank_candidates} candidates ({r.rank_transitions} transitions): median rank "
         f"{r.rank_median:g}, top 10 % in {100 * r.top10_share:.0f} % (chance {100 * r.top10_chance:.0f} %)"
     )
-    if r.novelty is not None:
+    for nov in (r.novelty, r.dropout_novelty):
+        if nov is None:
+            continue
         lines.append(
-            f"  novelty AUROC, rollouts under out-of-distribution vs recorded actions, steps 1..{r.novelty['steps']} "
-            "(sum: eq. 4's sum over the steps):"
+            f"  novelty AUROC of the {nov['score']}, rollouts under out-of-distribution vs recorded actions, "
+            f"steps 1..{nov['steps']} (sum: eq. 4's sum over the steps):"
         )
-        for family, v in r.novelty["families"].items():
+        for family, v in nov["families"].items():
             steps = " ".join(f"{x:.2f}" for x in v["auroc"])
             lines.append(f"    {family:<7} {steps}   sum {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}]")
     met = ", ".join(
@@ -329,15 +342,18 @@ def _write(r: EvalReport, out: Path) -> None:
     for k, (s, (lo, hi)) in enumerate(zip(r.skill, r.skill_ci), start=1):
         rows.append(f"| {k} | {s:.3f} | [{lo:.3f}, {hi:.3f}] | {r.mse_model[k - 1]:.4g} | {r.mse_copy[k - 1]:.4g} |")
     body = ["# World-model evaluation", "", "```", *summary_lines(r), "```", "", *rows, ""]
-    if r.novelty is not None:
-        steps = r.novelty["steps"]
+    for nov in (r.novelty, r.dropout_novelty):
+        if nov is None:
+            continue
+        steps = nov["steps"]
         body += [
-            f"Novelty AUROC (out-of-distribution family vs recorded actions; {r.novelty['windows']} windows, 95% CI over episodes):",
+            f"Novelty AUROC of the {nov['score']} (out-of-distribution family vs recorded actions; {nov['windows']} windows, "
+            "95% CI over episodes):",
             "",
             "| family | " + " | ".join(f"step {k}" for k in range(1, steps + 1)) + " | sum |",
             "|---|" + "---|" * (steps + 1),
         ]
-        for family, v in r.novelty["families"].items():
+        for family, v in nov["families"].items():
             cells = [f"{x:.2f} [{lo:.2f}, {hi:.2f}]" for x, (lo, hi) in zip(v["auroc"], v["auroc_ci"])]
             body.append(f"| {family} | " + " | ".join(cells) + f" | {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}] |")
         body.append("")

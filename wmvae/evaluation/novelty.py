@@ -18,6 +18,13 @@ family):
   object's centre (another policy than the data's short pushes);
 - ``beyond``: normalised actions of magnitude 5 to 10 per dimension, outside the action range
   (the probe of the training report; a planner clamped to the bounds never sends them).
+
+Beside the VAE's score, the same AUROCs can be measured for a score that needs no VAE: the
+disagreement of the predictor with itself under dropout (``--dropout-samples S``). The
+rollout is repeated S times with the predictor's dropout on (Monte Carlo dropout, Gal &
+Ghahramani 2016), and a step's score is the variance of its S predicted latents, averaged
+over patches and channels. It asks the model whether it knows what the action does, where
+the VAE asks whether the predicted latent looks like the training latents.
 """
 
 from __future__ import annotations
@@ -95,6 +102,43 @@ def _bootstrap_auroc(neg: np.ndarray, pos: np.ndarray, episode_of: np.ndarray, d
     return [float(np.quantile(values, 0.025)), float(np.quantile(values, 0.975))]
 
 
+Chunked = Callable[[Callable[[slice], torch.Tensor], int], torch.Tensor]
+"""``chunked(fn, n)``: ``fn`` over slices of 0..n, concatenated (bounds the memory of a batch)."""
+
+
+def vae_scores(model: Any, zh: torch.Tensor, past: torch.Tensor, actions: torch.Tensor, chunked: Chunked) -> np.ndarray:
+    """The VAE's score (eq. 3) of each predicted latent: (W, H, N, D), (W, H-1, A), (W, K, A) -> (W, K)."""
+    w = actions.shape[0]
+    z = chunked(lambda s: model.rollout(zh[s], actions[s], past[s]).float(), w)
+    return chunked(lambda s: model.novelty(z[s]).float(), w).numpy().astype(np.float64)
+
+
+def dropout_scores(
+    model: Any, zh: torch.Tensor, past: torch.Tensor, actions: torch.Tensor, chunked: Chunked, samples: int, seed: int = 0
+) -> np.ndarray:
+    """Monte Carlo dropout disagreement of each step: (W, H, N, D), (W, H-1, A), (W, K, A) -> (W, K).
+
+    ``samples`` seeded rollouts of the float32 predictor with its dropout on, each with masks of
+    its own; the variance over the samples of each predicted latent, averaged over patches and
+    channels. The predictor's mode is restored after.
+    """
+    if samples < 2:
+        raise ValueError(f"dropout samples must be >= 2 (a variance over samples), got {samples}")
+    w = actions.shape[0]
+    transition = model.transition
+    was_training = transition.training
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        transition.train()
+        try:
+            draws = torch.stack([
+                chunked(lambda s: transition.rollout(zh[s], actions[s], past[s]).float(), w) for _ in range(samples)
+            ])  # (S, W, K, N, D)
+        finally:
+            transition.train(was_training)
+    return draws.var(dim=0).mean(dim=(-2, -1)).numpy().astype(np.float64)
+
+
 @torch.no_grad()
 def rollout_novelty(
     model: Any,
@@ -107,13 +151,16 @@ def rollout_novelty(
     families: tuple[str, ...] = FAMILIES,
     seed: int = 0,
     bootstrap: int = 1000,
-    chunked: Callable[[Callable[[slice], torch.Tensor], int], torch.Tensor],
+    chunked: Chunked,
+    dropout_samples: int = 0,
 ) -> dict[str, Any]:
     """AUROC per family and step of the novelty of K-step rollouts; see the module docstring.
 
     zh (W, H, N, D) history latents, past (W, H-1, A) normalised past actions, recorded
     (W, K, A) normalised recorded actions of W windows; start_particles (W, P, 3) metres;
-    episode_of (W,) the episode of each window, for the intervals.
+    episode_of (W,) the episode of each window, for the intervals. The VAE's score by default;
+    with ``dropout_samples`` S >= 2, the predictor's dropout disagreement over S rollouts instead
+    (:func:`dropout_scores`). The report's ``score`` names which.
     """
     cfg = model.config
     w, k, a = recorded.shape
@@ -123,11 +170,13 @@ def rollout_novelty(
     rng = np.random.default_rng(seed)
 
     def scores(actions: torch.Tensor) -> np.ndarray:  # (W, K, A) normalised -> (W, K)
-        z = chunked(lambda s: model.rollout(zh[s], actions[s], past[s]).float(), w)
-        return chunked(lambda s: model.novelty(z[s]).float(), w).numpy().astype(np.float64)
+        if dropout_samples:
+            return dropout_scores(model, zh, past, actions, chunked, dropout_samples, seed)
+        return vae_scores(model, zh, past, actions, chunked)
 
     reference = scores(recorded)
-    report: dict[str, Any] = {"windows": int(w), "steps": int(k), "families": {}}
+    score = f"dropout disagreement over {dropout_samples} samples" if dropout_samples else "VAE reconstruction error"
+    report: dict[str, Any] = {"score": score, "windows": int(w), "steps": int(k), "families": {}}
     for family in families:
         if family == "beyond":
             actions = torch.as_tensor(ood_actions((w, k, a), 5.0, 10.0, rng), dtype=torch.float32)
