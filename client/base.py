@@ -18,9 +18,9 @@ from typing import Any, Callable, Mapping, TypeVar
 
 import numpy as np
 
-from client.codec import check_image, encode_png, latent_to_bytes
-from client.errors import ClientError, PlannerError, ServerUnavailable
-from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult
+from client.codec import as_array, as_bytes, check_image, decode_image, encode_png, latent_to_bytes
+from client.errors import ClientError, PlannerError, ProtocolError, ServerUnavailable
+from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
 from client.retry import RetryPolicy
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,21 @@ class EncodedState:
     kind: str  # "image" | "latent"
     data: bytes
     shape: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Matrix:
+    """A (T, A) action matrix as it goes on the wire: nested lists in JSON, a ``Tensor`` over gRPC."""
+
+    array: np.ndarray
+
+
+Fields = dict[str, Any]
+"""A request or an answer by the proto's field names, in the form both transports share:
+scalars, :class:`EncodedState` for a start / goal oneof (``<name>_image`` or ``<name>_latent``
+on the wire), :class:`Matrix`, float arrays for tensors, lists of bytes for images, dicts for
+maps; None is left out. Answers come back with tensors as arrays (images as the wire had them:
+read them with :func:`client.codec.as_bytes`)."""
 
 
 def encode_state(state: np.ndarray, name: str) -> EncodedState:
@@ -108,16 +123,6 @@ class PlanSettings:
         return out
 
 
-@dataclass(frozen=True)
-class RolloutSettings:
-    """What a rollout request asks besides its start and actions."""
-
-    model: str | None = None
-    decode: bool = False
-    """Return the decoded frames of the predicted latents."""
-    return_latents: bool = False
-
-
 class PlannerClient(abc.ABC):
     """Plan, roll out and score novelty on a WM-VAE server, over HTTP or gRPC.
 
@@ -172,11 +177,12 @@ class PlannerClient(abc.ABC):
             model=model, novelty_weight=novelty_weight, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
             seed=seed, warm_start=warm_start, planner=planner or None, planner_options=options, novelty_scale=novelty_scale or None,
         )
-        return self._plan(observation, goal, settings, timeout_s)
-
-    @abc.abstractmethod
-    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
-        """Send one plan request and parse its answer (the transport's part of :meth:`plan`)."""
+        fields: Fields = {
+            "model": settings.model or None, "start": encode_state(observation, "observation"), "goal": encode_state(goal, "goal"),
+            **settings.scalar_options(), "warm_start": None if warm_start is None else Matrix(warm_start),
+            "planner_options": settings.planner_options,
+        }
+        return plan_result(*self._send("plan", fields, timeout_s))
 
     def rollout(
         self,
@@ -189,16 +195,36 @@ class PlannerClient(abc.ABC):
         timeout_s: float | None = None,
     ) -> RolloutResult:
         """Predict the latents that ``actions`` (T, 4) lead to from ``observation``; decode to images on request."""
-        settings = RolloutSettings(model=model, decode=bool(decode), return_latents=bool(return_latents))
-        return self._rollout(observation, check_actions(actions), settings, timeout_s)
+        fields: Fields = {
+            "model": model or None, "start": encode_state(observation, "observation"), "actions": Matrix(check_actions(actions)),
+            "return_latents": bool(return_latents), "return_frames": bool(decode),
+        }
+        return rollout_result(*self._send("rollout", fields, timeout_s))
 
-    @abc.abstractmethod
-    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
-        """Send one rollout request (``actions`` already checked) and parse its answer."""
-
-    @abc.abstractmethod
     def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
         """L_r of each state: a list of images / latents, or one stacked array (B, N, D)."""
+        fields: Fields = {"model": model or None}
+        if isinstance(states, np.ndarray) and np.issubdtype(states.dtype, np.floating):
+            fields["latents"] = np.asarray(states, dtype=np.float32)
+        else:
+            if isinstance(states, np.ndarray) and states.dtype == np.uint8 and states.ndim == 3:
+                states = [states]
+            encoded = [encode_state(s, f"states[{i}]") for i, s in enumerate(states)]
+            if not encoded:
+                raise ValueError("novelty needs at least one state")
+            kinds = {e.kind for e in encoded}
+            if kinds == {"image"}:
+                fields["images"] = [e.data for e in encoded]
+            elif kinds == {"latent"}:
+                fields["latents"] = np.stack([np.asarray(s, dtype=np.float32) for s in states])
+            else:
+                raise ValueError("novelty takes all images or all latents, not a mix")
+        return novelty_result(*self._send("novelty", fields, timeout_s))
+
+    @abc.abstractmethod
+    def _send(self, operation: str, fields: Fields, timeout_s: float | None) -> tuple[Fields, Timings]:
+        """Send request ``fields`` to endpoint ``operation`` (HTTP ``POST /v1/<operation>``, the
+        gRPC method of the capitalised name), with retries; its answer's fields and the timings."""
 
     @abc.abstractmethod
     def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
@@ -271,3 +297,49 @@ class PlannerClient(abc.ABC):
                 time.sleep(delay)
                 waited += delay
                 attempt += 1
+
+
+# --------------------------------------------------------------------------- answers
+def _need(data: Fields, key: str, op: str) -> Any:
+    if key not in data:
+        raise ProtocolError(f"{op}: the server's answer has no {key!r} field (got {sorted(data)})")
+    return data[key]
+
+
+_PLAN_FIELDS = {"model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "timings"}
+
+
+def plan_result(data: Fields, timings: Timings) -> PlanResult:
+    actions = check_actions(as_array(_need(data, "actions", "plan"), "plan.actions"), "plan.actions")
+    return PlanResult(
+        actions=actions,
+        total_cost=float(_need(data, "total_cost", "plan")),
+        goal_cost=float(data.get("goal_cost", data["total_cost"])),
+        novelty=as_array(data.get("novelty", []), "plan.novelty").reshape(-1),
+        iterations=int(data.get("iterations", 0)),
+        timings=timings,
+        model=str(data.get("model", "")),
+        stop_reason=str(data.get("stop_reason", "")),
+        novelty_cost=float(data.get("novelty_cost", 0.0)),
+        extra={k: v for k, v in data.items() if k not in _PLAN_FIELDS},
+    )
+
+
+def rollout_result(data: Fields, timings: Timings) -> RolloutResult:
+    latents = data.get("latents")
+    frames = data.get("frames") or []
+    return RolloutResult(
+        latents=None if latents is None or not np.size(latents) else as_array(latents, "rollout.latents"),
+        novelty=as_array(data.get("novelty", []), "rollout.novelty").reshape(-1),
+        images=np.stack([decode_image(as_bytes(f, "rollout.frames")) for f in frames]) if frames else None,
+        timings=timings,
+        model=str(data.get("model", "")),
+    )
+
+
+def novelty_result(data: Fields, timings: Timings) -> NoveltyResult:
+    mean = data.get("novelty_train_mean")
+    return NoveltyResult(
+        scores=as_array(_need(data, "scores", "novelty"), "novelty.scores").reshape(-1), timings=timings,
+        model=str(data.get("model", "")), train_mean=None if mean is None else float(mean),
+    )

@@ -84,3 +84,20 @@ def latent_from_json(obj: Any, what: str = "latent") -> np.ndarray:
     if not isinstance(obj, dict) or "data" not in obj or "shape" not in obj:
         raise ProtocolError(f"{what} must be an object with 'data' and 'shape', got {type(obj).__name__}")
     return latent_from_bytes(b64decode(obj["data"], what), obj["shape"], what)
+
+
+def as_array(value: Any, what: str) -> np.ndarray:
+    """An answer's tensor as float32: an array already, a ``{data, shape}`` object, or nested lists."""
+    if isinstance(value, np.ndarray):
+        return value.astype(np.float32, copy=False)
+    if isinstance(value, dict):
+        return latent_from_json(value, what)
+    try:
+        return np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(f"{what} is neither a tensor object nor a nested list: {exc}") from exc
+
+
+def as_bytes(value: Any, what: str) -> bytes:
+    """An answer's bytes field: bytes (gRPC) or a base64 string (JSON)."""
+    return value if isinstance(value, (bytes, bytearray)) else b64decode(value, what)

@@ -13,10 +13,10 @@ from typing import Any, Callable
 import grpc
 import numpy as np
 
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, PlannerClient, PlanSettings, RolloutSettings, check_actions, encode_state
-from client.codec import decode_image, latent_from_bytes, latent_to_bytes
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, EncodedState, Fields, Matrix, PlannerClient
+from client.codec import latent_from_bytes, latent_to_bytes
 from client.errors import PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
-from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
+from client.results import HealthStatus, ModelInfo, Timings
 from client.retry import RetryPolicy, parse_retry_after
 from client.wire import SERVER_TIMING_KEYS, model_info_from_dict
 from protos.grpc_gen import planner_pb2 as pb
@@ -83,62 +83,24 @@ class GrpcPlannerClient(PlannerClient):
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
 
     # ------------------------------------------------------------------ the verbs
-    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
-        req = pb.PlanRequest(model=settings.model or "")
-        _set_state(req, "start", encode_state(observation, "observation"))
-        _set_state(req, "goal", encode_state(goal, "goal"))
-        for name, value in settings.scalar_options().items():
-            setattr(req, name, value)
-        if settings.warm_start is not None:
-            req.warm_start.CopyFrom(_tensor_pb(settings.warm_start))
-        req.planner_options.update(settings.planner_options or {})
-        resp, timings = self._call(self._stub.Plan, req, timeout_s, "plan")
-        actions = check_actions(_tensor_np(resp.actions, "plan.actions"), "plan.actions")
-        return PlanResult(
-            actions=actions,
-            total_cost=float(resp.total_cost),
-            goal_cost=float(resp.goal_cost),
-            novelty=np.asarray(resp.novelty, dtype=np.float32),
-            iterations=int(resp.iterations),
-            timings=timings,
-            model=resp.model,
-            stop_reason=resp.stop_reason,
-            novelty_cost=float(resp.novelty_cost),
-            extra={"seed": int(resp.seed)},
-        )
-
-    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
-        req = pb.RolloutRequest(model=settings.model or "", return_latents=settings.return_latents, return_frames=settings.decode)
-        _set_state(req, "start", encode_state(observation, "observation"))
-        req.actions.CopyFrom(_tensor_pb(actions))
-        resp, timings = self._call(self._stub.Rollout, req, timeout_s, "rollout")
-        frames = list(resp.frames)
-        return RolloutResult(
-            latents=_tensor_np(resp.latents, "rollout.latents") if resp.HasField("latents") and resp.latents.shape else None,
-            novelty=np.asarray(resp.novelty, dtype=np.float32),
-            images=np.stack([decode_image(f) for f in frames]) if frames else None,
-            timings=timings,
-            model=resp.model,
-        )
-
-    def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
-        req = pb.NoveltyRequest(model=model or "")
-        if isinstance(states, np.ndarray) and np.issubdtype(states.dtype, np.floating):
-            req.latents.CopyFrom(_tensor_pb(states))
-        else:
-            if isinstance(states, np.ndarray) and states.dtype == np.uint8 and states.ndim == 3:
-                states = [states]
-            encoded = [encode_state(s, f"states[{i}]") for i, s in enumerate(states)]
-            if not encoded:
-                raise ValueError("novelty needs at least one state")
-            if all(e.kind == "image" for e in encoded):
-                req.images.extend(e.data for e in encoded)
-            elif all(e.kind == "latent" for e in encoded):
-                req.latents.CopyFrom(_tensor_pb(np.stack([np.asarray(s, dtype=np.float32) for s in states])))
+    def _send(self, operation: str, fields: Fields, timeout_s: float | None) -> tuple[Fields, Timings]:
+        method = "".join(part.capitalize() for part in operation.split("_"))
+        req = getattr(pb, f"{method}Request")()
+        for name, value in fields.items():
+            if value is None:
+                continue
+            if isinstance(value, EncodedState):
+                _set_state(req, name, value)
+            elif isinstance(value, (Matrix, np.ndarray)):
+                getattr(req, name).CopyFrom(_tensor_pb(value.array if isinstance(value, Matrix) else value))
+            elif isinstance(value, list):
+                getattr(req, name).extend(value)
+            elif isinstance(value, dict):
+                getattr(req, name).update(value)
             else:
-                raise ValueError("novelty takes all images or all latents, not a mix")
-        resp, timings = self._call(self._stub.Novelty, req, timeout_s, "novelty")
-        return NoveltyResult(scores=np.asarray(resp.scores, dtype=np.float32), timings=timings, model=resp.model)
+                setattr(req, name, value)
+        resp, timings = self._call(getattr(self._stub, method), req, timeout_s, operation)
+        return _answer_fields(resp, operation), timings
 
     def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
         resp, _ = self._call(self._stub.Models, pb.ModelsRequest(), timeout_s, "models")
@@ -237,6 +199,24 @@ def _set_state(req: Any, prefix: str, state: EncodedState) -> None:
 def _tensor_pb(array: np.ndarray) -> Any:
     data, shape = latent_to_bytes(np.asarray(array, dtype=np.float32))
     return pb.Tensor(shape=shape, data=data, dtype="float32")
+
+
+def _answer_fields(msg: Any, op: str) -> Fields:
+    """An answer message as fields: tensors as arrays (an unset one left out), repeated fields
+    as lists, maps as dicts; the timings are the transport's (see ``_call``)."""
+    out: Fields = {}
+    for f in msg.DESCRIPTOR.fields:
+        value = getattr(msg, f.name)
+        if f.message_type is pb.Tensor.DESCRIPTOR:
+            if msg.HasField(f.name) and value.shape:
+                out[f.name] = _tensor_np(value, f"{op}.{f.name}")
+        elif f.message_type is not None and f.message_type.GetOptions().map_entry:
+            out[f.name] = dict(value)
+        elif f.is_repeated:
+            out[f.name] = list(value)
+        elif f.message_type is None:
+            out[f.name] = value
+    return out
 
 
 def _tensor_np(t: Any, what: str) -> np.ndarray:

@@ -12,12 +12,11 @@ import time
 from typing import Any
 
 import httpx
-import numpy as np
 
 from client import wire
-from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, PlannerClient, PlanSettings, RolloutSettings
+from client.base import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_TIMEOUT_S, Fields, PlannerClient
 from client.errors import ClientError, PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
-from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
+from client.results import HealthStatus, ModelInfo, Timings
 from client.retry import RetryPolicy, parse_retry_after
 
 
@@ -52,20 +51,10 @@ class HttpPlannerClient(PlannerClient):
         )
 
     # ------------------------------------------------------------------ the verbs
-    def _plan(self, observation: np.ndarray, goal: np.ndarray, settings: PlanSettings, timeout_s: float | None) -> PlanResult:
-        body = wire.plan_request_json(observation, goal, settings, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
-        data, timings = self._request("POST", wire.HTTP_PLAN, body, timeout_s, "plan")
-        return wire.plan_result_from_json(data, timings)
-
-    def _rollout(self, observation: np.ndarray, actions: np.ndarray, settings: RolloutSettings, timeout_s: float | None) -> RolloutResult:
-        body = wire.rollout_request_json(observation, actions, settings, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
-        data, timings = self._request("POST", wire.HTTP_ROLLOUT, body, timeout_s, "rollout")
-        return wire.rollout_result_from_json(data, timings)
-
-    def novelty(self, states: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> NoveltyResult:
-        body = wire.novelty_request_json(states, model=model, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
-        data, timings = self._request("POST", wire.HTTP_NOVELTY, body, timeout_s, "novelty")
-        return wire.novelty_result_from_json(data, timings)
+    def _send(self, operation: str, fields: Fields, timeout_s: float | None) -> tuple[Fields, Timings]:
+        body = wire.json_body(fields, deadline_s=wire.deadline_for(self._timeout(timeout_s)))
+        data, timings = self._request("POST", f"/v1/{operation}", body, timeout_s, operation)
+        return wire.answer_fields(data, operation), timings
 
     def models(self, *, timeout_s: float | None = None) -> list[ModelInfo]:
         data, _ = self._request("GET", wire.HTTP_MODELS, None, timeout_s, "models")

@@ -58,17 +58,15 @@ from server.errors import (
     ServiceError,
     Unavailable,
 )
-from server.jobs import check_novelty, check_plan, check_rollout, run_novelty, run_rollout, start_plans
+from server.jobs import JOBS, check_plan, start_plans
 from server.metrics import Metrics
 from server.requests import (
     DEFAULT_HORIZON,
     DEFAULT_ITERATIONS,
     DEFAULT_SAMPLES,
     ModelInfo,
-    NoveltyInput,
     PlanInput,
     PlanOutput,
-    RolloutInput,
     Timings,
     model_info,
 )
@@ -291,21 +289,14 @@ class Engine:
         self.resolve_model(model)
         self.check_queues("job")
 
-    def submit_rollout(self, inp: RolloutInput) -> Ticket:
-        """Validate a rollout request and queue it for the worker."""
+    def submit_job(self, operation: str, inp: Any) -> Ticket:
+        """Validate a request of job endpoint ``operation`` (:data:`server.jobs.JOBS`) and queue it for the worker."""
+        kind = JOBS[operation]
         name = self.resolve_model(inp.model)
         model = self.models[name]
-        start, actions = check_rollout(model, self.estimators[name], self.plan_memory_budget, inp, self.settings.limits)
-        run = functools.partial(run_rollout, name, model, self.metrics, start, actions, inp)
-        return self._submit_job("rollout", run, inp.received_at, inp.deadline_s)
-
-    def submit_novelty(self, inp: NoveltyInput) -> Ticket:
-        """Validate a novelty request and queue it for the worker."""
-        name = self.resolve_model(inp.model)
-        model = self.models[name]
-        payload = check_novelty(model, self.estimators[name], self.plan_memory_budget, inp, self.settings.limits)
-        run = functools.partial(run_novelty, name, model, self.metrics, payload, inp)
-        return self._submit_job("novelty", run, inp.received_at, inp.deadline_s)
+        checked = kind.check(model, self.estimators[name], self.plan_memory_budget, inp, self.settings.limits)
+        run = functools.partial(kind.run, name, model, self.metrics, checked, inp)
+        return self._submit_job(operation, run, inp.received_at, inp.deadline_s)
 
     def _submit_job(self, operation: str, run: Callable[[float], Any], received_at: float, deadline_s: float | None) -> Ticket:
         ticket = Ticket(self, operation)

@@ -16,6 +16,7 @@ import asyncio
 import dataclasses
 import logging
 import time
+import typing
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any, Awaitable, Callable
@@ -29,17 +30,8 @@ from grpc_reflection.v1alpha import reflection
 from server.auth import bearer_matches
 from server.codec import Observation, WireTensor, decode_observation, decode_tensor, encode_tensor
 from server.engine import Engine
-from server.requests import (
-    ModelInfo,
-    NoveltyInput,
-    NoveltyOutput,
-    PLAN_SCALAR_FIELDS,
-    PlanInput,
-    PlanOutput,
-    RolloutInput,
-    RolloutOutput,
-    Timings,
-)
+from server.jobs import JOBS
+from server.requests import PLAN_SCALAR_FIELDS, ModelInfo, PlanInput, PlanOutput, Timings
 from server.errors import Code, InvalidArgument, ServiceError, clip, retry_after_header
 from protos.grpc_gen import planner_pb2 as pb
 from protos.grpc_gen import planner_pb2_grpc as pb_grpc
@@ -98,18 +90,49 @@ def plan_input(req: pb.PlanRequest, received_at: float) -> PlanInput:
     )
 
 
-def rollout_input(req: pb.RolloutRequest, received_at: float) -> RolloutInput:
-    return RolloutInput(
-        model=req.model, start=_observation(req, "start"), actions=_matrix(req, "actions", required=True),
-        return_latents=req.return_latents, return_frames=req.return_frames,
-        deadline_s=_optional(req, "deadline_s"), received_at=received_at,
-    )
+def job_input(input_type: type, req: Any, received_at: float) -> Any:
+    """A job request message -> its dataclass of :mod:`server.requests`, field by field by name,
+    converted by the dataclass field's type: an :class:`Observation` from the ``<name>`` oneof
+    (image or latent), an array from a ``Tensor`` (required unless the field has a default), a
+    list of image observations from repeated bytes, a scalar as is (None when unset where the
+    proto gives it presence; a name or flag without presence as it is)."""
+    hints = typing.get_type_hints(input_type)
+    values: dict[str, Any] = {"received_at": received_at}
+    for f in dataclasses.fields(input_type):
+        if f.name == "received_at":
+            continue
+        kinds = set(typing.get_args(hints[f.name])) | {hints[f.name]}
+        if Observation in kinds:
+            values[f.name] = _observation(req, f.name)
+        elif np.ndarray in kinds:
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            values[f.name] = _matrix(req, f.name, required=required)
+        elif list[Observation] in kinds:
+            images = getattr(req, f.name)
+            values[f.name] = [Observation(f"{f.name}[{i}]", image_bytes=data) for i, data in enumerate(images)] or None
+        elif f.name == "model" or bool in kinds:  # no presence: the empty name and False are the unset values
+            values[f.name] = getattr(req, f.name)
+        elif f.name in req.DESCRIPTOR.fields_by_name:
+            values[f.name] = _scalar(req, f.name)
+    return input_type(**values)
 
 
-def novelty_input(req: pb.NoveltyRequest, received_at: float) -> NoveltyInput:
-    latents = decode_tensor(req.latents.data, list(req.latents.shape), "latents", req.latents.dtype) if req.HasField("latents") else None
-    images = [Observation(f"images[{i}]", image_bytes=data) for i, data in enumerate(req.images)] or None
-    return NoveltyInput(model=req.model, latents=latents, images=images, deadline_s=_optional(req, "deadline_s"), received_at=received_at)
+def job_response(response_class: Any, out: Any, received_at: float) -> Any:
+    """A job's output dataclass -> its answer message, field by field by name (None: left unset)."""
+    msg = response_class()
+    for field in msg.DESCRIPTOR.fields:
+        value = getattr(out, field.name, None)
+        if value is None:
+            continue
+        if field.message_type is pb.Timings.DESCRIPTOR:
+            msg.timings.CopyFrom(_timings(value, received_at))
+        elif field.message_type is pb.Tensor.DESCRIPTOR:
+            getattr(msg, field.name).CopyFrom(_tensor(value))
+        elif field.is_repeated:
+            getattr(msg, field.name).extend(value.tolist() if isinstance(value, np.ndarray) else value)
+        else:
+            setattr(msg, field.name, value)
+    return msg
 
 
 def _timings(t: Timings, received_at: float) -> pb.Timings:
@@ -123,19 +146,6 @@ def plan_response(out: PlanOutput, received_at: float) -> pb.PlanResponse:
         novelty_cost=p.novelty_cost, novelty=p.novelty.tolist(), iterations=p.iterations,
         stop_reason=p.stop_reason, seed=p.seed, timings=_timings(out.timings, received_at),
     )
-
-
-def rollout_response(out: RolloutOutput, received_at: float) -> pb.RolloutResponse:
-    msg = pb.RolloutResponse(model=out.model, novelty=out.novelty.tolist(), timings=_timings(out.timings, received_at))
-    if out.latents is not None:
-        msg.latents.CopyFrom(_tensor(out.latents))
-    if out.frames is not None:
-        msg.frames.extend(out.frames)
-    return msg
-
-
-def novelty_response(out: NoveltyOutput, received_at: float) -> pb.NoveltyResponse:
-    return pb.NoveltyResponse(model=out.model, scores=out.scores.tolist(), timings=_timings(out.timings, received_at))
 
 
 def model_info(info: ModelInfo) -> pb.ModelInfo:
@@ -165,21 +175,22 @@ class PlannerService(pb_grpc.PlannerServicer):
 
         return await self._handle("plan", request, context, work)
 
-    async def Rollout(self, request: pb.RolloutRequest, context: grpc.aio.ServicerContext) -> pb.RolloutResponse:
-        async def work(received: float) -> pb.RolloutResponse:
-            self.engine.precheck_job(request.model)
-            ticket = await self._offload(lambda: self.engine.submit_rollout(rollout_input(request, received)))
-            return rollout_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
+    def job_handler(self, method: str) -> Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]:
+        """The handler of job method ``method`` (``Rollout`` for the ``rollout`` job of
+        :data:`server.jobs.JOBS`): request message -> the job's input, the engine, its output -> answer."""
+        operation = job_operation(method)
+        input_type = JOBS[operation].input_type
+        response_class = getattr(pb, pb.DESCRIPTOR.services_by_name["Planner"].methods_by_name[method].output_type.name)
 
-        return await self._handle("rollout", request, context, work)
+        async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            async def work(received: float) -> Any:
+                self.engine.precheck_job(request.model)
+                ticket = await self._offload(lambda: self.engine.submit_job(operation, job_input(input_type, request, received)))
+                return job_response(response_class, await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
 
-    async def Novelty(self, request: pb.NoveltyRequest, context: grpc.aio.ServicerContext) -> pb.NoveltyResponse:
-        async def work(received: float) -> pb.NoveltyResponse:
-            self.engine.precheck_job(request.model)
-            ticket = await self._offload(lambda: self.engine.submit_novelty(novelty_input(request, received)))
-            return novelty_response(await await_ticket(ticket, deadline_at=_deadline_at(request, received)), received)
+            return await self._handle(operation, request, context, work)
 
-        return await self._handle("novelty", request, context, work)
+        return handle
 
     async def Models(self, request: pb.ModelsRequest, context: grpc.aio.ServicerContext) -> pb.ModelsResponse:
         async def work(received: float) -> pb.ModelsResponse:
@@ -243,11 +254,17 @@ def add_planner_service(service: PlannerService, server: grpc.aio.Server) -> Non
     handlers = {}
     for method in pb.DESCRIPTOR.services_by_name["Planner"].methods:
         request_class, response_class = getattr(pb, method.input_type.name), getattr(pb, method.output_type.name)
+        handler = service.job_handler(method.name) if job_operation(method.name) in JOBS else getattr(service, method.name)
         handlers[method.name] = grpc.unary_unary_rpc_method_handler(
-            getattr(service, method.name), request_deserializer=_lenient(request_class),
+            handler, request_deserializer=_lenient(request_class),
             response_serializer=response_class.SerializeToString,
         )
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+
+
+def job_operation(method: str) -> str:
+    """The job of a gRPC method name: ``Rollout`` -> ``rollout``, ``SomeThing`` -> ``some_thing``."""
+    return "".join(f"_{c.lower()}" if c.isupper() else c for c in method).lstrip("_")
 
 
 def _deadline_at(request: Any, received: float) -> float | None:

@@ -11,10 +11,11 @@ BaseHTTPMiddleware, which would hide client disconnects from the handlers.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import time
 from concurrent.futures import Executor
-from typing import Any, Callable
+from typing import Any, Awaitable, Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -36,8 +37,7 @@ log = logging.getLogger(__name__)
 
 OPERATIONS = {
     "/v1/plan": "plan",
-    "/v1/rollout": "rollout",
-    "/v1/novelty": "novelty",
+    **{f"/v1/{name}": name for name in schemas.JOB_ENDPOINTS},
     "/v1/models": "models",
     "/healthz": "healthz",
     "/readyz": "readyz",
@@ -99,21 +99,30 @@ def _add_work_routes(app: FastAPI, engine: Engine, settings: ServerSettings, exe
         ticket = await offload(lambda: engine.submit_plan(body.to_input(received)))
         return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
 
-    @app.post("/v1/rollout", response_model=schemas.RolloutResponse, responses=post_errors)
-    async def rollout(body: schemas.RolloutRequest, request: Request) -> schemas.RolloutResponse:
-        """Predict the latents of an action sequence; novelty per step, latents and frames on request."""
-        received = request.scope[RECEIVED_AT]
-        engine.precheck_job(body.model)
-        ticket = await offload(lambda: engine.submit_rollout(body.to_input(received)))
-        return schemas.RolloutResponse.of(await wait(ticket, request, body.deadline_s), received)
+    for operation, (request_type, response_type) in schemas.JOB_ENDPOINTS.items():
+        _add_job_route(app, engine, operation, request_type, response_type, offload, wait, post_errors)
 
-    @app.post("/v1/novelty", response_model=schemas.NoveltyResponse, responses=post_errors)
-    async def novelty(body: schemas.NoveltyRequest, request: Request) -> schemas.NoveltyResponse:
-        """Novelty score of each latent or image."""
+
+def _add_job_route(
+    app: FastAPI, engine: Engine, operation: str, request_type: type, response_type: type,
+    offload: Callable[[Callable[[], Any]], Awaitable[Any]], wait: Callable[..., Awaitable[Any]], post_errors: dict,
+) -> None:
+    """``POST /v1/<operation>``: queue one job (:data:`server.jobs.JOBS`) and answer its output."""
+
+    async def job(body: Any, request: Request) -> Any:
         received = request.scope[RECEIVED_AT]
         engine.precheck_job(body.model)
-        ticket = await offload(lambda: engine.submit_novelty(body.to_input(received)))
-        return schemas.NoveltyResponse.of(await wait(ticket, request, body.deadline_s), received)
+        ticket = await offload(lambda: engine.submit_job(operation, body.to_input(received)))
+        return response_type.of(await wait(ticket, request, body.deadline_s), received)
+
+    # FastAPI reads the body's type from the signature: this one endpoint's request model.
+    job.__signature__ = inspect.Signature([
+        inspect.Parameter("body", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=request_type),
+        inspect.Parameter("request", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Request),
+    ], return_annotation=response_type)
+    summary, _, description = (request_type.__doc__ or operation).strip().partition("\n")
+    app.post(f"/v1/{operation}", response_model=response_type, responses=post_errors, name=operation,
+             summary=summary.strip(), description=description.strip() or None)(job)
 
 
 def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, metrics: Metrics) -> None:
@@ -153,7 +162,7 @@ OPEN_PATHS = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect",
 JSON_TYPES = ("application/json",)
 
 
-QUEUE_OF_PATH = {"/v1/plan": "plan", "/v1/rollout": "job", "/v1/novelty": "job"}
+QUEUE_OF_PATH = {"/v1/plan": "plan", **{f"/v1/{name}": "job" for name in schemas.JOB_ENDPOINTS}}
 
 
 class _GateMiddleware:

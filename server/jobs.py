@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -116,8 +118,9 @@ def check_rollout(
 
 
 def run_rollout(
-    name: str, model: WorldModel, metrics: Metrics, start: Observation, actions: np.ndarray, inp: RolloutInput, left_queue: float
+    name: str, model: WorldModel, metrics: Metrics, checked: tuple[Observation, np.ndarray], inp: RolloutInput, left_queue: float
 ) -> RolloutOutput:
+    start, actions = checked
     t0 = time.perf_counter()
     z0 = encode_observations(name, model, metrics, [start])[0]
     t1 = time.perf_counter()
@@ -176,3 +179,28 @@ def run_novelty(
         compute_s=done - t1, total_s=done - inp.received_at,
     )
     return NoveltyOutput(model=name, scores=scores, timings=timings)
+
+
+# --- the endpoints that are one job --------------------------------------------------------------
+@dataclass(frozen=True)
+class JobKind:
+    """The model work of an endpoint that is one job (not a plan, which the engine iterates).
+
+    ``check(model, estimator, budget, inp, limits)`` runs on the submitting thread and returns
+    what ``run(name, model, metrics, checked, inp, left_queue_at)`` needs on the worker thread.
+    ``input_type`` is the request's dataclass in :mod:`server.requests`: the gRPC transport
+    fills it from the request message by field name.
+    """
+
+    input_type: type
+    check: Callable[[WorldModel, MemoryEstimator, int, Any, Limits], Any]
+    run: Callable[[str, WorldModel, Metrics, Any, Any, float], Any]
+
+
+JOBS: dict[str, JobKind] = {
+    "rollout": JobKind(RolloutInput, check_rollout, run_rollout),
+    "novelty": JobKind(NoveltyInput, check_novelty, run_novelty),
+}
+"""The job endpoints by operation name (the HTTP path ``/v1/<name>``, the gRPC method of the
+capitalised name). A new one is its check and run here, one line in this table, its request
+and answer types (:mod:`server.requests`, :mod:`server.schemas`) and the proto's method."""

@@ -197,6 +197,15 @@ class NoveltyResponse(BaseModel):
         return cls(model=out.model, scores=out.scores.tolist(), timings=Timings.of(out.timings, received_at))
 
 
+JOB_ENDPOINTS: dict[str, tuple[type[BaseModel], type[BaseModel]]] = {
+    "rollout": (RolloutRequest, RolloutResponse),
+    "novelty": (NoveltyRequest, NoveltyResponse),
+}
+"""The request and answer bodies of each job endpoint of :data:`server.jobs.JOBS`: the HTTP app
+serves ``POST /v1/<name>`` for each, its summary the request's docstring. The request has
+``to_input(received_at)``, the answer ``of(output, received_at)``."""
+
+
 class ModelInfo(BaseModel):
     """A served model."""
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 import client
-from client import PlannerClient, PlanResult, Timings
+from client import PlannerClient, Timings
 from sim_runner.episode import run_episode
 from sim_runner.episode_spec import EpisodeSpec, PlannerSettings
 
@@ -59,17 +60,17 @@ class RecordingPlanner(PlannerClient):
         super().__init__("fake://recording")
         self.calls: list[dict] = []
 
-    def _plan(self, observation, goal, settings, timeout_s):
-        self.calls.append(settings)
-        horizon = settings.horizon
+    def _send(self, operation, fields, timeout_s):
+        assert operation == "plan", "figures are off: only plans are asked"
+        warm = fields.get("warm_start")
+        self.calls.append(SimpleNamespace(
+            horizon=fields.get("horizon"), novelty_weight=fields.get("novelty_weight"), novelty_scale=fields.get("novelty_scale"),
+            warm_start=None if warm is None else warm.array,
+        ))
+        horizon = fields["horizon"]
         actions = np.linspace(-0.1, 0.1, horizon * 4, dtype=np.float32).reshape(horizon, 4) + 0.01 * len(self.calls)
-        return PlanResult(actions, 1.0, 0.5, np.full(horizon, 0.2, np.float32), 1, Timings(round_trip_s=0.02, server_total_s=0.015))
-
-    def _rollout(self, observation, actions, settings, timeout_s):
-        raise AssertionError("figures are off")
-
-    def novelty(self, states, **kw):
-        raise NotImplementedError
+        answer = {"actions": actions, "total_cost": 1.0, "goal_cost": 0.5, "novelty": np.full(horizon, 0.2, np.float32), "iterations": 1}
+        return answer, Timings(round_trip_s=0.02, server_total_s=0.015)
 
     def models(self, **kw):
         return []

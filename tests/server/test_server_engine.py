@@ -156,7 +156,7 @@ def test_rollouts_are_served_while_a_long_plan_runs(world_model):
         long_plan = engine.submit_plan(_plan(0, iterations=150))
         start, _ = _images(0)
         for _ in range(3):
-            out = engine.submit_rollout(RolloutInput("test", start, np.zeros((4, 4), np.float32))).future.result(30)
+            out = engine.submit_job("rollout", RolloutInput("test", start, np.zeros((4, 4), np.float32))).future.result(30)
             assert out.novelty.shape == (4,)
         assert not long_plan.future.done(), "the rollouts waited for the plan"
         long_plan.cancel()
@@ -166,13 +166,13 @@ def test_rollouts_are_served_while_a_long_plan_runs(world_model):
 
 def test_rollout_and_novelty_outputs(world_model, engine):
     start, _ = _images(0)
-    out = engine.submit_rollout(
-        RolloutInput("test", start, np.full((3, 4), 0.5, np.float32), return_latents=True, return_frames=True)
+    out = engine.submit_job(
+        "rollout", RolloutInput("test", start, np.full((3, 4), 0.5, np.float32), return_latents=True, return_frames=True)
     ).future.result(30)
     assert out.latents.shape == (3, 16, 32) and len(out.frames) == 3 and out.frames[0][:4] == b"\x89PNG"
-    scores = engine.submit_novelty(NoveltyInput("test", latents=out.latents)).future.result(30).scores
+    scores = engine.submit_job("novelty", NoveltyInput("test", latents=out.latents)).future.result(30).scores
     np.testing.assert_allclose(scores, out.novelty, rtol=1e-5)
-    by_image = engine.submit_novelty(NoveltyInput("test", images=[start, start])).future.result(30).scores
+    by_image = engine.submit_job("novelty", NoveltyInput("test", images=[start, start])).future.result(30).scores
     assert by_image.shape == (2,) and np.isfinite(by_image).all()
 
 
@@ -241,9 +241,9 @@ def test_wrong_latent_shapes_are_refused(engine):
     with pytest.raises(InvalidArgument, match=r"start_latent.shape: must be \(N, D\) = \[16, 32\]"):
         engine.submit_plan(PlanInput("test", start=wrong, goal=goal))
     with pytest.raises(InvalidArgument, match="latents"):
-        engine.submit_novelty(NoveltyInput("test", latents=np.zeros((2, 16, 3), np.float32)))
+        engine.submit_job("novelty", NoveltyInput("test", latents=np.zeros((2, 16, 3), np.float32)))
     with pytest.raises(InvalidArgument, match="actions"):
-        engine.submit_rollout(RolloutInput("test", start, np.zeros((3, 5), np.float32)))
+        engine.submit_job("rollout", RolloutInput("test", start, np.zeros((3, 5), np.float32)))
 
 
 def test_latent_inputs_plan_like_their_images(engine, world_model):

@@ -79,3 +79,27 @@ def test_the_scalar_plan_options_are_named_alike_on_every_wire():
         assert field.has_presence or field.type == field.TYPE_STRING, name
     client_scalars = set(PlanSettings(horizon=3, samples=8, topk=2, iterations=1, seed=1, planner="cem", novelty_scale="raw").scalar_options())
     assert client_scalars <= set(PLAN_SCALAR_FIELDS), client_scalars - set(PLAN_SCALAR_FIELDS)
+
+
+@pytest.mark.unit
+def test_every_job_endpoint_is_served_on_both_wires_by_its_name():
+    """A job endpoint is one entry of server.jobs.JOBS: the HTTP route, the JSON bodies and the
+    gRPC method are found by its name, and the request dataclass names only fields the proto has."""
+    import dataclasses
+
+    from protos.grpc_gen import planner_pb2
+    from server.grpc_service import job_operation
+    from server.jobs import JOBS
+    from server.schemas import JOB_ENDPOINTS
+
+    assert set(JOB_ENDPOINTS) == set(JOBS) == {"rollout", "novelty"}
+    methods = planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name
+    assert {job_operation(m) for m in methods} & set(JOBS) == set(JOBS)
+    assert job_operation("SomeThing") == "some_thing" and job_operation("Rollout") == "rollout"
+    for name, kind in JOBS.items():
+        method = methods[name.capitalize()]
+        proto_fields = set(method.input_type.fields_by_name) | set(method.input_type.oneofs_by_name)
+        wanted = {f.name for f in dataclasses.fields(kind.input_type)} - {"received_at"}
+        assert wanted <= proto_fields, (name, wanted - proto_fields)
+        json_fields = set(JOB_ENDPOINTS[name][0].model_fields)
+        assert {f for f in wanted if f != "start"} <= json_fields, (name, wanted - json_fields)

@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 import pytest
 
-from client import HealthStatus, ModelInfo, PlannerClient, PlanResult, Timings
+from client import HealthStatus, ModelInfo, PlannerClient, Timings
 from sim_runner.bench import BenchConfig, run_bench
 from sim_runner.collect import CollectConfig, collect
 from sim_runner.baselines import NO_ACTION, RANDOM_POLICY, RECORDED_ACTIONS, BaselineSpec, run_baseline
@@ -70,17 +70,13 @@ class FakePlanner(PlannerClient):
         self.plans = 0
         self.training_data_sha256 = training_data_sha256
 
-    def _plan(self, observation, goal, settings, timeout_s):
+    def _send(self, operation, fields, timeout_s):
+        assert operation == "plan", "figures are off: only plans are asked"
         self.plans += 1
         step = np.tile(np.array([-0.25, 0.0, 0.05, 0.0], np.float32), FRAMESKIP)
-        actions = np.tile(step, (settings.horizon, 1))
-        return PlanResult(actions, 1.0, 1.0, np.zeros(settings.horizon, np.float32), 1, Timings(round_trip_s=0.01, server_total_s=0.01))
-
-    def _rollout(self, observation, actions, settings, timeout_s):
-        raise AssertionError("figures are off")
-
-    def novelty(self, states, **kw):
-        raise NotImplementedError
+        actions = np.tile(step, (fields["horizon"], 1))
+        answer = {"actions": actions, "total_cost": 1.0, "goal_cost": 1.0, "novelty": np.zeros(fields["horizon"], np.float32), "iterations": 1}
+        return answer, Timings(round_trip_s=0.01, server_total_s=0.01)
 
     def models(self, **kw):
         return [ModelInfo(name="granular", scene="granular", training_data_sha256=self.training_data_sha256, extra={"frameskip": FRAMESKIP})]
