@@ -16,7 +16,8 @@ from typing import Any
 
 from client.base import PlannerClient
 from client.errors import ClientError, PlannerError, PlannerTimeout, ProtocolError, ServerUnavailable
-from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
+from client import results
+from client.results import *  # noqa: F403 - every answer type (results.__all__)
 from client.retry import NO_RETRY, RetryPolicy
 
 SCHEMES = ("http", "https", "grpc")
@@ -58,19 +59,14 @@ def __getattr__(name: str) -> Any:
 __all__ = [
     "ClientError",
     "GrpcPlannerClient",
-    "HealthStatus",
     "HttpPlannerClient",
-    "ModelInfo",
     "NO_RETRY",
-    "NoveltyResult",
-    "PlanResult",
     "PlannerClient",
     "PlannerError",
     "PlannerTimeout",
     "ProtocolError",
     "RetryPolicy",
-    "RolloutResult",
     "ServerUnavailable",
-    "Timings",
     "connect",
+    *results.__all__,
 ]

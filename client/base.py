@@ -20,7 +20,7 @@ import numpy as np
 
 from client.codec import as_array, as_bytes, check_image, decode_image, encode_png, latent_to_bytes
 from client.errors import ClientError, PlannerError, ProtocolError, ServerUnavailable
-from client.results import HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
+from client.results import EncodeResult, HealthStatus, ModelInfo, NoveltyResult, PlanResult, RolloutResult, Timings
 from client.retry import RetryPolicy
 
 log = logging.getLogger(__name__)
@@ -220,6 +220,16 @@ class PlannerClient(abc.ABC):
             else:
                 raise ValueError("novelty takes all images or all latents, not a mix")
         return novelty_result(*self._send("novelty", fields, timeout_s))
+
+    def encode(self, images: np.ndarray | list[np.ndarray], *, model: str | None = None, timeout_s: float | None = None) -> EncodeResult:
+        """The latent (N, D) of each uint8 (H, W, 3) image: one image, a list, or a stack (B, H, W, 3)."""
+        if isinstance(images, np.ndarray) and images.ndim == 3:
+            images = [images]
+        encoded = [encode_state(image, f"images[{i}]") for i, image in enumerate(images)]
+        if not encoded or any(e.kind != "image" for e in encoded):
+            raise ValueError("encode takes one or more uint8 (H, W, 3) images")
+        data, timings = self._send("encode", {"model": model or None, "images": [e.data for e in encoded]}, timeout_s)
+        return EncodeResult(latents=as_array(_need(data, "latents", "encode"), "encode.latents"), timings=timings, model=str(data.get("model", "")))
 
     @abc.abstractmethod
     def _send(self, operation: str, fields: Fields, timeout_s: float | None) -> tuple[Fields, Timings]:

@@ -12,6 +12,9 @@ from typing import Any
 import numpy as np
 
 
+__all__ = ["Timings", "PlanResult", "RolloutResult", "NoveltyResult", "EncodeResult", "ModelInfo", "HealthStatus"]
+"""What ``import client`` exports of this module: every answer type."""
+
 @dataclass
 class Timings:
     """Where the time of one request went, in seconds.
@@ -92,6 +95,16 @@ class NoveltyResult:
     model: str = ""
     train_mean: float | None = None
     """The model's mean score on its training latents, where the server reports it."""
+
+
+@dataclass
+class EncodeResult:
+    """The answer to ``encode``: the latent of each image, as ``plan``, ``rollout`` and ``novelty`` take them."""
+
+    latents: np.ndarray
+    """(B, N, D) float32."""
+    timings: Timings
+    model: str = ""
 
 
 @dataclass

@@ -79,7 +79,7 @@ def create_app(
 
 
 def _add_work_routes(app: FastAPI, engine: Engine, settings: ServerSettings, executor: Executor | None) -> None:
-    """The POST routes that queue work on the engine: plan, rollout, novelty."""
+    """The POST routes that queue work on the engine: plan, and each job endpoint of schemas.JOB_ENDPOINTS."""
     post_errors = error_responses(401, 413, 415, 422, 429, 499, 503, 504)
 
     async def offload(fn: Callable[[], Any]) -> Any:

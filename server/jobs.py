@@ -21,7 +21,7 @@ from server.budget import Estimate, MemoryEstimator
 from server.codec import Observation, check_count, check_matrix, encode_png
 from server.errors import InternalError, InvalidArgument
 from server.metrics import Metrics
-from server.requests import NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings
+from server.requests import EncodeInput, EncodeOutput, NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings
 from server.settings import EngineSettings, Limits
 from server.tickets import PlanJob, settle
 from wmvae.planning import PlanProblem, planner_spec
@@ -181,6 +181,26 @@ def run_novelty(
     return NoveltyOutput(model=name, scores=scores, timings=timings)
 
 
+# --- encoding -----------------------------------------------------------------------------------
+def check_encode(model: WorldModel, estimator: MemoryEstimator, budget: int, inp: EncodeInput, limits: Limits) -> list[Observation]:
+    """The images of an encode request, decoded and resized; as many as a novelty request may score."""
+    if not inp.images:
+        raise InvalidArgument("images", "give at least one image")
+    check_count("images", len(inp.images), limits.max_novelty_items)  # before any decoding
+    estimator.check(estimator.novelty(len(inp.images), images=True), budget, "images", "the encode request")
+    return [validation.prepare_image(model, obs, limits) for obs in inp.images]
+
+
+def run_encode(
+    name: str, model: WorldModel, metrics: Metrics, images: list[Observation], inp: EncodeInput, left_queue: float
+) -> EncodeOutput:
+    t0 = time.perf_counter()
+    latents = torch.stack(encode_observations(name, model, metrics, images)).float().cpu().numpy()
+    done = time.perf_counter()
+    timings = Timings(queue_s=left_queue - inp.received_at, encode_s=done - t0, compute_s=0.0, total_s=done - inp.received_at)
+    return EncodeOutput(model=name, latents=latents, timings=timings)
+
+
 # --- the endpoints that are one job --------------------------------------------------------------
 @dataclass(frozen=True)
 class JobKind:
@@ -200,6 +220,7 @@ class JobKind:
 JOBS: dict[str, JobKind] = {
     "rollout": JobKind(RolloutInput, check_rollout, run_rollout),
     "novelty": JobKind(NoveltyInput, check_novelty, run_novelty),
+    "encode": JobKind(EncodeInput, check_encode, run_encode),
 }
 """The job endpoints by operation name (the HTTP path ``/v1/<name>``, the gRPC method of the
 capitalised name). A new one is its check and run here, one line in this table, its request

@@ -92,6 +92,16 @@ class NoveltyInput:
 
 
 @dataclass
+class EncodeInput:
+    """An encode request, decoded: the image observations to encode."""
+
+    model: str | None
+    images: list[Observation] | None = None
+    deadline_s: float | None = None
+    received_at: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
 class Timings:
     """Where a request's time went, in seconds (see the ``Timings`` proto message)."""
 
@@ -125,6 +135,14 @@ class NoveltyOutput:
     model: str
     scores: np.ndarray
     """(B,)"""
+    timings: Timings
+
+
+@dataclass
+class EncodeOutput:
+    model: str
+    latents: np.ndarray
+    """(B, N, D) normalised latents."""
     timings: Timings
 
 

@@ -197,9 +197,34 @@ class NoveltyResponse(BaseModel):
         return cls(model=out.model, scores=out.scores.tolist(), timings=Timings.of(out.timings, received_at))
 
 
+class EncodeRequest(_Strict):
+    """The latent of each image, from the model's frozen encoder.
+
+    The latents come back normalised, as /v1/novelty, /v1/plan and /v1/rollout take them."""
+
+    model: str | None = None
+    images: list[str] = Field(description="base64 PNG/JPEG images")
+    deadline_s: float | None = None
+
+    def to_input(self, received_at: float) -> req.EncodeInput:
+        images = [Observation(f"images[{i}]", image_bytes=b64decode(s, f"images[{i}]")) for i, s in enumerate(self.images)]
+        return req.EncodeInput(model=self.model, images=images, deadline_s=self.deadline_s, received_at=received_at)
+
+
+class EncodeResponse(BaseModel):
+    model: str
+    latents: Tensor = Field(description="(B, N, D) normalised latents, one per image")
+    timings: Timings
+
+    @classmethod
+    def of(cls, out: req.EncodeOutput, received_at: float) -> "EncodeResponse":
+        return cls(model=out.model, latents=Tensor.of(out.latents), timings=Timings.of(out.timings, received_at))
+
+
 JOB_ENDPOINTS: dict[str, tuple[type[BaseModel], type[BaseModel]]] = {
     "rollout": (RolloutRequest, RolloutResponse),
     "novelty": (NoveltyRequest, NoveltyResponse),
+    "encode": (EncodeRequest, EncodeResponse),
 }
 """The request and answer bodies of each job endpoint of :data:`server.jobs.JOBS`: the HTTP app
 serves ``POST /v1/<name>`` for each, its summary the request's docstring. The request has

@@ -49,6 +49,11 @@ class PlannerStub:
                 request_serializer=wmvae_dot_v1_dot_planner__pb2.NoveltyRequest.SerializeToString,
                 response_deserializer=wmvae_dot_v1_dot_planner__pb2.NoveltyResponse.FromString,
                 _registered_method=True)
+        self.Encode = channel.unary_unary(
+                '/wmvae.v1.Planner/Encode',
+                request_serializer=wmvae_dot_v1_dot_planner__pb2.EncodeRequest.SerializeToString,
+                response_deserializer=wmvae_dot_v1_dot_planner__pb2.EncodeResponse.FromString,
+                _registered_method=True)
         self.Models = channel.unary_unary(
                 '/wmvae.v1.Planner/Models',
                 request_serializer=wmvae_dot_v1_dot_planner__pb2.ModelsRequest.SerializeToString,
@@ -80,6 +85,13 @@ class PlannerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Encode(self, request, context):
+        """The latent of each image.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def Models(self, request, context):
         """The served models and the server's limits.
         """
@@ -104,6 +116,11 @@ def add_PlannerServicer_to_server(servicer, server):
                     servicer.Novelty,
                     request_deserializer=wmvae_dot_v1_dot_planner__pb2.NoveltyRequest.FromString,
                     response_serializer=wmvae_dot_v1_dot_planner__pb2.NoveltyResponse.SerializeToString,
+            ),
+            'Encode': grpc.unary_unary_rpc_method_handler(
+                    servicer.Encode,
+                    request_deserializer=wmvae_dot_v1_dot_planner__pb2.EncodeRequest.FromString,
+                    response_serializer=wmvae_dot_v1_dot_planner__pb2.EncodeResponse.SerializeToString,
             ),
             'Models': grpc.unary_unary_rpc_method_handler(
                     servicer.Models,
@@ -192,6 +209,33 @@ class Planner:
             '/wmvae.v1.Planner/Novelty',
             wmvae_dot_v1_dot_planner__pb2.NoveltyRequest.SerializeToString,
             wmvae_dot_v1_dot_planner__pb2.NoveltyResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Encode(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/wmvae.v1.Planner/Encode',
+            wmvae_dot_v1_dot_planner__pb2.EncodeRequest.SerializeToString,
+            wmvae_dot_v1_dot_planner__pb2.EncodeResponse.FromString,
             options,
             channel_credentials,
             insecure,

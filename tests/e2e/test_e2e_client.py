@@ -47,6 +47,18 @@ def test_every_verb(planner, live_server):
     assert z_plan.actions.shape == (2, 4)
 
 
+def test_encode_gives_the_latents_that_the_other_verbs_take(planner):
+    images = [_image(2), _image(3)]
+    encoded = planner.encode(images)
+    assert encoded.latents.shape == (2, 16, 32) and encoded.latents.dtype == np.float32 and encoded.model == "granular"
+    assert encoded.timings.server_total_s > 0
+    # An image and its latent are the same observation to the server.
+    np.testing.assert_allclose(planner.novelty(encoded.latents).scores, planner.novelty(images).scores, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(planner.encode(images[0]).latents[0], encoded.latents[0], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="encode takes"):
+        planner.encode([np.zeros((16, 32), np.float32)])
+
+
 def test_the_servers_message_reaches_the_caller(planner):
     with pytest.raises(PlannerError) as info:
         planner.plan(_image(0), _image(1), samples=4, topk=8)

@@ -73,6 +73,11 @@ def test_every_operation(stub):
     np.testing.assert_allclose(scores, rollout.novelty, rtol=1e-5)
     assert len(stub.Novelty(pb.NoveltyRequest(images=[png_bytes(3)] * 2), metadata=AUTH, timeout=TIMEOUT_S).scores) == 2
 
+    encoded = stub.Encode(pb.EncodeRequest(images=[png_bytes(3)] * 2), metadata=AUTH, timeout=TIMEOUT_S)
+    assert _array(encoded.latents).shape == (2, 16, 32) and encoded.timings.total_s > 0
+    error = _error(stub.Encode, pb.EncodeRequest(images=[b"not an image"]), metadata=AUTH)
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and error.details().startswith("images[0]")
+
 
 def test_same_plan_over_grpc_and_from_latents(stub, world_model):
     rng = np.random.default_rng(0)

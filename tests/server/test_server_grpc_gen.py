@@ -39,7 +39,7 @@ def test_generated_stub_imports_inside_the_package():
 
     assert planner_pb2.DESCRIPTOR.name == "wmvae/v1/planner.proto"
     assert planner_pb2.DESCRIPTOR.package == "wmvae.v1"
-    assert set(planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name) == {"Plan", "Rollout", "Novelty", "Models"}
+    assert set(planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name) == {"Plan", "Rollout", "Novelty", "Encode", "Models"}
     assert "import planner_pb2" not in (ROOT / "protos" / "grpc_gen" / "planner_pb2_grpc.py").read_text().replace("from . import planner_pb2", "")
     assert planner_pb2_grpc.PlannerStub.__module__ == "protos.grpc_gen.planner_pb2_grpc"
 
@@ -92,7 +92,7 @@ def test_every_job_endpoint_is_served_on_both_wires_by_its_name():
     from server.jobs import JOBS
     from server.schemas import JOB_ENDPOINTS
 
-    assert set(JOB_ENDPOINTS) == set(JOBS) == {"rollout", "novelty"}
+    assert set(JOB_ENDPOINTS) == set(JOBS) == {"rollout", "novelty", "encode"}
     methods = planner_pb2.DESCRIPTOR.services_by_name["Planner"].methods_by_name
     assert {job_operation(m) for m in methods} & set(JOBS) == set(JOBS)
     assert job_operation("SomeThing") == "some_thing" and job_operation("Rollout") == "rollout"

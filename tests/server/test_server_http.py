@@ -96,6 +96,13 @@ def test_novelty_of_latents_and_images(client):
     assert len(client.post("/v1/novelty", json={"images": images}, headers=AUTH).json()["scores"]) == 2
 
 
+def test_encode_images_and_refuse_an_empty_list(client):
+    body = client.post("/v1/encode", json={"images": [b64(png_bytes(i)) for i in range(3)]}, headers=AUTH).json()
+    assert body["latents"]["shape"] == [3, 16, 32] and body["model"]
+    _assert_error(client.post("/v1/encode", json={"images": []}, headers=AUTH), 422, "INVALID_ARGUMENT")
+    assert "/v1/encode" in client.get("/openapi.json").json()["paths"]
+
+
 def test_health_readiness_docs_are_open_the_rest_needs_the_token(client):
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready"}
