@@ -272,23 +272,7 @@ def run_episode(
             schedule.advance(plan.actions, turn.execute)
         timings.wall_s = time.perf_counter() - t_start
         timings.other_s = max(0.0, timings.wall_s - timings.setup_s - timings.sim_s - timings.plan_round_trip_s - timings.retry_wait_s)
-        result = EpisodeResult(
-            key=spec.key,
-            spec=spec,
-            reset_seed=start.reset_seed,
-            goal_seed=start.goal_seed,
-            start_deviation=start.start_deviation,
-            initial_cd=float(_chamfer(start.particles, trace.goal_particles)),
-            final_cd=float(trace.cds[-1]),
-            cd_per_step=[float(v) for v in trace.cds],
-            predicted_novelty=trace.novelty,
-            actions=[a.astype(float).tolist() for a in trace.executed],
-            plans=trace.plans,
-            timings=timings,
-            model=spec.model or spec.scene,
-            encoder=encoder_label,
-            clipped_actions=trace.clipped,
-        )
+        result = _result(spec, start, trace, timings, encoder_label)
         if out_dir is not None and record_data:
             result.files["data"] = save_episode_data(
                 Path(out_dir), spec, trace.env_frames, trace.executed, trace.env_particles, start.reset_seed,
@@ -304,6 +288,27 @@ def run_episode(
     finally:
         if own_scene:
             scene.close()
+
+
+def _result(spec: EpisodeSpec, start: StartAndGoal, trace: "_Trace", timings: EpisodeTimings, encoder_label: str) -> EpisodeResult:
+    """The record of a finished episode (its files are added by the caller)."""
+    return EpisodeResult(
+        key=spec.key,
+        spec=spec,
+        reset_seed=start.reset_seed,
+        goal_seed=start.goal_seed,
+        start_deviation=start.start_deviation,
+        initial_cd=float(_chamfer(start.particles, trace.goal_particles)),
+        final_cd=float(trace.cds[-1]),
+        cd_per_step=[float(v) for v in trace.cds],
+        predicted_novelty=trace.novelty,
+        actions=[a.astype(float).tolist() for a in trace.executed],
+        plans=trace.plans,
+        timings=timings,
+        model=spec.model or spec.scene,
+        encoder=encoder_label,
+        clipped_actions=trace.clipped,
+    )
 
 
 @dataclass

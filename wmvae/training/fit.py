@@ -83,13 +83,8 @@ class TrainingRun:
         steps_per_epoch = math.ceil(num_items / self.tc.batch_size)
         total_steps = epochs * steps_per_epoch
         step_index = done * steps_per_epoch
-        bar = tqdm(
-            total=(epochs - done) * steps_per_epoch,
-            desc=f"{stage} epoch {done + 1}/{epochs}",
-            unit="step",
-            disable=not self.tc.progress,
-            dynamic_ncols=True,
-        )
+        bar = tqdm(total=(epochs - done) * steps_per_epoch, desc=f"{stage} epoch {done + 1}/{epochs}", unit="step",
+                   disable=not self.tc.progress, dynamic_ncols=True)
         t_stage = last_plot = time.perf_counter()
         for epoch in range(done + 1, epochs + 1):
             bar.set_description(f"{stage} epoch {epoch}/{epochs}")
@@ -100,13 +95,9 @@ class TrainingRun:
             with torch.no_grad(), autocast_context(self.precision, self.device):
                 val = validate()
             record = {
-                "stage": stage,
-                "epoch": epoch,
-                "steps": step_index,
-                "lr": optimizer.param_groups[0]["lr"],
+                "stage": stage, "epoch": epoch, "steps": step_index, "lr": optimizer.param_groups[0]["lr"],
                 **{f"train_{k}" if k != "loss" else "train_loss": v / num_items for k, v in sums.items()},
-                **val,
-                **self._timing_fields(num_items, train_seconds, time.perf_counter() - t0),
+                **val, **self._timing_fields(num_items, train_seconds, time.perf_counter() - t0),
             }
             self._save_epoch(stage, epoch, module, optimizer, shuffle, record)
             if time.perf_counter() - last_plot > PLOT_EVERY_SECONDS:

@@ -197,11 +197,18 @@ def _prepare(
     config.data_sha256 = data.sha256
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {
+    info = _run_info(data, config, tc, split, preset or (previous or {}).get("preset", ""))
+    write_run_info(run_dir, info)
+    return model, split, info
+
+
+def _run_info(data: TrainingData, config: WorldModelConfig, tc: TrainConfig, split: EpisodeSplit, preset: str) -> dict[str, Any]:
+    """The run's identity, training/run.json: what it was trained on, how, and its episode split."""
+    return {
         "data_path": str(data.path),
         "data_sha256": data.sha256,
         "scene": data.scene,
-        "preset": preset or (previous or {}).get("preset", ""),
+        "preset": preset,
         "architecture": architecture(config),
         "world_model": config.to_dict(),
         "train": tc.to_dict(),
@@ -210,8 +217,6 @@ def _prepare(
         "split": {"train": split.train.tolist(), "val": split.val.tolist()},
         "novelty_train_mean": config.novelty_train_mean,
     }
-    write_run_info(run_dir, info)
-    return model, split, info
 
 
 def _latents_and_actions(model: WorldModel, data: TrainingData, tc: TrainConfig, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, CacheInfo]:
