@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import logging
 import time
 import typing
@@ -96,16 +97,11 @@ def job_input(input_type: type, req: Any, received_at: float) -> Any:
     (image or latent), an array from a ``Tensor`` (required unless the field has a default), a
     list of image observations from repeated bytes, a scalar as is (None when unset where the
     proto gives it presence; a name or flag without presence as it is)."""
-    hints = typing.get_type_hints(input_type)
     values: dict[str, Any] = {"received_at": received_at}
-    for f in dataclasses.fields(input_type):
-        if f.name == "received_at":
-            continue
-        kinds = set(typing.get_args(hints[f.name])) | {hints[f.name]}
+    for f, kinds, required in _input_fields(input_type):
         if Observation in kinds:
             values[f.name] = _observation(req, f.name)
         elif np.ndarray in kinds:
-            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
             values[f.name] = _matrix(req, f.name, required=required)
         elif list[Observation] in kinds:
             images = getattr(req, f.name)
@@ -115,6 +111,18 @@ def job_input(input_type: type, req: Any, received_at: float) -> Any:
         elif f.name in req.DESCRIPTOR.fields_by_name:
             values[f.name] = _scalar(req, f.name)
     return input_type(**values)
+
+
+@functools.cache
+def _input_fields(input_type: type) -> tuple[tuple[dataclasses.Field, frozenset, bool], ...]:
+    """(field, the types its annotation names, required) of each field of a request dataclass but
+    ``received_at``; worked out once per type, not per request."""
+    hints = typing.get_type_hints(input_type)
+    return tuple(
+        (f, frozenset(typing.get_args(hints[f.name])) | {hints[f.name]},
+         f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        for f in dataclasses.fields(input_type) if f.name != "received_at"
+    )
 
 
 def job_response(response_class: Any, out: Any, received_at: float) -> Any:
