@@ -155,8 +155,13 @@ def test_serve_on_ray_replicas_answer_plans_and_a_killed_replica_loses_no_reques
             except httpx.HTTPError:
                 pass
             time.sleep(1)
-        replicas = {httpx.get(f"{url}/readyz", timeout=10).headers["x-replica"] for _ in range(20)}
-        assert len(replicas) == 2, replicas  # both replicas answer, each with its own engine
+        # Both replicas answer, each with its own engine; the second may still be warming up when
+        # the first is ready, and Ray Serve routes only to ready replicas.
+        replicas: set[str] = set()
+        while len(replicas) < 2 and time.monotonic() < deadline:
+            replicas.add(httpx.get(f"{url}/readyz", timeout=10).headers["x-replica"])
+            time.sleep(0.1)
+        assert len(replicas) == 2, replicas
 
         planner = client.connect(url, retry=client.RetryPolicy(max_attempts=6))
         model = planner.models()[0]
