@@ -1,20 +1,25 @@
-"""Array codecs of the wire format: PNG images and little-endian float32 latents.
+"""Array codecs of the wire format, for the client: ``protos.codec`` (the one definition of
+PNG images and little-endian float32 latents that the server uses too) with the client's
+checks on what it sends and its errors (``ProtocolError``) on what it receives.
 
-Images travel as PNG (lossless, so the server encodes exactly the pixels the simulator
-rendered); latents as ``{data: base64 of little-endian float32, shape: [...]}``. Both are
-plain numpy + Pillow, so the client needs no torch.
+Latents travel in JSON as ``{data: base64 of little-endian float32, shape: [...]}``.
+Plain numpy + Pillow, so the client needs no torch.
 """
 
 from __future__ import annotations
 
-import base64
-import io
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from client.errors import ProtocolError
+from protos import codec as wire
+from protos.codec import b64encode
+
+__all__ = [
+    "as_array", "as_bytes", "b64decode", "b64encode", "check_image", "decode_image", "encode_png",
+    "latent_from_bytes", "latent_from_json", "latent_to_bytes", "latent_to_json",
+]
 
 
 def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -28,49 +33,41 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
 
 
 def encode_png(image: np.ndarray) -> bytes:
-    """uint8 (H, W, 3) -> PNG bytes (compress_level 1: the wire is local, CPU time is not)."""
-    buf = io.BytesIO()
-    Image.fromarray(check_image(image), mode="RGB").save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
+    """uint8 (H, W, 3) -> PNG bytes; ValueError for any other array."""
+    return wire.encode_png(check_image(image))
 
 
 def decode_image(data: bytes) -> np.ndarray:
-    """PNG / JPEG bytes -> uint8 (H, W, 3)."""
+    """PNG / JPEG bytes from the server -> uint8 (H, W, 3)."""
     try:
-        with Image.open(io.BytesIO(data)) as img:
-            return np.asarray(img.convert("RGB"), dtype=np.uint8).copy()
-    except (OSError, ValueError) as exc:
-        raise ProtocolError(f"the server sent an image that could not be decoded: {exc}") from exc
-
-
-def b64encode(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")
+        return wire.decode_image(data)
+    except ValueError as exc:
+        raise ProtocolError(f"the server sent an image that could not be decoded: {exc}") from None
 
 
 def b64decode(text: str, what: str = "field") -> bytes:
     try:
-        return base64.b64decode(text, validate=True)
-    except (ValueError, TypeError) as exc:
-        raise ProtocolError(f"{what} is not valid base64: {exc}") from exc
+        return wire.b64decode(text)
+    except ValueError as exc:
+        raise ProtocolError(f"{what} {exc}") from None
 
 
 def latent_to_bytes(latent: np.ndarray) -> tuple[bytes, list[int]]:
-    """Any float array -> (little-endian float32 bytes, shape)."""
+    """Any finite float array -> (little-endian float32 bytes, shape); ValueError otherwise."""
     arr = np.asarray(latent)
     if not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"a latent must be a float array, got dtype {arr.dtype}")
     if not np.all(np.isfinite(arr)):
         raise ValueError("a latent must be finite (no NaN or inf)")
-    return np.ascontiguousarray(arr, dtype="<f4").tobytes(), [int(s) for s in arr.shape]
+    return wire.encode_tensor(arr)
 
 
 def latent_from_bytes(data: bytes, shape: list[int] | tuple[int, ...], what: str = "latent") -> np.ndarray:
     """(little-endian float32 bytes, shape) -> float32 array in native byte order."""
-    shape = tuple(int(s) for s in shape)
-    expected = int(np.prod(shape, dtype=np.int64)) * 4
-    if len(data) != expected:
-        raise ProtocolError(f"{what}: {len(data)} bytes do not hold float32 of shape {shape} ({expected} bytes)")
-    return np.frombuffer(data, dtype="<f4").reshape(shape).astype(np.float32)
+    try:
+        return wire.decode_tensor(data, shape)
+    except ValueError as exc:
+        raise ProtocolError(f"{what}: {exc}") from None
 
 
 def latent_to_json(latent: np.ndarray) -> dict[str, Any]:

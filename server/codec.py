@@ -1,30 +1,22 @@
-"""Bytes on the wire <-> arrays: images (PNG / JPEG) and float32 tensors.
+"""Bytes on the wire <-> arrays, for the server: the shared encodings of ``protos.codec``
+with the server's limits, and their errors as ``InvalidArgument`` naming the field.
 
 Both transports decode through these functions, so a bad input gets the same message on
-HTTP and gRPC. Every check that can be made before allocating memory is made first: an
-image's dimensions are read from its header before its pixels are decoded, and a tensor's
-byte count is compared with its shape before it is viewed.
+HTTP and gRPC.
 """
 
 from __future__ import annotations
 
-import base64
-import binascii
-import io
-import math
-import warnings
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-from PIL import Image
 
+from protos import codec as wire
 from server.errors import InvalidArgument
 from server.settings import Limits
 
-IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TENSOR_DIMS = 4
-REDUCIBLE_MODES = ("L", "LA", "RGB", "RGBA", "I", "F")
 
 
 @dataclass(frozen=True)
@@ -69,99 +61,40 @@ def decode_observation(prefix: str, image: bytes | None, latent: WireTensor | No
 def b64decode(text: str, field: str) -> bytes:
     """Standard base64 (padding required, no line breaks) -> bytes; InvalidArgument naming ``field``."""
     try:
-        return base64.b64decode(text, validate=True)
-    except (binascii.Error, ValueError) as exc:
-        raise InvalidArgument(field, f"is not valid base64 ({exc})") from None
-
-
-def b64encode(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")
+        return wire.b64decode(text)
+    except ValueError as exc:
+        raise InvalidArgument(field, str(exc)) from None
 
 
 def decode_image(data: bytes, field: str, limits: Limits, target_side: int | None = None) -> np.ndarray:
-    """PNG or JPEG bytes -> uint8 (H, W, 3) RGB; raises InvalidArgument naming ``field``.
+    """PNG or JPEG bytes -> uint8 (H, W, 3) RGB within ``limits``; raises InvalidArgument naming ``field``.
 
-    With ``target_side`` (the encoder's input size), an image much larger than it is
-    decoded at reduced size, still at least twice the target per side: JPEG by DCT scaling
-    while decoding (``draft``), PNG by an integer box reduction right after. A 4096 x 4096
-    image for a 112 px encoder then leaves the decoder as 256 x 256 instead of 48 MiB of
-    pixels, which the encoder's float32 preprocessing would quadruple.
+    With ``target_side`` (the encoder's input size), a much larger image is decoded at
+    reduced size (``protos.codec.decode_image``), so that the encoder's float32
+    preprocessing never sees a 48 MiB 4096^2 frame.
     """
-    if not data:
-        raise InvalidArgument(field, "is empty: expected the bytes of a PNG or JPEG image")
     try:
-        # Decompression bombs: PIL warns above Image.MAX_IMAGE_PIXELS and raises above twice
-        # that; both become errors here, on top of the stricter header check below.
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as img:
-                width, height = img.size  # from the header: nothing decoded yet
-                _check_image_size(width, height, field, limits)
-                rgb = _decode_reduced(img, target_side)
-    except InvalidArgument:
-        raise
-    except Image.UnidentifiedImageError:
-        raise InvalidArgument(field, "is not a PNG or JPEG image") from None
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise InvalidArgument(field, f"image refused as a decompression bomb: {exc}") from None
-    except Exception as exc:  # PIL raises many types (OSError, SyntaxError, ValueError, ...) on junk
-        raise InvalidArgument(field, f"is not a decodable PNG or JPEG image ({type(exc).__name__}: {exc})") from None
-    return np.array(rgb, dtype=np.uint8)  # a writable copy (torch warns on read-only arrays)
-
-
-def _decode_reduced(img: Image.Image, target_side: int | None) -> Image.Image:
-    """Decode ``img`` as RGB, at reduced size when it is at least 4x ``target_side`` per side."""
-    if target_side and img.format == "JPEG":
-        img.draft("RGB", (2 * target_side, 2 * target_side))  # scale 1/2 .. 1/8, never below the request
-    img.load()
-    factor = min(img.size) // (2 * target_side) if target_side else 1
-    if factor >= 2:
-        if img.mode not in REDUCIBLE_MODES:
-            img = img.convert("RGBA" if "A" in img.getbands() or "transparency" in img.info else "RGB")
-        img = img.reduce(factor)
-    return img if img.mode == "RGB" else img.convert("RGB")
-
-
-def _check_image_size(width: int, height: int, field: str, limits: Limits) -> None:
-    if width < 1 or height < 1:
-        raise InvalidArgument(field, f"image has no pixels ({width} x {height})")
-    if max(width, height) > limits.max_image_side or width * height > limits.max_image_pixels:
-        raise InvalidArgument(
-            field,
-            f"image of {width} x {height} px is too large (at most {limits.max_image_side} px per side "
-            f"and {limits.max_image_pixels} px in all)",
+        return wire.decode_image(
+            data, max_side=limits.max_image_side, max_pixels=limits.max_image_pixels, target_side=target_side
         )
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    """uint8 (H, W, 3) -> PNG bytes."""
-    buffer = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8), mode="RGB").save(buffer, format="PNG")
-    return buffer.getvalue()
+    except ValueError as exc:
+        raise InvalidArgument(field, str(exc)) from None
 
 
 def decode_tensor(data: bytes, shape: Sequence[int], field: str, dtype: str = "float32") -> np.ndarray:
-    """Little-endian float32 bytes + shape -> a float32 array; raises InvalidArgument naming ``field``."""
+    """Little-endian float32 bytes + shape -> a finite float32 array; raises InvalidArgument naming ``field``."""
     if dtype not in ("", "float32"):
         raise InvalidArgument(f"{field}.dtype", f"must be 'float32', got {dtype!r}")
     shape = [int(v) for v in shape]
     if not 1 <= len(shape) <= MAX_TENSOR_DIMS or any(v < 1 for v in shape):
         raise InvalidArgument(f"{field}.shape", f"must be 1 to {MAX_TENSOR_DIMS} positive sizes, got {shape}")
-    count = math.prod(shape)
-    if len(data) != 4 * count:
-        raise InvalidArgument(
-            f"{field}.data", f"holds {len(data)} bytes, but shape {shape} needs {4 * count} (float32, little-endian)"
-        )
-    array = np.frombuffer(data, dtype="<f4").reshape(shape).astype(np.float32)
+    try:
+        array = wire.decode_tensor(data, shape)
+    except ValueError as exc:
+        raise InvalidArgument(f"{field}.data", str(exc)) from None
     if not np.isfinite(array).all():
         raise InvalidArgument(field, "contains NaN or infinite values")
     return array
-
-
-def encode_tensor(array: np.ndarray) -> tuple[bytes, list[int]]:
-    """An array -> (little-endian float32 bytes in C order, shape)."""
-    array = np.ascontiguousarray(array, dtype="<f4")
-    return array.tobytes(), [int(v) for v in array.shape]
 
 
 def check_count(field: str, count: int, limit: int) -> None:

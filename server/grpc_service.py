@@ -28,8 +28,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
+from protos.codec import encode_tensor
 from server.auth import bearer_matches
-from server.codec import Observation, WireTensor, decode_observation, decode_tensor, encode_tensor
+from server.codec import Observation, WireTensor, decode_observation, decode_tensor
 from server.engine import Engine
 from server.jobs import JOBS
 from server.requests import PLAN_SCALAR_FIELDS, ModelInfo, PlanInput, PlanOutput, Timings

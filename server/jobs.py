@@ -16,9 +16,10 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from protos.codec import encode_png
 from server import validation
 from server.budget import Estimate, MemoryEstimator
-from server.codec import Observation, check_count, check_matrix, encode_png
+from server.codec import Observation, check_count, check_matrix
 from server.errors import InternalError, InvalidArgument
 from server.metrics import Metrics
 from server.requests import EncodeInput, EncodeOutput, NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings

@@ -17,15 +17,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from server import requests as req
-from server.codec import (
-    Observation,
-    WireTensor,
-    b64decode,
-    b64encode,
-    decode_observation,
-    decode_tensor,
-    encode_tensor,
-)
+from protos.codec import b64encode, encode_tensor
+from server.codec import Observation, WireTensor, b64decode, decode_observation, decode_tensor
 from server.errors import InvalidArgument
 
 

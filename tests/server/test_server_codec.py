@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.codec import WireTensor, decode_image, decode_observation, decode_tensor, encode_png, encode_tensor
+from protos.codec import encode_png, encode_tensor
+from server.codec import WireTensor, decode_image, decode_observation, decode_tensor
 from server.errors import InvalidArgument
 from server.settings import Limits
 from server_testkit import huge_png_header, jpeg_bytes, png_bytes
