@@ -284,12 +284,18 @@ class PlannerClient(abc.ABC):
         return f"{type(self).__name__}({self.url!r})"
 
     # ------------------------------------------------------------------ shared retry loop
-    def _with_retries(self, call: Callable[[], T], classify: Callable[[Exception], float | None]) -> tuple[T, float, int]:
-        """Run ``call`` until it succeeds or fails for good.
+    def _retry_after(self, exc: ClientError) -> float | None:
+        """None for an error that must not be retried, else the server's Retry-After in seconds (0.0 if none)."""
+        if isinstance(exc, PlannerError) and exc.retryable:
+            return exc.retry_after_s or 0.0
+        if isinstance(exc, ServerUnavailable) and self.retry.retry_connect:
+            return 0.0
+        return None
 
-        ``classify(exc)`` returns None for an error that must not be retried, else the
-        server's Retry-After in seconds (0.0 when it gave none). Returns (result, seconds
-        slept in backoff, attempts). The final error gets ``attempts`` set.
+    def _with_retries(self, call: Callable[[], T]) -> tuple[T, float, int]:
+        """Run ``call`` until it succeeds or fails for good (``_retry_after``).
+
+        Returns (result, seconds slept in backoff, attempts). The final error gets ``attempts`` set.
         """
         waited = 0.0
         attempt = 1
@@ -297,7 +303,7 @@ class PlannerClient(abc.ABC):
             try:
                 return call(), waited, attempt
             except ClientError as exc:
-                retry_after = classify(exc)
+                retry_after = self._retry_after(exc)
                 if retry_after is None or attempt >= self.retry.max_attempts:
                     if isinstance(exc, (PlannerError, ServerUnavailable)):
                         exc.attempts = attempt

@@ -145,14 +145,7 @@ class GrpcPlannerClient(PlannerClient):
             except grpc.RpcError as exc:
                 raise self._error(exc, timeout, op) from None
 
-        def classify(exc: Exception) -> float | None:
-            if isinstance(exc, PlannerError) and exc.retryable:
-                return exc.retry_after_s or 0.0
-            if isinstance(exc, ServerUnavailable) and self.retry.retry_connect:
-                return 0.0
-            return None
-
-        resp, waited, attempts = self._with_retries(once, classify)
+        resp, waited, attempts = self._with_retries(once)
         timings = Timings(round_trip_s=time.perf_counter() - started[0], retry_wait_s=waited, attempts=attempts)
         if "timings" in resp.DESCRIPTOR.fields_by_name and resp.HasField("timings"):
             timings.server = {k: float(getattr(resp.timings, k)) for k in SERVER_TIMING_KEYS}

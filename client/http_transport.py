@@ -109,14 +109,7 @@ class HttpPlannerClient(PlannerClient):
                 return response
             raise _error_from_response(response, url)
 
-        def classify(exc: Exception) -> float | None:
-            if isinstance(exc, PlannerError) and exc.retryable:
-                return exc.retry_after_s or 0.0
-            if isinstance(exc, ServerUnavailable) and self.retry.retry_connect:
-                return 0.0
-            return None
-
-        response, waited, attempts = self._with_retries(once, classify)
+        response, waited, attempts = self._with_retries(once)
         round_trip = time.perf_counter() - started[0]
         try:
             data = response.json()
