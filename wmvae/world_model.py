@@ -28,7 +28,8 @@ from torch import nn
 from wmvae import encoders
 from wmvae.config import PRECISIONS, WorldModelConfig
 from wmvae.models.decoder import ImageDecoder, to_uint8_images
-from wmvae.models.predictor import InferencePredictor, TransitionModel
+from wmvae.models.inference import InferencePredictor
+from wmvae.models.predictor import TransitionModel
 from wmvae.models.vae import VAEBase, build_vae
 
 log = logging.getLogger(__name__)

@@ -5,7 +5,8 @@ import torch
 
 import wmvae.world_model as wm
 from wmvae.config import PredictorConfig
-from wmvae.models.predictor import InferencePredictor, TransitionModel, fused_linear_available
+from wmvae.models.inference import InferencePredictor, fused_linear_available
+from wmvae.models.predictor import TransitionModel
 
 pytestmark = pytest.mark.unit
 CFG = PredictorConfig(depth=2, heads=2, dim_head=8, mlp_dim=32, action_emb_dim=4)

@@ -10,7 +10,7 @@ from wmvae import cli
 from wmvae.config import tiny_config
 from wmvae.evaluation import EvalConfig, evaluate
 from wmvae.evaluation.heldout import _bootstrap_skill
-from wmvae.models.predictor import InferencePredictor
+from wmvae.models.inference import InferencePredictor
 from wmvae.training import TrainConfig, train
 
 pytestmark = pytest.mark.unit
