@@ -20,6 +20,7 @@ from typing import Any, Awaitable, Callable
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -48,9 +49,13 @@ RECEIVED_AT = "wmvae.received_at"
 
 
 def create_app(
-    engine: Engine, settings: ServerSettings | None = None, metrics: Metrics | None = None, executor: Executor | None = None
+    engine: Engine, settings: ServerSettings | None = None, metrics: Metrics | None = None, executor: Executor | None = None,
+    metrics_text: Callable[[], bytes] | None = None,
 ) -> FastAPI:
     """The HTTP API over ``engine``; ``metrics`` defaults to the engine's (one registry per server).
+
+    ``metrics_text`` is what ``/metrics`` answers (``metrics.render`` by default; the Ray
+    replicas answer for all replicas, ``server/ray_serve.py``). It runs on a worker thread.
 
     ``executor`` decodes request bodies (base64, images): the small pool the runtime shares
     with gRPC, so that concurrent decodes, and their memory, stay bounded (the loop's
@@ -67,7 +72,7 @@ def create_app(
     )
     install_request_examples(app, request_examples(engine.model_infos()[0]))
     _add_work_routes(app, engine, settings, executor)
-    _add_info_routes(app, engine, settings, metrics)
+    _add_info_routes(app, engine, settings, metrics_text or metrics.render)
     _install_error_handlers(app)
     # The last one added runs first: every answer is counted, a 413 included; the host, the
     # token and the content type are checked before the body is read.
@@ -125,7 +130,7 @@ def _add_job_route(
              summary=summary.strip(), description=description.strip() or None)(job)
 
 
-def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, metrics: Metrics) -> None:
+def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, metrics_text: Callable[[], bytes]) -> None:
     """The GET routes: served models, liveness, readiness, Prometheus metrics."""
 
     @app.get("/v1/models", response_model=schemas.ModelsResponse, responses=error_responses(401))
@@ -148,7 +153,7 @@ def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, met
     @app.get("/metrics", response_class=Response, responses=error_responses(401))
     async def prometheus() -> Response:
         """Prometheus text exposition (needs the token when the server has one)."""
-        return Response(metrics.render(), media_type=CONTENT_TYPE)
+        return Response(await run_in_threadpool(metrics_text), media_type=CONTENT_TYPE)
 
 
 def models_response(engine: Engine, settings: ServerSettings) -> schemas.ModelsResponse:

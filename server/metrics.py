@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Iterable, Mapping
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from prometheus_client.metrics_core import Metric
+from prometheus_client.parser import text_string_to_metric_families
 
 # Seconds: from a few milliseconds (models, novelty) to minutes (large plans on a CPU).
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0)
@@ -73,3 +77,25 @@ class Metrics:
     def render(self) -> bytes:
         """The Prometheus text exposition of every metric."""
         return generate_latest(self.registry)
+
+
+def merge_expositions(texts: Mapping[str, bytes], label: str = "replica") -> bytes:
+    """Several servers' Prometheus texts as one, each sample labelled ``label="<key>"``.
+
+    For one ``/metrics`` over replicas (``server/ray_serve.py``): the families of every text are
+    merged by name, so each metric has one HELP and TYPE line and a sample per replica and
+    label set. ``texts`` maps the replica's name to its ``Metrics.render()``.
+    """
+    families: dict[str, Metric] = {}
+    for key, text in sorted(texts.items()):
+        for family in text_string_to_metric_families(text.decode("utf-8")):
+            merged = families.setdefault(family.name, Metric(family.name, family.documentation, family.type, family.unit))
+            merged.samples.extend(sample._replace(labels={label: key, **sample.labels}) for sample in family.samples)
+
+    class _Merged:
+        def collect(self) -> Iterable[Metric]:
+            return list(families.values())
+
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Merged())
+    return generate_latest(registry)

@@ -13,10 +13,15 @@ Ray Serve; requests it held fail, and the client's retries resend them.
 
 What Ray Serve does not give: gRPC (it serves gRPC only from deployments that implement each
 method themselves, not an existing ``grpc.aio`` servicer with its interceptors and the standard
-health and reflection services: use ``wmvae serve`` per machine for gRPC), the connection caps
-and read deadlines of ``server/connections.py`` (the proxy is Ray's), and one ``/metrics`` for
-all: each scrape is answered by one replica with its own queue depth and batch sizes, named by
-the ``X-Replica`` header of every answer.
+health and reflection services: use ``wmvae serve`` per machine for gRPC), and the connection caps
+and read deadlines of ``server/connections.py`` (the proxy is Ray's).
+
+``/metrics`` speaks for every replica through the one URL: each replica publishes its own
+Prometheus text every :data:`PUBLISH_EVERY_S` seconds to a small named actor (:class:`MetricsBoard`,
+started with the application), and whichever replica a scrape reaches answers with all of them,
+each sample labelled ``replica="<node>:<pid>"`` (the name the ``X-Replica`` header of every
+answer carries too). The answering replica's own figures are current, the others' at most that
+old; a replica that stopped publishing drops out after :data:`STALE_AFTER_S`.
 """
 
 from __future__ import annotations
@@ -26,10 +31,12 @@ import logging
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
 from server.cli import checkpoint_dirs
+from server.metrics import merge_expositions
 from wmvae.checkpoint import CONFIG_FILE
 from wmvae.cluster import connect_ray
 
@@ -37,6 +44,61 @@ log = logging.getLogger("server")
 
 APP_NAME = "wmvae"
 REPLICA_HEADER = "X-Replica"
+BOARD_NAME = "wmvae-metrics-board"
+BOARD_NAMESPACE = "wmvae"
+PUBLISH_EVERY_S = 1.0
+STALE_AFTER_S = 10.0
+BOARD_TIMEOUT_S = 5.0
+
+
+class MetricsBoard:
+    """A Ray actor: the latest Prometheus text of each replica, for one ``/metrics`` over all."""
+
+    def __init__(self) -> None:
+        self._texts: dict[str, tuple[float, bytes]] = {}
+
+    def put(self, replica: str, text: bytes) -> None:
+        self._texts[replica] = (time.monotonic(), text)
+
+    def texts(self) -> dict[str, bytes]:
+        """Each replica's text, without those that stopped publishing (:data:`STALE_AFTER_S`)."""
+        now = time.monotonic()
+        self._texts = {r: (t, text) for r, (t, text) in self._texts.items() if now - t <= STALE_AFTER_S}
+        return {r: text for r, (_, text) in self._texts.items()}
+
+
+class ReplicaMetrics:
+    """One replica's side of the board: publishes its own text, answers scrapes with everyone's."""
+
+    def __init__(self, replica: str, render: Callable[[], bytes]) -> None:
+        self.replica = replica
+        self.render = render
+        threading.Thread(target=self._publish_forever, name="metrics-publisher", daemon=True).start()
+
+    def _board(self) -> Any:
+        import ray
+
+        return ray.get_actor(BOARD_NAME, namespace=BOARD_NAMESPACE)
+
+    def _publish_forever(self) -> None:
+        while True:
+            try:
+                self._board().put.remote(self.replica, self.render())
+            except Exception as exc:  # noqa: BLE001 - the board is gone or not up yet: scrapes fall back
+                log.debug("metrics board: %s", exc)
+            time.sleep(PUBLISH_EVERY_S)
+
+    def exposition(self) -> bytes:
+        """Every replica's metrics, each sample labelled with its replica (this one's own if the board is gone)."""
+        import ray
+
+        own = self.render()
+        try:
+            texts = ray.get(self._board().texts.remote(), timeout=BOARD_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - a scrape still answers, for this replica alone
+            log.warning("metrics board unreachable (%s): /metrics answers for this replica only", exc)
+            texts = {}
+        return merge_expositions({**texts, self.replica: own})
 
 
 def _app_builder(args: argparse.Namespace) -> Callable[[], Any]:
@@ -48,8 +110,8 @@ def _app_builder(args: argparse.Namespace) -> Callable[[], Any]:
         from server.http_app import create_app
 
         engine, settings = build_engine(args)
-        app = create_app(engine, settings)
         replica = f"{os.uname().nodename}:{os.getpid()}"
+        app = create_app(engine, settings, metrics_text=ReplicaMetrics(replica, engine.metrics.render).exposition)
 
         @app.middleware("http")
         async def name_the_replica(request: Any, call_next: Any) -> Any:
@@ -97,6 +159,12 @@ def serve_on_ray(args: argparse.Namespace) -> int:
     if args.token_file:
         args.token_file = Path(args.token_file).resolve()
     serve = connect_ray(args.ray, "ray.serve")
+    import ray
+
+    # Owned by this process: it lives as long as the application does.
+    board = ray.remote(MetricsBoard).options(
+        name=BOARD_NAME, namespace=BOARD_NAMESPACE, num_cpus=0, get_if_exists=True
+    ).remote()
     serve.start(http_options={"host": args.host, "port": args.http_port})
     deployment = serve.deployment(serve.ingress(_app_builder(args))(), name="engine", **options)
     serve.run(deployment.bind(), name=APP_NAME, route_prefix="/", blocking=False)
@@ -110,4 +178,5 @@ def serve_on_ray(args: argparse.Namespace) -> int:
     log.info("stopping: deleting the Ray Serve application")
     serve.delete(APP_NAME)
     serve.shutdown()
+    ray.kill(board)
     return 0

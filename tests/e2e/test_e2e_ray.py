@@ -162,6 +162,14 @@ def test_serve_on_ray_replicas_answer_plans_and_a_killed_replica_loses_no_reques
             replicas.add(httpx.get(f"{url}/readyz", timeout=10).headers["x-replica"])
             time.sleep(0.1)
         assert len(replicas) == 2, replicas
+        # One /metrics speaks for both replicas, whichever of them answers the scrape.
+        named: set[str] = set()
+        while named != replicas and time.monotonic() < deadline:
+            text = httpx.get(f"{url}/metrics", timeout=10).text
+            named = {line.split('replica="', 1)[1].split('"', 1)[0] for line in text.splitlines()
+                     if line.startswith("wmvae_memory_budget_bytes{")}
+            time.sleep(0.5)
+        assert named == replicas, text[-2000:]
 
         planner = client.connect(url, retry=client.RetryPolicy(max_attempts=6))
         model = planner.models()[0]

@@ -211,3 +211,27 @@ def test_draining_server_refuses_new_work_with_503(world_model):
         closer.join(10)
         _assert_error(c.post("/v1/plan", json=_plan_body()), 503, "UNAVAILABLE")
         assert c.get("/readyz").status_code == 503 and c.get("/healthz").status_code == 200
+
+
+def test_metrics_of_several_replicas_merge_into_one_exposition_with_a_replica_label(engine):
+    """What ``/metrics`` answers behind Ray Serve: every replica's samples, each named, one HELP per family."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from server.metrics import Metrics, merge_expositions
+
+    first, second = Metrics(), Metrics()
+    first.queue_depth.labels("plan").set(3)
+    second.queue_depth.labels("plan").set(5)
+    second.observe_request("plan", "http", "OK", 0.2)
+    merged = merge_expositions({"node-a:1": first.render(), "node-b:2": second.render()})
+    families = {f.name: f for f in text_string_to_metric_families(merged.decode())}
+    depth = {s.labels["replica"]: s.value for s in families["wmvae_queue_depth"].samples if s.labels["kind"] == "plan"}
+    assert depth == {"node-a:1": 3.0, "node-b:2": 5.0}
+    served = [s for s in families["wmvae_requests"].samples if s.name == "wmvae_requests_total"]
+    assert [(s.labels["replica"], s.value) for s in served] == [("node-b:2", 1.0)]
+    assert merged.decode().count("# TYPE wmvae_queue_depth gauge") == 1
+    # The app answers /metrics with what it is given, behind the same token check.
+    app = create_app(engine, ServerSettings(token=TOKEN), metrics_text=lambda: merged)
+    with TestClient(app, base_url="http://localhost") as c:
+        assert c.get("/metrics").status_code == 401
+        assert c.get("/metrics", headers=AUTH).content == merged
