@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -47,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds in-flight requests may take to finish on SIGTERM / Ctrl-C")
     parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--gil-switch-ms", type=float, default=None, metavar="MS",
+                        help="how long a thread may hold the GIL while another waits (sys.setswitchinterval; default "
+                             "Python's 5 ms). For experiments: 0.5 ms made the 429 tail under overload worse on 2 cores "
+                             "(docs/benchmarks.md, section 4)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="inference dtype of rollout and novelty (auto, the default: bfloat16 where the hardware "
                              "has it, AMX / AVX512-BF16 / CUDA, else float32; float32: the trained modules exactly)")
@@ -145,6 +150,11 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
         raise ValueError(f"--inference-chunk must be >= 0 (0: one call per batch), got {args.inference_chunk}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    switch_ms = getattr(args, "gil_switch_ms", None)
+    if switch_ms is not None:
+        if not 0 < switch_ms <= 1000:
+            raise ValueError(f"--gil-switch-ms must be in (0, 1000], got {switch_ms}")
+        sys.setswitchinterval(switch_ms / 1000.0)
     limits = Limits(max_horizon=args.max_horizon, max_iterations=args.max_iterations)
     d_server_settings = ServerSettings()
     engine_settings = EngineSettings(
