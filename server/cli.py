@@ -49,9 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     parser.add_argument("--gil-switch-ms", type=float, default=None, metavar="MS",
-                        help="how long a thread may hold the GIL while another waits (sys.setswitchinterval; default "
-                             "Python's 5 ms). For experiments: 0.5 ms did not shorten the 429 tail under overload on 2 cores "
-                             "(docs/benchmarks.md, section 4)")
+                        help="sys.setswitchinterval in ms (default Python's 5), for experiments: docs/benchmarks.md section 4")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="inference dtype of rollout and novelty (auto, the default: bfloat16 where the hardware "
                              "has it, AMX / AVX512-BF16 / CUDA, else float32; float32: the trained modules exactly)")
