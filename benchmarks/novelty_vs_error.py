@@ -40,9 +40,7 @@ import torch
 from scipy.stats import spearmanr
 
 from sim_runner.goals import recorded_scene_config
-from sim_runner.scenes import make_scene
-from wmvae.checkpoint import load_checkpoint
-from wmvae.data import open_dataset
+from skill_ceiling import add_window_arguments, open_run_and_data, restorable_scene
 from wmvae.evaluation.novelty import dropout_scores, family_actions
 from wmvae.training.novelty import auroc
 
@@ -54,10 +52,7 @@ def _simulate(job: tuple) -> list[dict]:
     """Execute every window's pushes from its recorded particles in a worker: frames (K, H, W, 3) each."""
     scene_name, config, windows = job
     out = []
-    with make_scene(scene_name, config=config) as scene:
-        if not scene.renders_from_particles:
-            raise SystemExit(f"{scene_name}: a state cannot be restored from its particles alone")
-        scene.reset(0)  # builds the bodies; every window's state is then placed
+    with restorable_scene(scene_name, config) as scene:
         for w in windows:
             scene.place_particles(w["particles"])
             out.append({**w, "frames": np.stack([scene.step(a)[0] for a in w["actions"]])})
@@ -115,11 +110,7 @@ def _errors_and_scores(model, data, rollouts: list[dict], dropout_samples: int) 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir")
-    ap.add_argument("--data", required=True, help="held-out data set of the run's scene (its pushes must replay)")
-    ap.add_argument("--episodes", type=int, default=24)
-    ap.add_argument("--starts", default="0,5,10,14", help="window start frames, comma separated")
-    ap.add_argument("--horizon", type=int, default=5)
+    add_window_arguments(ap, starts="0,5,10,14")
     ap.add_argument("--dropout-samples", type=int, default=8, help="0: the VAE's score only")
     ap.add_argument("--bootstrap", type=int, default=1000)
     ap.add_argument("--workers", type=int, default=2)
@@ -128,17 +119,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.horizon < 1 or args.workers < 1 or args.dropout_samples == 1:
         raise SystemExit("--horizon and --workers must be >= 1, --dropout-samples 0 or >= 2")
-    starts = [int(s) for s in args.starts.split(",")]
-
-    model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
+    model, data, starts = open_run_and_data(args, parts=("transition", "vae"))
     cfg = model.config
-    if cfg.history != 1 or cfg.frameskip != 1:
-        raise SystemExit("this check handles history 1, frameskip 1 models only")
-    data = open_dataset(args.data)
-    if data.scene != cfg.scene:
-        raise SystemExit(f"{args.data} is {data.scene}, the model {cfg.scene}")
-    if max(starts) + args.horizon >= data.num_frames:
-        raise SystemExit(f"--starts {args.starts} with --horizon {args.horizon} run past the {data.num_frames} frames of an episode")
     low, high = np.asarray(cfg.action_low, np.float64), np.asarray(cfg.action_high, np.float64)
     rollouts = []
     for e in range(min(args.episodes, data.num_episodes)):

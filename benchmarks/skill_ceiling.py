@@ -24,10 +24,12 @@ from states no image tells apart. Per step k:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -39,14 +41,21 @@ from wmvae.checkpoint import load_checkpoint
 from wmvae.data import open_dataset
 
 
+@contextlib.contextmanager
+def restorable_scene(scene_name: str, config: dict) -> Iterator:
+    """A scene whose bodies are built, for ``place_particles`` of recorded states; SystemExit where it cannot."""
+    with make_scene(scene_name, config=config) as scene:
+        if not scene.renders_from_particles:
+            raise SystemExit(f"{scene_name}: a state cannot be restored from its particles alone")
+        scene.reset(0)  # builds the bodies; every window's state is then placed
+        yield scene
+
+
 def _replay_windows(job: tuple) -> list[dict]:
     """Simulate the replays of some windows in a worker; returns their frames and particles."""
     scene_name, config, windows, samples, nudge, seed = job
     out = []
-    with make_scene(scene_name, config=config) as scene:
-        if not scene.renders_from_particles:
-            raise SystemExit(f"{scene_name}: a state cannot be restored from its particles alone")
-        scene.reset(0)  # builds the bodies; every episode's state is then placed
+    with restorable_scene(scene_name, config) as scene:
         for w in windows:
             rng = np.random.default_rng([seed, w["episode"], w["start"]])
             frames, particles = [], []
@@ -122,13 +131,32 @@ def _rows(per_window: list[dict], episode_of: np.ndarray) -> list[dict]:
     return rows
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_window_arguments(ap: argparse.ArgumentParser, starts: str) -> None:
+    """The run, the held-out data set and its windows (episodes x start frames x horizon)."""
     ap.add_argument("run_dir")
     ap.add_argument("--data", required=True, help="held-out data set of the run's scene (its pushes must replay: collected with float32 actions)")
     ap.add_argument("--episodes", type=int, default=24)
-    ap.add_argument("--starts", default="0,5,10", help="window start frames, comma separated")
+    ap.add_argument("--starts", default=starts, help="window start frames, comma separated")
     ap.add_argument("--horizon", type=int, default=5)
+
+
+def open_run_and_data(args: argparse.Namespace, parts: tuple[str, ...]) -> tuple:
+    """(model, data set, start frames) of :func:`add_window_arguments`' options; SystemExit naming what does not fit."""
+    starts = [int(s) for s in args.starts.split(",")]
+    model = load_checkpoint(args.run_dir, parts=parts)
+    if model.config.history != 1 or model.config.frameskip != 1:
+        raise SystemExit("this check handles history 1, frameskip 1 models only")
+    data = open_dataset(args.data)
+    if data.scene != model.config.scene:
+        raise SystemExit(f"{args.data} is {data.scene}, the model {model.config.scene}")
+    if max(starts) + args.horizon >= data.num_frames:
+        raise SystemExit(f"--starts {args.starts} with --horizon {args.horizon} run past the {data.num_frames} frames of an episode")
+    return model, data, starts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_window_arguments(ap, starts="0,5,10")
     ap.add_argument("--samples", type=int, default=3, help="nudged replays per window")
     ap.add_argument("--nudge", type=float, default=1e-7, help="sd of the nudge, metres")
     ap.add_argument("--workers", type=int, default=2)
@@ -137,16 +165,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.samples < 1 or args.horizon < 1:
         raise SystemExit("--samples and --horizon must be >= 1")
-    starts = [int(s) for s in args.starts.split(",")]
-
-    model = load_checkpoint(args.run_dir, parts=("transition",))
-    if model.config.history != 1 or model.config.frameskip != 1:
-        raise SystemExit("this check handles history 1, frameskip 1 models only")
-    data = open_dataset(args.data)
-    if data.scene != model.config.scene:
-        raise SystemExit(f"{args.data} is {data.scene}, the model {model.config.scene}")
-    if max(starts) + args.horizon >= data.num_frames:
-        raise SystemExit(f"--starts {args.starts} with --horizon {args.horizon} run past the {data.num_frames} frames of an episode")
+    model, data, starts = open_run_and_data(args, parts=("transition",))
     windows = [
         {"episode": e, "start": t, "particles": np.asarray(data.particles[e, t], dtype=np.float64),
          "actions": np.asarray(data.actions[e, t : t + args.horizon], dtype=np.float64)}
