@@ -73,18 +73,23 @@ class ReplicaMetrics:
     def __init__(self, replica: str, render: Callable[[], bytes]) -> None:
         self.replica = replica
         self.render = render
+        self._handle: Any = None
         threading.Thread(target=self._publish_forever, name="metrics-publisher", daemon=True).start()
 
     def _board(self) -> Any:
-        import ray
+        """The board's handle, looked up once (and again after a failure)."""
+        if self._handle is None:
+            import ray
 
-        return ray.get_actor(BOARD_NAME, namespace=BOARD_NAMESPACE)
+            self._handle = ray.get_actor(BOARD_NAME, namespace=BOARD_NAMESPACE)
+        return self._handle
 
     def _publish_forever(self) -> None:
         while True:
             try:
                 self._board().put.remote(self.replica, self.render())
             except Exception as exc:  # noqa: BLE001 - the board is gone or not up yet: scrapes fall back
+                self._handle = None
                 log.debug("metrics board: %s", exc)
             time.sleep(PUBLISH_EVERY_S)
 
@@ -96,6 +101,7 @@ class ReplicaMetrics:
         try:
             texts = ray.get(self._board().texts.remote(), timeout=BOARD_TIMEOUT_S)
         except Exception as exc:  # noqa: BLE001 - a scrape still answers, for this replica alone
+            self._handle = None
             log.warning("metrics board unreachable (%s): /metrics answers for this replica only", exc)
             texts = {}
         return merge_expositions({**texts, self.replica: own})
