@@ -90,7 +90,9 @@ def _ranking(score: np.ndarray, error: np.ndarray, episode_of: np.ndarray, draws
 @torch.no_grad()
 def _errors_and_scores(model, data, rollouts: list[dict], dropout_samples: int) -> dict[str, np.ndarray]:  # noqa: ANN001
     """Per rollout and step: the true error, copy-last error, VAE score and dropout score; each (R, K)."""
-    z0 = torch.stack([model.encode(data.episode_images(r["episode"])[r["start"] : r["start"] + 1])[0] for r in rollouts])
+    starts = sorted({(r["episode"], r["start"]) for r in rollouts})  # each window's families share its start frame
+    z_start = dict(zip(starts, model.encode(np.stack([data.episode_images(e)[t] for e, t in starts]))))
+    z0 = torch.stack([z_start[r["episode"], r["start"]] for r in rollouts])  # (R, N, D)
     frames = np.stack([r["frames"] for r in rollouts])  # (R, K, H, W, 3)
     r_count = len(frames)
     z_true = torch.stack([model.encode(frames[i]) for i in range(r_count)])  # (R, K, N, D)
