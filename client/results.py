@@ -130,6 +130,8 @@ class ModelInfo:
     checkpoint: str = ""
     training_data_sha256: str = ""
     """sha256 of the data set the model's last training run read ("" when the server does not say)."""
+    novelty_source: str = "vae"
+    """What a planned step's novelty is: 'vae' (eq. 3) or 'dropout' (the predictor's dropout disagreement)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property

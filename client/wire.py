@@ -92,7 +92,7 @@ def model_info_from_dict(d: dict) -> ModelInfo:
     known = {
         "name", "scene", "encoder", "encoder_weights_source", "encoder_weights_sha256", "encoder_random_init",
         "image_size", "latent_shape", "history", "action_dim", "action_low", "action_high", "checkpoint",
-        "training_data_sha256",
+        "training_data_sha256", "novelty_source",
     }
     name = str(d.get("name", ""))
     return ModelInfo(
@@ -110,6 +110,7 @@ def model_info_from_dict(d: dict) -> ModelInfo:
         action_high=bounds("action_high"),
         checkpoint=str(d.get("checkpoint", "")),
         training_data_sha256=str(d.get("training_data_sha256", "") or ""),
+        novelty_source=str(d.get("novelty_source", "") or "vae"),
         extra={k: v for k, v in d.items() if k not in known},
     )
 

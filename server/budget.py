@@ -68,6 +68,8 @@ class ModelShape:
     image_size: int
     compute_bytes: int
     """Bytes per element of rollout activations: 2 in bfloat16, 4 in float32."""
+    dropout_novelty: bool = False
+    """True when novelty is the dropout disagreement: float32 rollouts beside the prediction."""
 
     @classmethod
     def of(cls, model) -> "ModelShape":  # noqa: ANN001 - a WorldModel
@@ -81,6 +83,7 @@ class ModelShape:
             token_dim=token_dim, attention_width=p.heads * p.dim_head, heads=p.heads, mlp_dim=p.mlp_dim,
             vae_width=max(cfg.vae.hidden_channels), image_size=int(cfg.encoder.image_size),
             compute_bytes=getattr(dtype, "itemsize", FLOAT32) or FLOAT32,
+            dropout_novelty=getattr(model, "novelty_source", "vae") == "dropout",
         )
 
 
@@ -111,6 +114,9 @@ class MemoryEstimator:
         predicted = 2 * latents * s.compute_bytes + latents * FLOAT32
         # Novelty VAE over every predicted latent: input, conv activations, reconstruction.
         vae = horizon * s.patches * (3 * s.channels + 3 * s.vae_width) * FLOAT32
+        if s.dropout_novelty:
+            # A float32 dropout rollout (its block and window), its draw, Welford's mean and M2.
+            return (block + window) * (s.compute_bytes + FLOAT32) + predicted + 3 * latents * FLOAT32
         return (block + window) * s.compute_bytes + predicted + vae
 
     def chunk_rows(self, horizon: int, rows: int) -> int:

@@ -16,7 +16,7 @@ from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
 from wmvae.cluster import LOCAL
-from wmvae.config import PRECISIONS
+from wmvae.config import NOVELTY_SOURCES, PRECISIONS
 
 if TYPE_CHECKING:
     from server.engine import Engine
@@ -56,6 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inference-chunk", type=int, default=256,
                         help="most trajectories per world-model call inside a batch (bounds activation memory; "
                              "0: the whole batch in one call)")
+    parser.add_argument("--novelty-source", default="vae", choices=NOVELTY_SOURCES,
+                        help="what a planned step's novelty (eq. 4's L_r) is: vae, the paper's VAE reconstruction error "
+                             "(the default), or dropout, the variance of --dropout-samples rollouts with the predictor's "
+                             "dropout on, which tracks the model's real error (docs/world-model.md sections 19, 20); "
+                             "/v1/novelty of latents alone always scores with the VAE")
+    parser.add_argument("--dropout-samples", type=int, default=4, metavar="S",
+                        help="rollouts per dropout disagreement score (>= 2; a candidate then costs S + 1 rollouts)")
     parser.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
                         help="memory the request work may use on top of the loaded models, e.g. 8GiB (default: half of "
                              "the memory available once the models are loaded); plans that cannot fit it get "
@@ -171,10 +178,17 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
     if settings.host not in LOOPBACK_HOSTS and settings.token is None:
         log.warning("binding %s without --token-file: anyone who can reach it can use the server", settings.host)
     models = load_models(args.checkpoint, args.device, args.encoder_weights)
+    source, dropout_samples = getattr(args, "novelty_source", "vae"), getattr(args, "dropout_samples", 4)
     for name, model in models.items():
         log.info("model %s: inference in %s", name, model.set_inference_dtype(
             getattr(args, "precision", "auto"), chunk=getattr(args, "inference_chunk", 0) or None
         ))
+        try:
+            model.set_novelty_source(source, dropout_samples)
+        except ValueError as exc:
+            raise ValueError(f"--novelty-source {source} --dropout-samples {dropout_samples}: model {name}: {exc}") from None
+        if source != "vae":
+            log.info("model %s: novelty scored by %s over %d rollouts", name, source, dropout_samples)
     engine = Engine(models, engine_settings).start()
     log.info("memory budget %.2f GiB (%.2f GiB for plans after the decode reserve)",
              engine.memory_budget / 2**30, engine.plan_memory_budget / 2**30)

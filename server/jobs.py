@@ -126,8 +126,8 @@ def run_rollout(
     z0 = encode_observations(name, model, metrics, [start])[0]
     t1 = time.perf_counter()
     a = model.normalize_actions(torch.from_numpy(actions).to(model.device))
-    z = model.rollout(history(model, z0)[None], a[None])  # (1, T, N, D)
-    novelty = model.novelty(z)[0].float().cpu().numpy()
+    z, novelty_t = model.rollout_with_novelty(history(model, z0)[None], a[None])  # (1, T, N, D), (1, T)
+    novelty = novelty_t[0].float().cpu().numpy()
     frames = [encode_png(f) for f in model.decode(z[0]).cpu().numpy()] if inp.return_frames else None
     latents = z[0].float().cpu().numpy() if inp.return_latents else None
     done = time.perf_counter()

@@ -165,6 +165,8 @@ class ModelInfo:
     frameskip: int
     novelty_train_mean: float
     training_data_sha256: str
+    novelty_source: str
+    dropout_samples: int
 
 
 def model_info(name: str, model: WorldModel) -> ModelInfo:
@@ -179,4 +181,5 @@ def model_info(name: str, model: WorldModel) -> ModelInfo:
         action_low=tuple(float(v) for v in model.action_low), action_high=tuple(float(v) for v in model.action_high),
         history=int(cfg.history), frameskip=int(cfg.frameskip), novelty_train_mean=float(cfg.novelty_train_mean),
         training_data_sha256=str(cfg.data_sha256 or ""),
+        novelty_source=str(model.novelty_source), dropout_samples=int(model.dropout_samples),
     )

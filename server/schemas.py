@@ -110,7 +110,7 @@ class PlanResponse(BaseModel):
     total_cost: float = Field(description="goal_cost + novelty_cost")
     goal_cost: float = Field(description="MSE(z_T, z_goal)")
     novelty_cost: float = Field(description="w * sum_t L_r(z_t)")
-    novelty: list[float] = Field(description="(T,) novelty L_r of each predicted latent")
+    novelty: list[float] = Field(description="(T,) novelty L_r of each predicted latent, by the model's novelty_source")
     iterations: int = Field(description="CEM iterations run")
     stop_reason: str
     seed: int
@@ -149,7 +149,7 @@ class RolloutRequest(_Strict):
 
 class RolloutResponse(BaseModel):
     model: str
-    novelty: list[float] = Field(description="(T,) novelty of each predicted latent")
+    novelty: list[float] = Field(description="(T,) novelty of each predicted latent, by the model's novelty_source")
     latents: Tensor | None = Field(None, description="(T, N, D) when return_latents was set")
     frames: list[str] | None = Field(None, description="T base64 PNGs when return_frames was set")
     timings: Timings
@@ -182,7 +182,8 @@ class NoveltyRequest(_Strict):
 
 class NoveltyResponse(BaseModel):
     model: str
-    scores: list[float] = Field(description="one novelty score L_r per latent or image")
+    scores: list[float] = Field(description="one novelty score L_r per latent or image: the VAE's (eq. 3), whatever "
+                                "the model's novelty_source, since the dropout disagreement needs actions")
     timings: Timings
 
     @classmethod
@@ -242,6 +243,9 @@ class ModelInfo(BaseModel):
     frameskip: int
     novelty_train_mean: float
     training_data_sha256: str = Field(description="sha256 of the data set of the model's last training run (empty: not recorded)")
+    novelty_source: str = Field(description="what a planned step's novelty is: 'vae' (the VAE's reconstruction error, "
+                                "eq. 3) or 'dropout' (the disagreement of dropout_samples rollouts with dropout on)")
+    dropout_samples: int = Field(description="rollouts per dropout disagreement score (0 with the 'vae' source)")
 
     @classmethod
     def of(cls, info: req.ModelInfo) -> "ModelInfo":

@@ -22,6 +22,7 @@ from sim_runner.tables import (
     encoder_note,
     goals_note,
     markdown_table,
+    novelty_note,
     record_ratio,
     timing_markdown,
     timing_summary,
@@ -70,7 +71,8 @@ def write_report(
     sources = cfg.goal_sources()
     training = goals_from_training_data(sources, models)
     table = markdown_table(
-        cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources, training)
+        cells, cfg.scenes, cfg.weights, encoders, cfg.settings, baselines=baselines, goals=goals_note(sources, training),
+        novelty=novelty_note({scene: info.novelty_source for scene, info in models.items()}),
     )
     timing = timing_summary(mine, run_wall_s=run_wall_s, clients=cfg.clients, ran=ran)
     table += "\n" + timing_markdown(timing) + "\n"

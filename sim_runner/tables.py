@@ -161,6 +161,15 @@ def goals_note(goals: dict[str, GoalSource], training: Iterable[str] = ()) -> st
 
 
 
+def novelty_note(sources: dict[str, str]) -> str:
+    """Which score eq. 4's L_r was, per scene ('vae' or 'dropout'): the served model says."""
+    names = {"vae": "the VAE's reconstruction error (eq. 3)", "dropout": "the predictor's dropout disagreement"}
+    groups: dict[str, list[str]] = {}
+    for scene, source in sources.items():
+        groups.setdefault(names.get(source, source), []).append(scene)
+    return "Novelty L_r: " + "; ".join(f"{', '.join(scenes)}: {what}" for what, scenes in groups.items()) + "."
+
+
 def markdown_table(
     cells: list[CellStats],
     scenes: Iterable[str],
@@ -170,6 +179,7 @@ def markdown_table(
     *,
     baselines: Iterable[BaselineStats] = (),
     goals: str = "",
+    novelty: str = "",
 ) -> str:
     """Tables III and I of the paper from the benchmark's cells (Chamfer distance in mm), with
     the baselines' rows and every row's final / start ratio."""
@@ -179,6 +189,8 @@ def markdown_table(
     base = {(b.scene, b.method): b for b in baselines if b.n}
     cols = [col for s in scenes for col in (f"**{s.capitalize()}** CD (mm)", f"{s.capitalize()} final/start")]
     lines = _table_preamble(encoders, settings, goals, {method for _, method in base})
+    if novelty:
+        lines[4:4] = [novelty, ""]  # beside the encoder: what the numbers were planned with
     lines += ["", "## CD across novelty weights (cf. the paper's Table III)", ""]
     lines += _weights_table(by, base, scenes, weights, cols)
     lines += ["", "## DINO-WM (w = 0) against WM-VAE (best w > 0) (cf. the paper's Table I)", ""]

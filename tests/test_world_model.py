@@ -6,6 +6,7 @@ import torch
 
 from wmvae.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from wmvae.config import WorldModelConfig, tiny_config
+from wmvae.models.disagreement import DROPOUT_SEED, SharedMaskDropout, dropout_predictor
 from wmvae.world_model import WorldModel
 
 pytestmark = pytest.mark.unit
@@ -112,3 +113,83 @@ def test_encoder_weights_mismatch_is_reported(tiny_model, tmp_path):
     (run / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="differ from the ones this model was trained on"):
         load_checkpoint(run)
+
+
+# --- novelty source: the predictor's dropout disagreement --------------------------------------
+def _rollout_inputs(model, batch=3, steps=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n, d = model.latent_shape
+    return torch.randn(batch, model.history, n, d, generator=g), torch.randn(batch, steps, model.step_action_dim, generator=g)
+
+
+def test_dropout_source_scores_the_disagreement_and_keeps_the_prediction(tiny_model):
+    zh, a = _rollout_inputs(tiny_model)
+    with torch.no_grad():
+        z_vae, nov_vae = tiny_model.rollout_with_novelty(zh, a)
+        tiny_model.set_novelty_source("dropout", 4)
+        z, nov = tiny_model.rollout_with_novelty(zh, a)
+        _, again = tiny_model.rollout_with_novelty(zh, a)
+    assert tiny_model.novelty_source == "dropout" and tiny_model.dropout_samples == 4
+    torch.testing.assert_close(z, z_vae, rtol=0, atol=0)  # the goal cost's prediction is the same
+    assert nov.shape == (3, 4) and bool((nov > 0).all())
+    assert not torch.equal(nov, nov_vae)
+    torch.testing.assert_close(nov, again, rtol=0, atol=0)  # seeded masks: the same inputs score the same
+    assert not tiny_model.transition.training  # the model's own mode is never switched
+
+    # The disagreement is the variance over S dropout rollouts, computed here the long way.
+    net = dropout_predictor(tiny_model.transition)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(DROPOUT_SEED)
+        draws = torch.stack([net.rollout(zh, a) for _ in range(4)])
+    torch.testing.assert_close(nov, draws.var(dim=0).mean(dim=(-2, -1)), rtol=1e-4, atol=1e-7)
+
+    # Each draw is one sub-network for the whole batch: a row scores the same alone.
+    with torch.no_grad():
+        alone = tiny_model.rollout_with_novelty(zh[1:2], a[1:2])[1]
+    torch.testing.assert_close(alone, nov[1:2], rtol=1e-4, atol=1e-8)
+
+    tiny_model.set_novelty_source("vae")
+    with torch.no_grad():
+        torch.testing.assert_close(tiny_model.rollout_with_novelty(zh, a)[1], nov_vae, rtol=0, atol=0)
+
+
+def test_dropout_disagreement_follows_the_loaded_weights(tiny_model):
+    zh, a = _rollout_inputs(tiny_model)
+    tiny_model.set_novelty_source("dropout", 2)
+    with torch.no_grad():
+        before = tiny_model.rollout_with_novelty(zh, a)[1]
+        state = {k: v * 1.5 if k.startswith("transition.") and v.is_floating_point() else v
+                 for k, v in tiny_model.state_dict().items()}
+        tiny_model.load_state_dict(state)
+        after = tiny_model.rollout_with_novelty(zh, a)[1]
+    assert not torch.allclose(before, after)
+
+
+@pytest.mark.parametrize("source, samples, match", [
+    ("ensemble", 4, "one of vae, dropout"),
+    ("dropout", 1, "integer >= 2"),
+    ("dropout", True, "integer >= 2"),
+    ("dropout", 2.5, "integer >= 2"),
+])
+def test_bad_novelty_sources_raise_naming_the_value(tiny_model, source, samples, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_model.set_novelty_source(source, samples)
+    assert tiny_model.novelty_source == "vae"
+
+
+def test_dropout_source_needs_a_predictor_trained_with_dropout():
+    cfg = tiny_config()
+    cfg.predictor.dropout = cfg.predictor.emb_dropout = 0.0
+    model = WorldModel.build(cfg).eval()
+    with pytest.raises(ValueError, match="dropout > 0"):
+        model.set_novelty_source("dropout", 4)
+
+
+def test_the_dropout_copy_shares_one_mask_over_the_batch_and_leaves_the_model_alone(tiny_model):
+    net = dropout_predictor(tiny_model.transition)
+    shared = [m for m in net.modules() if isinstance(m, SharedMaskDropout)]
+    assert shared and not any(isinstance(m, torch.nn.Dropout) for m in net.modules())
+    assert not any(isinstance(m, SharedMaskDropout) for m in tiny_model.transition.modules())
+    x = torch.ones(5, 7, 11)
+    y = shared[0](x)
+    assert bool((y == y[:1]).all()) and 0 < int((y[0] == 0).sum()) < 77

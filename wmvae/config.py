@@ -15,6 +15,8 @@ CONFIG_FORMAT_VERSION = 1
 ACTION_ENCODINGS = ("linear", "patch")
 # Matmul precisions of training and inference; "auto" is bfloat16 where the hardware has it.
 PRECISIONS = ("auto", "float32", "bfloat16")
+NOVELTY_SOURCES = ("vae", "dropout")
+"""What a planned step's novelty is scored by (:meth:`wmvae.world_model.WorldModel.set_novelty_source`)."""
 
 
 def doc(help_text: str, default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:

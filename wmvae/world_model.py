@@ -8,6 +8,13 @@ Verbs (shapes: B batch, T steps, H history, N patches, D channels, A model-step 
 - ``decode(z)``: (B, [T,] N, D) -> uint8 (B, [T,] S, S, 3)  for visualisation only
 - ``rollout_with_novelty(z_history, actions)``: both of the above in one pass -> ((B, T, N, D), (B, T))
 
+Novelty source. The paper scores each predicted latent by the VAE's reconstruction error
+(``novelty_source='vae'``, the default). :meth:`WorldModel.set_novelty_source` can make
+``rollout_with_novelty`` score each step instead by the predictor's own disagreement: the
+variance of S rollouts with dropout on (Monte Carlo dropout, ``'dropout'``), which needs the
+actions, so ``novelty(z)`` of latents alone stays the VAE's. docs/world-model.md sections 18 to
+20 compare the two: the VAE's score falls where the prediction is wrong, the disagreement rises.
+
 Inference precision. :meth:`WorldModel.set_inference_dtype` makes ``rollout``,
 ``novelty`` and ``rollout_with_novelty`` run on copies of the predictor and the VAE cast once
 to bfloat16 (``'auto'``: where the hardware has fast bf16, AMX / AVX512-BF16 on CPU, bf16 on
@@ -26,13 +33,15 @@ import torch
 from torch import nn
 
 from wmvae import encoders
-from wmvae.config import PRECISIONS, WorldModelConfig
+from wmvae.config import NOVELTY_SOURCES, PRECISIONS, WorldModelConfig
 from wmvae.models.decoder import ImageDecoder, to_uint8_images
+from wmvae.models.disagreement import disagreement, dropout_predictor, has_dropout
 from wmvae.models.inference import InferencePredictor
 from wmvae.models.predictor import TransitionModel
 from wmvae.models.vae import VAEBase, build_vae
 
 log = logging.getLogger(__name__)
+
 
 
 def encoder_from_config(config: WorldModelConfig, device: torch.device | str | None = None, weights: str | None = None):
@@ -133,6 +142,11 @@ class WorldModel(nn.Module):
         self.pad_width: bool | None = None
         """Padded residual stream in the inference copy (None: where the fused linear runs)."""
         self._fast: tuple[InferencePredictor, VAEBase] | None = None
+        self.novelty_source: str = "vae"
+        """What ``rollout_with_novelty`` scores: one of :data:`NOVELTY_SOURCES`."""
+        self.dropout_samples: int = 0
+        """S: dropout rollouts per disagreement score (0 with the VAE source)."""
+        self._dropout_net: tuple[TransitionModel] | None = None  # a tuple: not a registered submodule
 
     @classmethod
     def build(cls, config: WorldModelConfig, device: torch.device | str | None = None, encoder: nn.Module | None = None) -> "WorldModel":
@@ -215,12 +229,42 @@ class WorldModel(nn.Module):
         return self.inference_dtype
 
     def _apply(self, fn, *args, **kwargs):  # .to(), .cuda(), .half(): the copies are stale
-        self._fast = None
+        self._fast = self._dropout_net = None
         return super()._apply(fn, *args, **kwargs)
 
     def load_state_dict(self, *args, **kwargs):
-        self._fast = None
+        self._fast = self._dropout_net = None
         return super().load_state_dict(*args, **kwargs)
+
+    # --- novelty source ------------------------------------------------------------------------
+    def set_novelty_source(self, source: str, dropout_samples: int = 4) -> None:
+        """Choose what ``rollout_with_novelty`` scores each predicted step by.
+
+        source: 'vae' (eq. 3, the paper's) or 'dropout': the variance over ``dropout_samples``
+            float32 rollouts with the predictor's dropout on, averaged over patches and
+            channels (:mod:`wmvae.models.disagreement`: one mask per draw shared by the
+            batch, so a trajectory's score does not depend on its batch). The goal cost still reads the deterministic prediction, so w = 0 plans
+            are the same under either source; a dropout-scored candidate costs S + 1 rollouts.
+        Raises ValueError naming the bad value.
+        """
+        if source not in NOVELTY_SOURCES:
+            raise ValueError(f"novelty source must be one of {', '.join(NOVELTY_SOURCES)}, got {source!r}")
+        if source == "dropout":
+            if isinstance(dropout_samples, bool) or not isinstance(dropout_samples, int) or dropout_samples < 2:
+                raise ValueError(f"dropout samples must be an integer >= 2 (a variance over samples), got {dropout_samples!r}")
+            if not has_dropout(self.transition):
+                raise ValueError("novelty source 'dropout' needs a predictor trained with dropout > 0; this one has none")
+        self.novelty_source = source
+        self.dropout_samples = int(dropout_samples) if source == "dropout" else 0
+        self._dropout_net = None
+
+    def _dropout_disagreement(self, z_history: torch.Tensor, actions: torch.Tensor, past_actions: torch.Tensor | None) -> torch.Tensor:
+        """(B, H, N, D), (B, T, A) [, (B, H-1, A)] -> (B, T): :func:`wmvae.models.disagreement.disagreement`
+        of a dropout copy of the predictor (a copy, so the model's own mode is never switched
+        under a concurrent call), built on first use after the weights or the device change."""
+        if self._dropout_net is None:
+            self._dropout_net = (dropout_predictor(self.transition),)
+        return disagreement(self._dropout_net[0], self.dropout_samples, z_history, actions, past_actions)
 
     def _use_fast(self) -> bool:
         return self.inference_dtype != torch.float32 and not self.training and not torch.is_grad_enabled()
@@ -288,7 +332,8 @@ class WorldModel(nn.Module):
         (B, H, N, D), (B, T, A) [, (B, H-1, A)] -> z (B, T, N, D) float32, L_r (B, T) float32
         (None with ``novelty=False``). Each chunk of ``inference_chunk`` trajectories is rolled
         out and scored while its latents are still in cache, and the reduced-precision
-        latents go to the VAE without a round trip through float32.
+        latents go to the VAE without a round trip through float32. L_r is the score of
+        :attr:`novelty_source`: the VAE's, or the dropout disagreement of the same chunk.
         """
         fast = self._use_fast()
         predictor, vae = self._fast_modules() if fast else (self.transition, self.vae)
@@ -296,7 +341,9 @@ class WorldModel(nn.Module):
         for part in self._chunks(actions.shape[0]):
             past = past_actions[part] if past_actions is not None else None
             z = predictor.rollout(z_history[part], actions[part], past)
-            if novelty:
+            if novelty and self.novelty_source == "dropout":
+                nov_out.append(self._dropout_disagreement(z_history[part], actions[part], past))
+            elif novelty:
                 nov_out.append(self._novelty_fast(vae, z) if fast else vae.score(z))
             z_out.append(z.float())
         z_pred = z_out[0] if len(z_out) == 1 else torch.cat(z_out)

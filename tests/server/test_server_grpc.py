@@ -55,6 +55,7 @@ def test_every_operation(stub):
     (info,) = models.models
     assert info.name == "test" and info.encoder_random_init and list(info.latent_shape) == [16, 32]
     assert list(info.action_high) == [1.0] * 4 and models.limits.max_horizon == 64
+    assert info.novelty_source == "vae" and info.dropout_samples == 0
 
     plan = stub.Plan(_plan(1, novelty_weight=0.25), metadata=AUTH, timeout=TIMEOUT_S)
     actions = _array(plan.actions)

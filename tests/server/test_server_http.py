@@ -60,6 +60,7 @@ def test_models_lists_the_model_and_flags_the_random_encoder(client):
     assert info["name"] == "test" and info["encoder"] == "dinov2_tiny" and info["encoder_random_init"] is True
     assert info["latent_shape"] == [16, 32] and info["step_action_dim"] == 4 and info["history"] == 1
     assert info["action_low"] == [-1.0] * 4 and info["image_size"] == 56
+    assert info["novelty_source"] == "vae" and info["dropout_samples"] == 0
     assert data["limits"]["max_body_bytes"] == 2 * 1024 * 1024
 
 

@@ -188,7 +188,8 @@ def test_bench_with_episode_goals_and_baselines(heldout, tmp_path):
     assert all(len(base[(RECORDED_ACTIONS, e)]["actions"]) == 2 for e in range(2))
 
     table = (out / "table.md").read_text()
-    for label in ("start (no action)", "random policy (baseline)", "recorded actions (oracle)", "final/start", "held-out episodes"):
+    for label in ("start (no action)", "random policy (baseline)", "recorded actions (oracle)", "final/start", "held-out episodes",
+                  "Novelty L_r: granular: the VAE's reconstruction error (eq. 3)."):
         assert label in table
     # Every row of both tables has a ratio (a number) next to its CD.
     assert table.count("recorded actions (oracle)") == 2 and "1.00 (1.00–1.00)" in table

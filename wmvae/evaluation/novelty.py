@@ -24,7 +24,9 @@ disagreement of the predictor with itself under dropout (``--dropout-samples S``
 rollout is repeated S times with the predictor's dropout on (Monte Carlo dropout, Gal &
 Ghahramani 2016), and a step's score is the variance of its S predicted latents, averaged
 over patches and channels. It asks the model whether it knows what the action does, where
-the VAE asks whether the predicted latent looks like the training latents.
+the VAE asks whether the predicted latent looks like the training latents. It is the score
+the planner uses with ``--novelty-source dropout``: each draw is one sub-network shared by
+every window (:mod:`wmvae.models.disagreement`).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from wmvae.models.disagreement import DROPOUT_SEED, disagreement, dropout_predictor
 from wmvae.training.novelty import auroc, ood_actions
 
 FAMILIES = ("miss", "inside", "sweep", "beyond")
@@ -114,29 +117,19 @@ def vae_scores(model: Any, zh: torch.Tensor, past: torch.Tensor, actions: torch.
 
 
 def dropout_scores(
-    model: Any, zh: torch.Tensor, past: torch.Tensor, actions: torch.Tensor, chunked: Chunked, samples: int, seed: int = 0
+    model: Any, zh: torch.Tensor, past: torch.Tensor, actions: torch.Tensor, chunked: Chunked, samples: int,
+    seed: int = DROPOUT_SEED,
 ) -> np.ndarray:
     """Monte Carlo dropout disagreement of each step: (W, H, N, D), (W, H-1, A), (W, K, A) -> (W, K).
 
-    ``samples`` seeded rollouts of the float32 predictor with its dropout on, each with masks of
-    its own; the variance over the samples of each predicted latent, averaged over patches and
-    channels. The predictor's mode is restored after.
+    The planner's score (``--novelty-source dropout``, :mod:`wmvae.models.disagreement`):
+    ``samples`` seeded float32 rollouts of a dropout copy of the predictor, each draw one
+    sub-network shared by every window; the variance over the samples of each predicted
+    latent, averaged over patches and channels. The model's predictor is not touched.
     """
-    if samples < 2:
-        raise ValueError(f"dropout samples must be >= 2 (a variance over samples), got {samples}")
-    w = actions.shape[0]
-    transition = model.transition
-    was_training = transition.training
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        transition.train()
-        try:
-            draws = torch.stack([
-                chunked(lambda s: transition.rollout(zh[s], actions[s], past[s]).float(), w) for _ in range(samples)
-            ])  # (S, W, K, N, D)
-        finally:
-            transition.train(was_training)
-    return draws.var(dim=0).mean(dim=(-2, -1)).numpy().astype(np.float64)
+    net = dropout_predictor(model.transition)
+    scores = chunked(lambda s: disagreement(net, samples, zh[s], actions[s], past[s], seed=seed), actions.shape[0])
+    return scores.numpy().astype(np.float64)
 
 
 @torch.no_grad()

@@ -206,6 +206,8 @@ class CEMPlanner:
         self.chunk = chunk
         self.stats = PlannerStats()
         self._fused = callable(getattr(model, "rollout_with_novelty", None))
+        if not self._fused and getattr(model, "novelty_source", "vae") != "vae":
+            raise ValueError(f"a model whose novelty_source is {model.novelty_source!r} needs rollout_with_novelty (the score needs the actions)")
         self._cost_dtype = _cost_dtype(self.device)
         if self.device.type == "cpu":
             retain_freed_memory()

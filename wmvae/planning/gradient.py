@@ -113,6 +113,12 @@ class GradientPlanner:
         if not isinstance(problem.options, GDOptions):
             raise ValueError(f"PlanProblem.planner {problem.planner!r} is not planned by gradient descent")
         problem.validate(self.model)
+        source = getattr(self.model, "novelty_source", "vae")
+        if problem.novelty_weight > 0 and source != "vae":
+            raise ValueError(
+                f"PlanProblem.planner 'gd' descends the VAE's novelty score only; this model scores novelty by {source!r} "
+                "(plan with cem, icem or mppi, or set novelty_weight 0)"
+            )
         dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
         low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
         mean = initial_mean(problem, a, dev)

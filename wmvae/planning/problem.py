@@ -34,12 +34,18 @@ NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
 """
 
 
-def check_novelty_scale(scale: str, novelty_weight: float, novelty_train_mean: float) -> None:
+def check_novelty_scale(scale: str, novelty_weight: float, novelty_train_mean: float, novelty_source: str = "vae") -> None:
     """The one rule for ``novelty_scale`` (the server checks requests with it too): a name of
-    :data:`NOVELTY_SCALES`, and a model with a VAE training mean > 0 when a scaled w is > 0.
+    :data:`NOVELTY_SCALES`, and, when a scaled w is > 0, a model that scores novelty with its
+    VAE and has a VAE training mean > 0 (the scale's unit).
     Raises ValueError with the message, without a field name."""
     if scale not in NOVELTY_SCALES:
         raise ValueError(f"must be one of {', '.join(NOVELTY_SCALES)}, got {scale!r}")
+    if scale != "raw" and novelty_weight > 0 and novelty_source != "vae":
+        raise ValueError(
+            f"{scale!r} is in units of the VAE's training score, but this model scores novelty by {novelty_source!r}: "
+            "use 'raw'"
+        )
     mu = float(novelty_train_mean or 0.0)
     if scale != "raw" and novelty_weight > 0 and not (math.isfinite(mu) and mu > 0):
         raise ValueError(f"{scale!r} needs the model's novelty_train_mean > 0 (a trained VAE), got {novelty_train_mean!r}")
@@ -238,7 +244,10 @@ class PlanProblem:
                 f"(one environment action, tiled frameskip times), got {self.action_low.numel()}"
             )
         try:
-            check_novelty_scale(self.novelty_scale, self.novelty_weight, getattr(model, "novelty_train_mean", 0.0))
+            check_novelty_scale(
+                self.novelty_scale, self.novelty_weight, getattr(model, "novelty_train_mean", 0.0),
+                getattr(model, "novelty_source", "vae"),
+            )
         except ValueError as exc:
             raise ValueError(f"PlanProblem.novelty_scale {exc}") from None
 

@@ -95,10 +95,20 @@ class PlanProgress:
         returned trajectory alone (the same whatever was batched alongside)."""
         with torch.no_grad():
             if self.best_novelty is None:
-                self.best_novelty = model.novelty(self.best_latents[None])[0]
+                self.best_novelty = step_novelty(model, self.problem.z_start, self.best_actions, self.best_latents)
             return torch.minimum(torch.maximum(model.denormalize_actions(self.best_actions), low), high)
 
     def _finish(self, reason: str) -> None:
         self.done = True
         self.stop_reason = reason
         self._t_end = time.perf_counter()
+
+
+def step_novelty(model: "PlanningModel", z_start: Tensor, actions: Tensor, latents: Tensor) -> Tensor:
+    """(T,) the model's per-step novelty of one trajectory: the VAE's score of its predicted
+    latents (T, N, D), or, for a model whose ``novelty_source`` needs the actions (dropout
+    disagreement), the score of rolling the normalised actions (T, A) out from z_start (H, N, D)."""
+    if getattr(model, "novelty_source", "vae") == "vae":
+        return model.novelty(latents[None])[0]
+    history = z_start.to(device=actions.device, dtype=torch.float32)[None]
+    return model.rollout_with_novelty(history, actions[None])[1][0]
