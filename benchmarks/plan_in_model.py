@@ -2,6 +2,7 @@
 
     python benchmarks/plan_in_model.py RUN_DIR --data HELDOUT.h5 [--episodes 20] [--steps 3]
         [--samples 64 --topk 8 --iterations 5] [--weights 0,0.25] [--json OUT.json]
+        [--novelty-source dropout --dropout-samples 2]
 
 For each held-out episode, the start is frame 0 and the goal frame K (``--steps``), which the
 recorded actions reach. In the model, the goal cost L_g = MSE(z_K, z_goal) is computed for
@@ -14,6 +15,9 @@ to the goal is compared with the start's. Read the result as the issue does:
   simulator: the model is wrong where the planner goes (the failure novelty is for);
 - it costs more: the search is too weak;
 - the recorded actions do not score well either: the cost itself is the problem.
+
+Each row also gives the summed novelty (the model's ``--novelty-source``) of the recorded
+actions and of each plan: whether a weight on it pulls the plans toward what the data did.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from sim_runner.goals import episode_start, recorded_scene_config
 from sim_runner.metrics import chamfer_distance
 from sim_runner.scenes import make_scene
 from wmvae.checkpoint import load_checkpoint
+from wmvae.config import NOVELTY_SOURCES
 from wmvae.data import open_dataset
 from wmvae.planning import CEMPlanner, PlanProblem
 
@@ -45,6 +50,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--weights", default="0")
     p.add_argument("--init-std", type=float, default=1.0, help="initial CEM std in normalised units (Algorithm 1: 1)")
     p.add_argument("--precision", default="auto")
+    p.add_argument("--novelty-source", default="vae", choices=NOVELTY_SOURCES, help="eq. 4's L_r (as wmvae serve's)")
+    p.add_argument("--dropout-samples", type=int, default=4, help="rollouts per dropout disagreement score")
     p.add_argument("--json", default="")
     return p.parse_args()
 
@@ -58,11 +65,13 @@ def episode_row(args: argparse.Namespace, model, planner: CEMPlanner, scene, ds,
     recorded = torch.as_tensor(np.asarray(ds.actions[e, :k]), dtype=torch.float32)
     rec_norm = model.normalize_actions(recorded)[None]
     with torch.no_grad():
-        cost_rec = float((model.rollout(z0[None, None], rec_norm)[0, -1].float() - zg).pow(2).mean())
+        z_rec, nov_rec = model.rollout_with_novelty(z0[None, None], rec_norm)
+    cost_rec = float((z_rec[0, -1].float() - zg).pow(2).mean())
     cost_none = float((z0 - zg).pow(2).mean())
     goal_particles = np.asarray(ds.particles[e, k])
     start_cd = chamfer_distance(np.asarray(ds.particles[e, 0]), goal_particles)
-    row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none}
+    row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none,
+           "novelty_recorded": float(nov_rec[0].sum())}
     for w in weights:
         problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
                               novelty_weight=w, seed=1000 + e, init_std=args.init_std)
@@ -72,6 +81,7 @@ def episode_row(args: argparse.Namespace, model, planner: CEMPlanner, scene, ds,
             _, _, _, _, info = scene.step(action)
         row[f"w{w:g}"] = {
             "cost_plan": plan.goal_cost,
+            "novelty_plan": float(np.sum(plan.novelty)),
             "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
         }
     cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm" for w in weights)
@@ -86,6 +96,7 @@ def summarize(rows: list[dict], weights: list[float]) -> dict:
         "median_cost_recorded": float(np.median([r["cost_recorded"] for r in rows])),
         "median_cost_no_action": float(np.median([r["cost_no_action"] for r in rows])),
         "recorded_beats_no_action": float(np.mean([r["cost_recorded"] < r["cost_no_action"] for r in rows])),
+        "median_novelty_recorded": float(np.median([r["novelty_recorded"] for r in rows])),
         "mean_start_cd_mm": float(np.mean([r["start_cd_mm"] for r in rows])),
     }
     for w in weights:
@@ -93,6 +104,7 @@ def summarize(rows: list[dict], weights: list[float]) -> dict:
         summary[key] = {
             "median_cost_plan": float(np.median([r[key]["cost_plan"] for r in rows])),
             "plan_cheaper_than_recorded": float(np.mean([r[key]["cost_plan"] < r["cost_recorded"] for r in rows])),
+            "median_novelty_plan": float(np.median([r[key]["novelty_plan"] for r in rows])),
             "mean_final_cd_mm": float(np.mean([r[key]["final_cd_mm"] for r in rows])),
             "mean_ratio": float(np.mean([r[key]["final_cd_mm"] / r["start_cd_mm"] for r in rows if r["start_cd_mm"] > 0])),
         }
@@ -103,6 +115,10 @@ def main() -> int:
     args = parse_args()
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
     model.set_inference_dtype(args.precision)
+    try:
+        model.set_novelty_source(args.novelty_source, args.dropout_samples)
+    except ValueError as exc:
+        raise SystemExit(f"error: --novelty-source {args.novelty_source} --dropout-samples {args.dropout_samples}: {exc}") from None
     planner = CEMPlanner(model)
     weights = [float(w) for w in args.weights.split(",")]
     rows = []

@@ -1,0 +1,35 @@
+"""benchmarks/plan_in_model.py end to end at a tiny size, with the dropout disagreement as the novelty."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.benchmark, pytest.mark.e2e]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_plan_in_model_smoke(live_server, tmp_path: Path):
+    from sim_runner.collect import CollectConfig, collect
+
+    data = tmp_path / "heldout.h5"
+    fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
+    collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
+    out_json = tmp_path / "plan.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "plan_in_model.py"), live_server["checkpoint"], "--data", str(data),
+           "--episodes", "2", "--steps", "2", "--samples", "8", "--topk", "2", "--iterations", "2", "--weights", "0,1",
+           "--precision", "float32", "--novelty-source", "dropout", "--dropout-samples", "2", "--json", str(out_json)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out_json.read_text())
+    summary, rows = report["summary"], report["rows"]
+    assert summary["episodes"] == 2 and len(rows) == 2 and report["args"]["novelty_source"] == "dropout"
+    assert all(r["novelty_recorded"] > 0 for r in rows)
+    for key in ("w0", "w1"):
+        assert summary[key]["median_novelty_plan"] > 0 and all(r[key]["final_cd_mm"] >= 0 for r in rows)
+    bad = subprocess.run(cmd[:-2] + ["--dropout-samples", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "--dropout-samples 1" in bad.stderr and ">= 2" in bad.stderr
