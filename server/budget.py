@@ -115,8 +115,9 @@ class MemoryEstimator:
         # Novelty VAE over every predicted latent: input, conv activations, reconstruction.
         vae = horizon * s.patches * (3 * s.channels + 3 * s.vae_width) * FLOAT32
         if s.dropout_novelty:
-            # A float32 dropout rollout (its block and window), its draw, Welford's mean and M2.
-            return (block + window) * (s.compute_bytes + FLOAT32) + predicted + 3 * latents * FLOAT32
+            # Instead of the VAE: a float32 dropout rollout (its block, window, per-step list and
+            # stack), the draw, Welford's mean and M2 and their temporaries (measured: tests/server).
+            return (block + window) * (s.compute_bytes + FLOAT32) + predicted + 9 * latents * FLOAT32
         return (block + window) * s.compute_bytes + predicted + vae
 
     def chunk_rows(self, horizon: int, rows: int) -> int:

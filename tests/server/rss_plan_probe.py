@@ -1,6 +1,8 @@
 """Run plans in a fresh process and print its peak resident memory as JSON (used by test_server_budget).
 
-usage: python rss_plan_probe.py BUDGET_MIB SAMPLES HORIZON     one latent plan through the engine
+usage: python rss_plan_probe.py BUDGET_MIB SAMPLES HORIZON [vae|dropout]
+                                                               one latent plan through the engine (w = 0 with
+                                                               no source; w = 1 with the source named)
        python rss_plan_probe.py images CONCURRENT SIDE          concurrent HTTP plans of two flat SIDE^2 PNGs
 """
 
@@ -79,8 +81,11 @@ def main() -> None:
         images(int(sys.argv[2]), int(sys.argv[3]))
         return
     budget_mib, samples, horizon = (int(v) for v in sys.argv[1:4])
+    source = sys.argv[4] if len(sys.argv) > 4 else None
     torch.manual_seed(0)
     model = WorldModel.build(tiny_config("test")).eval()
+    if source is not None:
+        model.set_novelty_source(source, 4)
     settings = EngineSettings(memory_budget_bytes=budget_mib << 20, limits=Limits(max_image_pixels=64 * 64))
     engine = Engine({"test": model}, settings).start()
     engine.mark_ready()
@@ -88,7 +93,7 @@ def main() -> None:
 
     def plan(s: int, h: int) -> None:
         inp = PlanInput(model=None, start=Observation("start_latent", latent=zero), goal=Observation("goal_latent", latent=zero),
-                        horizon=h, samples=s, topk=4, iterations=1)
+                        horizon=h, samples=s, topk=4, iterations=1, novelty_weight=0.0 if source is None else 1.0)
         engine.submit_plan(inp).future.result(timeout=300)
 
     plan(64, 4)  # first calls allocate and pick kernels

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -96,6 +97,19 @@ def _probe(*args: str) -> dict:
 
 
 needs_peak_rss = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux /proc peak-RSS accounting")
+
+
+def test_the_dropout_disagreement_is_estimated_with_its_extra_rollouts():
+    estimator = MemoryEstimator(CPU_PRESET, chunk=256, chunk_bytes=2 * GiB)
+    dropout = MemoryEstimator(dataclasses.replace(CPU_PRESET, dropout_novelty=True), chunk=256, chunk_bytes=2 * GiB)
+    assert dropout.trajectory_bytes(5) > estimator.trajectory_bytes(5)
+    assert dropout.chunk_rows(64, 4096) <= estimator.chunk_rows(64, 4096)
+
+
+@needs_peak_rss
+def test_a_dropout_scored_plan_peaks_within_its_estimate_rss_measured():
+    figures = _probe("400", "1024", "16", "dropout")
+    assert 0 < figures["peak_delta"] <= figures["estimate"] <= figures["plan_budget"]
 
 
 @needs_peak_rss
