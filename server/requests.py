@@ -167,6 +167,7 @@ class ModelInfo:
     training_data_sha256: str
     novelty_source: str
     dropout_samples: int
+    dropout_train_mean: float
 
 
 def model_info(name: str, model: WorldModel) -> ModelInfo:
@@ -182,4 +183,5 @@ def model_info(name: str, model: WorldModel) -> ModelInfo:
         history=int(cfg.history), frameskip=int(cfg.frameskip), novelty_train_mean=float(cfg.novelty_train_mean),
         training_data_sha256=str(cfg.data_sha256 or ""),
         novelty_source=str(model.novelty_source), dropout_samples=int(model.dropout_samples),
+        dropout_train_mean=float(cfg.dropout_train_mean),
     )

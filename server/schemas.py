@@ -246,6 +246,8 @@ class ModelInfo(BaseModel):
     novelty_source: str = Field(description="what a planned step's novelty is: 'vae' (the VAE's reconstruction error, "
                                 "eq. 3) or 'dropout' (the disagreement of dropout_samples rollouts with dropout on)")
     dropout_samples: int = Field(description="rollouts per dropout disagreement score (0 with the 'vae' source)")
+    dropout_train_mean: float = Field(description="the dropout source's typical training score, its unit for "
+                                      "novelty_scale train_mean / calibrated (0: not measured)")
 
     @classmethod
     def of(cls, info: req.ModelInfo) -> "ModelInfo":

@@ -29,7 +29,7 @@ from server.requests import (
 )
 from server.settings import EngineSettings, Limits
 from wmvae.planning import NOVELTY_SCALES, parse_options, planner_spec
-from wmvae.planning.problem import check_novelty_scale
+from wmvae.planning.problem import check_novelty_scale, novelty_unit
 from wmvae.planning.sampling import OptionError
 from wmvae.world_model import WorldModel
 
@@ -58,7 +58,7 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
         raise InvalidArgument("novelty_weight", f"must be a finite number >= 0, got {inp.novelty_weight!r}")
     novelty_scale = inp.novelty_scale or NOVELTY_SCALES[0]
     try:
-        check_novelty_scale(novelty_scale, float(w), model.novelty_train_mean, model.novelty_source)
+        check_novelty_scale(novelty_scale, float(w), novelty_unit(model)[1], model.novelty_source)
     except ValueError as exc:
         raise InvalidArgument("novelty_scale", str(exc)) from None
     planner = inp.planner or DEFAULT_PLANNER

@@ -155,6 +155,11 @@ class WorldModelConfig:
     action_low: list = doc("lower bound of one environment action in scene units", [])
     action_high: list = doc("upper bound of one environment action in scene units", [])
     novelty_train_mean: float = doc("mean VAE score on the training latents (for normalised novelty)", 0.0)
+    dropout_train_mean: float = doc(
+        "mean dropout disagreement of the predictor's open-loop predictions under the training split's recorded "
+        "actions, steps 1..rollout_horizon (the unit of normalised novelty with the dropout source; 0: not measured)",
+        0.0,
+    )
     data_sha256: str = doc("content hash of the training data set", "")
     format_version: int = doc("checkpoint format version", CONFIG_FORMAT_VERSION)
 

@@ -173,6 +173,10 @@ class WorldModel(nn.Module):
         return float(self.config.novelty_train_mean)
 
     @property
+    def dropout_train_mean(self) -> float:
+        return float(self.config.dropout_train_mean)
+
+    @property
     def encoder_random_init(self) -> bool:
         """True when the encoder is a seeded random init, not a pretrained DINOv2: the one rule
         every checkpoint, table and model description uses to say so."""

@@ -174,7 +174,7 @@ class ModelsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "encoder", "encoder_weights_source", "encoder_weights_sha256", "encoder_random_init", "image_size", "latent_shape", "action_dim", "step_action_dim", "action_low", "action_high", "history", "frameskip", "novelty_train_mean", "training_data_sha256", "novelty_source", "dropout_samples")
+    __slots__ = ("name", "encoder", "encoder_weights_source", "encoder_weights_sha256", "encoder_random_init", "image_size", "latent_shape", "action_dim", "step_action_dim", "action_low", "action_high", "history", "frameskip", "novelty_train_mean", "training_data_sha256", "novelty_source", "dropout_samples", "dropout_train_mean")
     NAME_FIELD_NUMBER: _ClassVar[int]
     ENCODER_FIELD_NUMBER: _ClassVar[int]
     ENCODER_WEIGHTS_SOURCE_FIELD_NUMBER: _ClassVar[int]
@@ -192,6 +192,7 @@ class ModelInfo(_message.Message):
     TRAINING_DATA_SHA256_FIELD_NUMBER: _ClassVar[int]
     NOVELTY_SOURCE_FIELD_NUMBER: _ClassVar[int]
     DROPOUT_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    DROPOUT_TRAIN_MEAN_FIELD_NUMBER: _ClassVar[int]
     name: str
     encoder: str
     encoder_weights_source: str
@@ -209,7 +210,8 @@ class ModelInfo(_message.Message):
     training_data_sha256: str
     novelty_source: str
     dropout_samples: int
-    def __init__(self, name: _Optional[str] = ..., encoder: _Optional[str] = ..., encoder_weights_source: _Optional[str] = ..., encoder_weights_sha256: _Optional[str] = ..., encoder_random_init: _Optional[bool] = ..., image_size: _Optional[int] = ..., latent_shape: _Optional[_Iterable[int]] = ..., action_dim: _Optional[int] = ..., step_action_dim: _Optional[int] = ..., action_low: _Optional[_Iterable[float]] = ..., action_high: _Optional[_Iterable[float]] = ..., history: _Optional[int] = ..., frameskip: _Optional[int] = ..., novelty_train_mean: _Optional[float] = ..., training_data_sha256: _Optional[str] = ..., novelty_source: _Optional[str] = ..., dropout_samples: _Optional[int] = ...) -> None: ...
+    dropout_train_mean: float
+    def __init__(self, name: _Optional[str] = ..., encoder: _Optional[str] = ..., encoder_weights_source: _Optional[str] = ..., encoder_weights_sha256: _Optional[str] = ..., encoder_random_init: _Optional[bool] = ..., image_size: _Optional[int] = ..., latent_shape: _Optional[_Iterable[int]] = ..., action_dim: _Optional[int] = ..., step_action_dim: _Optional[int] = ..., action_low: _Optional[_Iterable[float]] = ..., action_high: _Optional[_Iterable[float]] = ..., history: _Optional[int] = ..., frameskip: _Optional[int] = ..., novelty_train_mean: _Optional[float] = ..., training_data_sha256: _Optional[str] = ..., novelty_source: _Optional[str] = ..., dropout_samples: _Optional[int] = ..., dropout_train_mean: _Optional[float] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
     __slots__ = ("max_horizon", "max_samples", "max_iterations", "max_batch_samples", "max_rollout_steps", "max_novelty_items", "max_image_side", "max_image_pixels", "max_body_bytes", "max_deadline_s")

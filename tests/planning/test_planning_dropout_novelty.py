@@ -55,13 +55,24 @@ def test_a_heavy_weight_picks_the_samples_the_model_is_surest_of(tiny_model, pla
     assert differ > 0
 
 
-def test_scaled_weights_and_gradient_descent_refuse_the_dropout_source(tiny_model):
+def test_scaled_weights_read_the_dropout_unit_and_gradient_descent_refuses_the_source(tiny_model):
     tiny_model.set_novelty_source("dropout", 2)
-    tiny_model.config.novelty_train_mean = 0.5  # a trained VAE: the refusal is the source's
+    tiny_model.config.novelty_train_mean = 0.5  # the VAE's unit is not the dropout source's
+    tiny_model.config.dropout_train_mean = 0.0
     for scale in ("train_mean", "calibrated"):
-        with pytest.raises(ValueError, match="novelty_scale .*scores novelty by 'dropout'.*'raw'"):
+        with pytest.raises(ValueError, match="novelty_scale .*needs the model's dropout_train_mean > 0 .*retrain"):
             CEMPlanner(tiny_model).start(_problem(tiny_model, novelty_weight=0.5, novelty_scale=scale))
     CEMPlanner(tiny_model).start(_problem(tiny_model, novelty_weight=0.0, novelty_scale="calibrated"))  # w = 0: no unit needed
+    tiny_model.config.dropout_train_mean = 2e-3
+    raw = CEMPlanner(tiny_model).plan([_problem(tiny_model, iterations=1, novelty_weight=0.5)])[0]
+    scaled = CEMPlanner(tiny_model).plan([_problem(tiny_model, iterations=1, novelty_weight=0.5 * 2e-3,
+                                                   novelty_scale="train_mean")])[0]
+    np.testing.assert_array_equal(scaled.actions, raw.actions)  # w / mu is the same raw weight
+    assert scaled.novelty_cost == pytest.approx(raw.novelty_cost, rel=1e-5)
+    problem = _problem(tiny_model, iterations=1, novelty_weight=1.0, novelty_scale="calibrated")
+    g0 = float((problem.z_start[-1] - problem.z_goal).pow(2).mean())
+    calibrated = CEMPlanner(tiny_model).plan([problem])[0]
+    assert calibrated.novelty_cost == pytest.approx(g0 / (3 * 2e-3) * calibrated.novelty.sum(), rel=1e-5)
     with pytest.raises(ValueError, match="'gd' descends the VAE's novelty score only"):
         GradientPlanner(tiny_model).start(_problem(tiny_model, novelty_weight=0.5, planner="gd"))
     plan = GradientPlanner(tiny_model).plan([_problem(tiny_model, iterations=2, planner="gd")])[0]

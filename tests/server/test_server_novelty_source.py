@@ -72,7 +72,7 @@ def test_plans_and_rollouts_report_the_disagreement(client, dropout_model):
 
 
 @pytest.mark.parametrize("overrides, field, words", [
-    ({"novelty_weight": 0.5, "novelty_scale": "calibrated"}, "novelty_scale", "scores novelty by 'dropout'"),
+    ({"novelty_weight": 0.5, "novelty_scale": "calibrated"}, "novelty_scale", "needs the model's dropout_train_mean > 0"),
     ({"novelty_weight": 0.5, "planner": "gd"}, None, "'gd' descends the VAE's novelty score only"),
 ])
 def test_what_the_source_cannot_do_is_a_422_that_says_why(client, dropout_model, overrides, field, words):
@@ -82,6 +82,26 @@ def test_what_the_source_cannot_do_is_a_422_that_says_why(client, dropout_model,
     assert error["code"] == "INVALID_ARGUMENT" and words in error["message"]
     if field is not None:
         assert error["field"] == field
+
+
+def test_a_measured_dropout_unit_is_shown_and_scales_a_calibrated_weight(dropout_model):
+    import copy
+
+    model = copy.deepcopy(dropout_model)
+    model.config.dropout_train_mean = 2e-3
+    engine = make_engine(model)
+    try:
+        with TestClient(create_app(engine, ServerSettings()), base_url="http://localhost") as c:
+            (info,) = c.get("/v1/models").json()["models"]
+            assert info["dropout_train_mean"] == pytest.approx(2e-3)
+            response = c.post("/v1/plan", json=_plan(model, novelty_weight=1.0, novelty_scale="calibrated"))
+    finally:
+        engine.close(drain=False)
+    assert response.status_code == 200, response.text
+    body = response.json()
+    g0 = float(((_latents(model, 1) - _latents(model, 2)) ** 2).mean())
+    horizon = SMALL_PLAN["horizon"]
+    assert body["novelty_cost"] == pytest.approx(g0 / (horizon * 2e-3) * sum(body["novelty"]), rel=1e-4)
 
 
 def test_serve_names_a_bad_dropout_setting(checkpoint_dir):

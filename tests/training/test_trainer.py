@@ -61,6 +61,7 @@ def test_cli_run_writes_a_complete_run_directory(first_run):
     assert config["scene"] == "test" and len(config["data_sha256"]) == 64
     assert len(config["action_mean"]) == 4 and config["action_low"] == [-1.0] * 4
     assert config["novelty_train_mean"] > 0 and "random" in config["encoder_weights_source"]
+    assert config["dropout_train_mean"] > 0  # the unit of scaled weights with the dropout source
     report = json.loads((run_dir / "novelty_report.json").read_text())
     assert set(report["groups"]) == set(GROUPS)
     # The VAE separates what it never saw (the seeded tiny run gives 1.0 and 0.81): a novelty

@@ -24,8 +24,8 @@ NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
 
 - ``raw``: the paper's eq. 4, ``w * sum_t L_r(z_t)``; the right w differs by scene and model,
   since each VAE scores in its own units.
-- ``train_mean``: ``w * sum_t L_r(z_t) / mu``, ``mu`` the model's mean score on its training
-  latents (``novelty_train_mean``): w in units of a typical in-distribution score.
+- ``train_mean``: ``w * sum_t L_r(z_t) / mu``, ``mu`` the typical in-distribution score of the
+  model's novelty source (:func:`novelty_unit`): w in units of a typical training score.
 - ``calibrated``: ``w * G0 / (T * mu) * sum_t L_r(z_t)``, ``G0`` the goal cost of the start
   (MSE(z_start, z_goal)): a plan whose every predicted state is as novel as a typical
   training latent pays ``w`` times the start's distance to the goal, so one w means the
@@ -33,22 +33,39 @@ NOVELTY_SCALES = ("raw", "train_mean", "calibrated")
   a weight fixed per problem.
 """
 
+NOVELTY_UNIT_FIELDS = {"vae": "novelty_train_mean", "dropout": "dropout_train_mean"}
+"""Per novelty source, the model attribute (and config field) holding its typical
+in-distribution score, ``mu`` of :data:`NOVELTY_SCALES`: the VAE's mean score on the training
+latents, or the mean dropout disagreement of open-loop predictions under training actions."""
 
-def check_novelty_scale(scale: str, novelty_weight: float, novelty_train_mean: float, novelty_source: str = "vae") -> None:
+
+def novelty_unit(model: object) -> tuple[str, float]:
+    """(field name, value) of ``mu`` for ``model``'s novelty source (:data:`NOVELTY_UNIT_FIELDS`);
+    a model without ``novelty_source`` scores with its VAE."""
+    source = getattr(model, "novelty_source", "vae")
+    name = NOVELTY_UNIT_FIELDS.get(source, "")
+    return name, float(getattr(model, name, 0.0) or 0.0) if name else 0.0
+
+
+def check_novelty_scale(scale: str, novelty_weight: float, unit: float, novelty_source: str = "vae") -> None:
     """The one rule for ``novelty_scale`` (the server checks requests with it too): a name of
-    :data:`NOVELTY_SCALES`, and, when a scaled w is > 0, a model that scores novelty with its
-    VAE and has a VAE training mean > 0 (the scale's unit).
+    :data:`NOVELTY_SCALES`, and, when a scaled w is > 0, a model whose novelty source has a
+    typical score ``unit`` > 0 (the scale's unit, :func:`novelty_unit`).
     Raises ValueError with the message, without a field name."""
     if scale not in NOVELTY_SCALES:
         raise ValueError(f"must be one of {', '.join(NOVELTY_SCALES)}, got {scale!r}")
-    if scale != "raw" and novelty_weight > 0 and novelty_source != "vae":
-        raise ValueError(
-            f"{scale!r} is in units of the VAE's training score, but this model scores novelty by {novelty_source!r}: "
-            "use 'raw'"
+    if scale == "raw" or novelty_weight <= 0:
+        return
+    field_name = NOVELTY_UNIT_FIELDS.get(novelty_source)
+    if field_name is None:
+        raise ValueError(f"{scale!r} has no unit for the novelty source {novelty_source!r}: use 'raw'")
+    mu = float(unit or 0.0)
+    if not (math.isfinite(mu) and mu > 0):
+        made_by = (
+            "a trained VAE" if novelty_source == "vae"
+            else "measured by `wmvae train` for a predictor with dropout; retrain a checkpoint that lacks it"
         )
-    mu = float(novelty_train_mean or 0.0)
-    if scale != "raw" and novelty_weight > 0 and not (math.isfinite(mu) and mu > 0):
-        raise ValueError(f"{scale!r} needs the model's novelty_train_mean > 0 (a trained VAE), got {novelty_train_mean!r}")
+        raise ValueError(f"{scale!r} needs the model's {field_name} > 0 ({made_by}), got {unit!r}")
 
 
 STOP_ITERATIONS = "iterations"
@@ -245,8 +262,7 @@ class PlanProblem:
             )
         try:
             check_novelty_scale(
-                self.novelty_scale, self.novelty_weight, getattr(model, "novelty_train_mean", 0.0),
-                getattr(model, "novelty_source", "vae"),
+                self.novelty_scale, self.novelty_weight, novelty_unit(model)[1], getattr(model, "novelty_source", "vae")
             )
         except ValueError as exc:
             raise ValueError(f"PlanProblem.novelty_scale {exc}") from None
@@ -256,7 +272,7 @@ class PlanProblem:
         ``inf`` (no novelty term) for a calibrated problem whose start is its goal."""
         if self.novelty_scale == "raw" or self.novelty_weight == 0:
             return 1.0
-        mu = float(model.novelty_train_mean)
+        mu = novelty_unit(model)[1]
         if self.novelty_scale == "train_mean":
             return mu
         start_goal_cost = float((self.z_start[-1] - self.z_goal).pow(2).mean())

@@ -29,7 +29,8 @@ class PlanningModel(Protocol):
     - ``rollout_with_novelty(z_history, actions) -> (z_pred, novelty)``: a fused
       :meth:`rollout` + :meth:`novelty`, same shapes as the two calls;
     - ``novelty_train_mean: float``: the mean novelty score on the training latents, used
-      when a problem asks for normalised novelty;
+      when a problem asks for normalised novelty (``dropout_train_mean`` with the dropout
+      source; :func:`wmvae.planning.problem.novelty_unit`);
     - ``novelty_source: str``: 'vae' (the default) when ``novelty`` of the predicted latents is
       the score; any other source (the dropout disagreement) needs the actions, so the
       planners read it from ``rollout_with_novelty`` alone.

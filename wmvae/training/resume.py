@@ -31,6 +31,7 @@ DERIVED_FIELDS = (
     "action_low",
     "action_high",
     "novelty_train_mean",
+    "dropout_train_mean",
     "data_sha256",
 )
 # Changing these on resume would change the split or the initial weights, and with them the action statistics.

@@ -14,11 +14,20 @@ import numpy as np
 import torch
 
 from wmvae.checkpoint import save_config
+from wmvae.models.disagreement import disagreement, dropout_predictor, has_dropout
 from wmvae.training.data import TrainingData
 from wmvae.training.fit import TrainingRun, stage_seed
 from wmvae.training.losses import decoder_loss, normalise_images, rollout_loss, transition_loss
 from wmvae.training.state import load_stage, write_run_info
-from wmvae.training.windows import EpisodeSplit, batched, gather_rollouts, gather_windows, max_rollout_steps, subsample, window_starts
+from wmvae.training.windows import (
+    EpisodeSplit,
+    batched,
+    gather_rollouts,
+    gather_windows,
+    max_rollout_steps,
+    subsample,
+    window_starts,
+)
 from wmvae.world_model import WorldModel
 
 
@@ -85,10 +94,43 @@ def predicted_latents(model: WorldModel, latents: torch.Tensor, acts: torch.Tens
     return batched(chunk, count).to(latents.device)
 
 
+DROPOUT_UNIT_WINDOWS = 128
+"""Training windows whose dropout disagreement sets ``dropout_train_mean`` (evenly spread)."""
+DROPOUT_UNIT_SAMPLES = 8
+"""Dropout rollouts per window for ``dropout_train_mean``: the score is an unbiased variance,
+so its mean does not depend on how many samples the server later draws."""
+
+
+@torch.no_grad()
+def dropout_train_mean(model: WorldModel, latents: torch.Tensor, acts: torch.Tensor, episodes: np.ndarray, horizon: int) -> float:
+    """The mean dropout disagreement (:func:`wmvae.models.disagreement.disagreement`) of the
+    predictor's open-loop predictions under the recorded actions of up to
+    :data:`DROPOUT_UNIT_WINDOWS` windows of ``episodes``, over steps 1..horizon: a typical
+    in-distribution score, the unit of ``novelty_scale`` train_mean / calibrated with
+    ``--novelty-source dropout``. 0.0 for a predictor without dropout or episodes too short."""
+    cfg = model.config
+    h, f = cfg.history, cfg.frameskip
+    horizon = min(horizon, max_rollout_steps(latents.shape[1], h, f))
+    if not has_dropout(model.transition) or horizon < 1:
+        return 0.0
+    windows = window_starts(episodes, latents.shape[1], h, f, extra_steps=horizon - 1)
+    windows = windows[subsample(len(windows), DROPOUT_UNIT_WINDOWS)]
+    if len(windows) == 0:
+        return 0.0
+    net = dropout_predictor(model.transition)
+
+    def chunk(s: slice) -> torch.Tensor:
+        zh, past, a, _ = gather_rollouts(latents, acts, windows[s], h, f, horizon)
+        return disagreement(net, DROPOUT_UNIT_SAMPLES, zh, a, past)  # (B, K)
+
+    return float(batched(chunk, len(windows)).mean())
+
+
 def train_vae(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit, epochs: int, info: dict[str, Any]) -> None:
     """The novelty VAE on the training latents (and, with ``vae_targets="encoded+predicted"``,
-    the predictor's own open-loop predictions); records ``novelty_train_mean`` in the run's
-    identity ``info`` and the checkpoint's config."""
+    the predictor's own open-loop predictions); records the typical score of each novelty
+    source, ``novelty_train_mean`` (the VAE's) and ``dropout_train_mean`` (the predictor's
+    dropout disagreement), in the run's identity ``info`` and the checkpoint's config."""
     model, tc = run.model, run.tc
     n, d = model.latent_shape
     encoded_z = latents[torch.as_tensor(split.train, device=latents.device)].reshape(-1, n, d)
@@ -115,7 +157,9 @@ def train_vae(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor, split
     with torch.no_grad():  # on the encoded frames, whatever the targets: the scale of a real state
         train_score = batched(lambda s: vae.score(encoded_z[s]).float(), len(encoded_z)).mean()
     model.config.novelty_train_mean = float(train_score)
+    model.config.dropout_train_mean = dropout_train_mean(model, latents, acts, split.train, tc.rollout_horizon)
     info["novelty_train_mean"] = model.config.novelty_train_mean
+    info["dropout_train_mean"] = model.config.dropout_train_mean
     write_run_info(run.run_dir, info)
     save_config(model.config, run.run_dir)
 

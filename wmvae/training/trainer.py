@@ -216,6 +216,7 @@ def _run_info(data: TrainingData, config: WorldModelConfig, tc: TrainConfig, spl
         "encoder_weights_source": config.encoder_weights_source,
         "split": {"train": split.train.tolist(), "val": split.val.tolist()},
         "novelty_train_mean": config.novelty_train_mean,
+        "dropout_train_mean": config.dropout_train_mean,
     }
 
 
@@ -295,6 +296,7 @@ def _write_summary(result: TrainResult, tc: TrainConfig, precision: str, device:
         "cache": dataclasses.asdict(result.cache),
         "auroc": result.novelty.get("auroc", {}),
         "novelty_train_mean": result.config.novelty_train_mean,
+        "dropout_train_mean": result.config.dropout_train_mean,
         "final_metrics": result.final_metrics,
         "train_config": tc.to_dict(),
         "invocations": invocations,
