@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from server.affinity import parse_cpu_list, pin_current_thread
 from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
@@ -48,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds in-flight requests may take to finish on SIGTERM / Ctrl-C")
     parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda, cuda:1, mps)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--compute-cpus", default=None, metavar="LIST",
+                        help="CPUs of the engine's compute threads, e.g. 1 or 2-7 (Linux; default: all)")
+    parser.add_argument("--io-cpus", default=None, metavar="LIST",
+                        help="CPUs of the event loops, gRPC and the decode pool, e.g. 0 (Linux; default: all): "
+                             "a core kept for answering and refusing requests while plans compute")
     parser.add_argument("--gil-switch-ms", type=float, default=None, metavar="MS",
                         help="sys.setswitchinterval in ms (default Python's 5), for experiments: docs/benchmarks.md section 4")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
@@ -153,6 +159,15 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
 
     if getattr(args, "inference_chunk", 0) < 0:
         raise ValueError(f"--inference-chunk must be >= 0 (0: one call per batch), got {args.inference_chunk}")
+    io_cpus, compute_cpus = (
+        parse_cpu_list(value, option) if value is not None else None
+        for value, option in ((getattr(args, "io_cpus", None), "--io-cpus"), (getattr(args, "compute_cpus", None), "--compute-cpus"))
+    )
+    if compute_cpus is not None:  # fail here, not later in the engine's thread, if the set is refused
+        own = frozenset(os.sched_getaffinity(0))
+        pin_current_thread(compute_cpus)
+        pin_current_thread(own)
+    pin_current_thread(io_cpus)  # before any server thread starts: they inherit it
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     switch_ms = getattr(args, "gil_switch_ms", None)
@@ -164,7 +179,7 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
     d_server_settings = ServerSettings()
     engine_settings = EngineSettings(
         max_batch_samples=args.max_batch_samples, max_queue=args.max_queue, batching=not args.no_batching, limits=limits,
-        memory_budget_bytes=getattr(args, "memory_budget", None),
+        memory_budget_bytes=getattr(args, "memory_budget", None), compute_cpus=compute_cpus,
     )
     settings = ServerSettings(
         host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,

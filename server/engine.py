@@ -48,6 +48,7 @@ import numpy as np
 import torch
 
 from server import admission, validation
+from server.affinity import pin_current_thread
 from server.budget import MemoryEstimator, ModelShape, default_memory_budget
 from server.codec import Observation
 from server.errors import (
@@ -349,6 +350,7 @@ class Engine:
 
     def _worker(self) -> None:
         torch.set_grad_enabled(False)  # thread-local: nothing the worker runs needs gradients
+        pin_current_thread(self.settings.compute_cpus)  # before its first torch op starts the OpenMP team
         while True:
             with self._cond:
                 idle_since = time.perf_counter()

@@ -60,6 +60,8 @@ class EngineSettings:
     decode_threads: int = 2
     """Threads of the decode pool shared by both transports (base64, PNG / JPEG)."""
     limits: Limits = field(default_factory=Limits)
+    compute_cpus: frozenset[int] | None = None
+    """CPUs the worker thread, and so its torch / OpenMP threads, runs on (None: any)."""
 
     def __post_init__(self) -> None:
         if self.max_batch_samples < 1 or self.max_queue < 1 or self.max_jobs_per_turn < 1 or self.decode_threads < 1:
