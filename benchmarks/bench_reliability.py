@@ -220,6 +220,7 @@ def run_overload(args: argparse.Namespace) -> None:
     import httpx
 
     with serving(args) as (_, info, base):
+        seen_refusals: dict[float, float] = {}
         for clients in args.clients:
             groups = [list(range(i, min(i + CLIENTS_PER_PROCESS, clients))) for i in range(0, clients, CLIENTS_PER_PROCESS)]
             start_at = time.time() + 2.0  # every process is up and has encoded its bodies by then
@@ -234,9 +235,36 @@ def run_overload(args: argparse.Namespace) -> None:
                   f"p99 {percentile(ok, 99) * 1e3:.0f} ms); {len(refused)} x 429 (p50 {percentile(refused, 50) * 1e3:.1f} ms, "
                   f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {len(late)} other errors "
                   f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts} client timeouts")
-            reasons = [line for line in httpx.get(f"{base}/metrics", timeout=30).text.splitlines()
-                       if line.startswith("wmvae_engine_rejected_total")]
+            metrics = httpx.get(f"{base}/metrics", timeout=30).text
+            reasons = [line for line in metrics.splitlines() if line.startswith("wmvae_engine_rejected_total")]
             print("  server, so far: " + "; ".join(reasons))
+            # Where a slow refusal lost its time: the server's own clock starts when the request
+            # reaches the app, so a client-side tail that the server does not see lay before that
+            # (connection accept, the event loop's turn, the client's own scheduling).
+            counts = refusal_latency_counts(metrics)
+            fresh = {le: n - seen_refusals.get(le, 0) for le, n in counts.items()}
+            seen_refusals = counts
+            total = fresh.get(float("inf"), 0)
+            if total:
+                print(f"  server-side, this run: {total:.0f} x 429 over HTTP, {total - fresh.get(0.05, 0):.0f} of them over 50 ms "
+                      f"and {total - fresh.get(0.1, 0):.0f} over 100 ms from reaching the app to the answer")
+
+
+def refusal_latency_counts(metrics_text: str) -> dict[float, float]:
+    """le -> cumulative count of the server's latency histogram for HTTP plans answered 429
+    (counted under the code RESOURCE_EXHAUSTED)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out: dict[float, float] = {}
+    for family in text_string_to_metric_families(metrics_text):
+        if family.name != "wmvae_request_latency_seconds":
+            continue
+        for sample in family.samples:
+            labels = sample.labels
+            if (sample.name.endswith("_bucket") and labels.get("code") == "RESOURCE_EXHAUSTED" and labels.get("operation") == "plan"
+                    and labels.get("transport") == "http"):
+                out[float(labels["le"])] = sample.value
+    return out
 
 
 # --- memory ----------------------------------------------------------------------------------------
