@@ -1,11 +1,11 @@
 """CPU sets for the server's threads: compute on some cores, input and output on the others.
 
-On a machine with few cores the engine's torch threads and the event loops that accept,
-refuse and answer requests compete for the same cores, and a refusal waits behind a CEM
-iteration (docs/benchmarks.md, reliability). ``wmvae serve --io-cpus A --compute-cpus B``
+The engine's torch threads and the event loops that accept, refuse and answer requests
+otherwise compete for the same cores. ``wmvae serve --io-cpus A --compute-cpus B``
 pins the threads that exist and start at serve time (event loops, gRPC, the decode pool) to
 A and the engine's worker to B; the worker's OpenMP team is started by the worker itself, so
-it inherits B. Linux only (``os.sched_setaffinity``).
+it inherits B. Linux only (``os.sched_setaffinity``). On 2 cores shared with the clients it
+cost goodput and did not shorten the refusals' tail enough (docs/benchmarks.md, reliability).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import os
 
 
 def parse_cpu_list(text: str, option: str) -> frozenset[int]:
-    """``"0,2-3"`` -> {0, 2, 3}: CPUs this process may run on, else a ValueError naming ``option``."""
+    """``"0,2-3"`` -> {0, 2, 3}, CPUs that exist on this machine; else a ValueError naming ``option``."""
     if not hasattr(os, "sched_setaffinity"):
         raise ValueError(f"{option}: CPU affinity is not supported on this platform")
     cpus: set[int] = set()
@@ -29,7 +29,7 @@ def parse_cpu_list(text: str, option: str) -> frozenset[int]:
         cpus.update(range(first, last + 1))
     count = os.cpu_count() or 1
     if max(cpus) >= count:
-        raise ValueError(f"{option}: CPUs {sorted(c for c in cpus if c >= count)} do not exist (this machine has 0-{count - 1})")
+        raise ValueError(f"{option}: CPU {max(cpus)} does not exist (this machine has 0-{count - 1})")
     return frozenset(cpus)
 
 

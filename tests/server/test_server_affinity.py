@@ -23,7 +23,7 @@ def test_cpu_lists_parse_and_bad_ones_name_the_option():
     assert parse_cpu_list("0", "--io-cpus") == {0}
     assert parse_cpu_list(f"0-{os.cpu_count() - 1}", "--io-cpus") == set(range(os.cpu_count()))
     for bad, words in (("x", "not a CPU list"), ("1-0", "not a CPU range"), ("", "not a CPU list"),
-                       (str(os.cpu_count()), "do not exist")):
+                       (str(os.cpu_count()), "does not exist")):
         with pytest.raises(ValueError, match=f"--compute-cpus: .*{words}"):
             parse_cpu_list(bad, "--compute-cpus")
 
@@ -55,7 +55,7 @@ def test_serve_pins_its_threads_and_refuses_cpus_that_do_not_exist(checkpoint_di
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     args = parser.parse_args(["--checkpoint", str(checkpoint_dir), "--no-warmup", "--io-cpus", "0-99999"])
-    with pytest.raises(ValueError, match="--io-cpus: CPUs .* do not exist"):
+    with pytest.raises(ValueError, match="--io-cpus: CPU 99999 does not exist"):
         build_engine(args)
     own = os.sched_getaffinity(0)
     cpu = str(min(own))
