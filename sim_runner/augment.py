@@ -1,23 +1,30 @@
-"""``wmvae augment``: twice the episodes, each recorded one followed by its mirror image.
+"""``wmvae augment``: more episodes without the simulator, from the scene's symmetries.
 
-    wmvae augment --mirror data/granular-200x20.h5 --out data/granular-200x20-mirror.h5
+    wmvae augment --mirror data/granular-200x20.h5 --out data/granular-200x20-mirror.h5      # 2 x
+    wmvae augment --dihedral data/granular-100x20.h5 --out data/granular-100x20-d4.h5        # 8 x
 
 The scene's physics is symmetric under the reflection x -> 2 * x0 - x about the vertical plane
 through the workspace's centre x0 (the table, gravity and the workspace are; the pusher is a
-cylinder). So every recorded episode reflected is an episode the simulator could have produced:
-its particles and the x coordinates of its pushes are reflected, and its frames are rendered
-again from the reflected particles with the recorded camera and light (flipping the image
-would not do: the light and the renderer's optical centre are not symmetric, so a flipped frame
-differs from the reflected scene's view by ~8 grey levels on average). Only scenes whose view
-is a function of the particles alone can be re-rendered so (``Scene.renders_from_particles``:
-Granular); before writing, the recorded frames of a few episodes are re-rendered from their own
-particles and compared with the recording, and the command refuses a data set it cannot
-reproduce.
+cylinder). On a square workspace it is symmetric under the whole dihedral group of the square
+too: the rotations by 90, 180 and 270 degrees about the centre and the four reflections
+(``--dihedral``; the reset heap, a jittered grid on the axes, is drawn from a distribution that
+is invariant under them as well). So every recorded episode transformed is an episode the
+simulator could have produced: its particles and the (x, y) of its pushes are transformed, and
+its frames are rendered again from the transformed particles with the recorded camera and light
+(transforming the image would not do: the camera looks at the table from one side at 60
+degrees, and even a mirror-flipped frame differs from the reflected scene's view by ~8 grey
+levels on average, the light and the renderer's optical centre not being symmetric). Only
+scenes whose view is a function of the particles alone can be re-rendered so
+(``Scene.renders_from_particles``: Granular); before writing, the recorded frames of a few
+episodes are re-rendered from their own particles and compared with the recording, and the
+command refuses a data set it cannot reproduce.
 
-The output holds episodes 0..E-1 as recorded and E + i as the mirror of episode i; its params
-name the source (``augment``), so that training keeps an episode and its mirror on the same
-side of the validation split and reachable goals refuse the mirrored episodes. Re-running the
-same command after an interruption resumes, as ``collect`` does.
+The output holds episodes 0..E-1 as recorded and g * E + i as the g-th transform of episode i
+(g = 1 for the mirror; g = 1..7 for the dihedral group, in the order of ``SYMMETRIES``); its
+params name the source and the transforms (``augment``), so that training keeps an episode and
+its transforms on the same side of the validation split and reachable goals refuse the
+transformed episodes. Re-running the same command after an interruption resumes, as
+``collect`` does.
 """
 
 from __future__ import annotations
@@ -41,17 +48,44 @@ RERENDER_TOLERANCE = 2.0
 Granular frame re-renders to within ~0.2 (the spheres' roll changes their shading slightly);
 an episode step changes ~4.5 on average, a wrong scene config or image size tens."""
 
-MIRROR_X_DIMS = (0, 2)
-"""Action dimensions that are x coordinates (x_start, y_start, x_end, y_end)."""
+SYMMETRIES: dict[str, tuple[tuple[tuple[int, int], tuple[int, int]], ...]] = {
+    # 2 x 2 matrices acting on (x - x0, y - y0); the identity first (the recorded episodes).
+    "mirror_x": (((1, 0), (0, 1)), ((-1, 0), (0, 1))),
+    "dihedral": (
+        ((1, 0), (0, 1)),
+        ((0, -1), (1, 0)),  # rotation by 90 degrees
+        ((-1, 0), (0, -1)),  # 180
+        ((0, 1), (-1, 0)),  # 270
+        ((-1, 0), (0, 1)),  # reflection x -> -x
+        ((1, 0), (0, -1)),  # y -> -y
+        ((0, 1), (1, 0)),  # about the diagonal y = x
+        ((0, -1), (-1, 0)),  # about the diagonal y = -x
+    ),
+}
+"""The transforms of each ``augment`` kind, in the order the output's episode blocks follow."""
+
+ACTION_POINTS = ((0, 1), (2, 3))
+"""The (x, y) action dimensions of a push's start and end (x_start, y_start, x_end, y_end)."""
+
+
+def transform_episode(
+    actions: np.ndarray, particles: np.ndarray, matrix, centre: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the 2 x 2 orthogonal ``matrix`` about ``centre`` (x0, y0) to one episode's pushes
+    (T-1, 4) and particles (T, P, 3): the (x, y) of both move, heights stay; float32 out."""
+    m = np.asarray(matrix, dtype=np.float64)
+    c = np.asarray(centre, dtype=np.float64)
+    actions = np.array(actions, dtype=np.float64)
+    particles = np.array(particles, dtype=np.float64)
+    for dims in ACTION_POINTS:
+        actions[:, list(dims)] = (actions[:, list(dims)] - c) @ m.T + c
+    particles[..., :2] = (particles[..., :2] - c) @ m.T + c
+    return actions.astype(np.float32), particles.astype(np.float32)
 
 
 def mirror_episode(actions: np.ndarray, particles: np.ndarray, x0: float) -> tuple[np.ndarray, np.ndarray]:
     """Reflect one episode about x = x0: actions (T-1, 4) and particles (T, P, 3), both float32."""
-    actions = np.array(actions, dtype=np.float64)
-    particles = np.array(particles, dtype=np.float64)
-    actions[:, list(MIRROR_X_DIMS)] = 2.0 * x0 - actions[:, list(MIRROR_X_DIMS)]
-    particles[..., 0] = 2.0 * x0 - particles[..., 0]
-    return actions.astype(np.float32), particles.astype(np.float32)
+    return transform_episode(actions, particles, SYMMETRIES["mirror_x"][1], (x0, 0.0))
 
 
 def rerender(scene: Scene, particles: np.ndarray) -> np.ndarray:
@@ -64,25 +98,29 @@ def rerender_error(scene: Scene, images: np.ndarray, particles: np.ndarray) -> f
     return float(np.abs(rerender(scene, particles).astype(np.int16) - images.astype(np.int16)).mean())
 
 
-def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True) -> Path:
-    """Write ``out``: the episodes of ``src_path`` and their mirror images; see the module docstring."""
+def augment_data_set(src_path: str | Path, out: str | Path, kind: str = "mirror_x", progress: bool = True) -> Path:
+    """Write ``out``: the episodes of ``src_path`` followed by each of their transforms under
+    ``kind`` (a key of ``SYMMETRIES``); see the module docstring."""
+    if kind not in SYMMETRIES:
+        raise ValueError(f"unknown augmentation {kind!r}; expected one of {sorted(SYMMETRIES)}")
+    transforms = SYMMETRIES[kind]
     src = open_dataset(src_path)
     try:
         if "augment" in src.params:
-            raise ValueError(f"{src.path} is already augmented ({src.params['augment'].get('kind')}); mirror its source instead")
+            raise ValueError(f"{src.path} is already augmented ({src.params['augment'].get('kind')}); augment its source instead")
         config = recorded_scene_config(src)
         scene = make_scene(src.scene, config=config)
         try:
-            x0, errors = _check_mirrorable(src, scene)
-            spec = _mirror_spec(src, x0, errors)
+            centre, errors = _check_augmentable(src, scene, kind)
+            spec = _augmented_spec(src, kind, centre, errors)
             e = src.num_episodes
 
             def episode(index: int) -> tuple:
-                source = index % e
+                g, source = divmod(index, e)
                 actions, particles = np.asarray(src.actions[source]), np.asarray(src.particles[source])
-                if index < e:
+                if g == 0:
                     return src.episode_images(source), actions, particles, int(src.seeds[source])
-                actions, particles = mirror_episode(actions, particles, x0)
+                actions, particles = transform_episode(actions, particles, transforms[g], centre)
                 return rerender(scene, particles), actions, particles, int(src.seeds[source])
 
             return write_data_set(out, spec, episode, progress=progress)
@@ -92,18 +130,29 @@ def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True
         src.close()
 
 
-def _check_mirrorable(src: Dataset, scene: Scene) -> tuple[float, list[float]]:
-    """Refuse a data set whose mirror images ``scene`` cannot render; returns the mirror's x0 and
-    the re-rendering error of each of the first ``CHECK_EPISODES`` episodes."""
+def mirror_data_set(src_path: str | Path, out: str | Path, progress: bool = True) -> Path:
+    """Write ``out``: the episodes of ``src_path`` and their mirror images (``augment --mirror``)."""
+    return augment_data_set(src_path, out, "mirror_x", progress=progress)
+
+
+def _check_augmentable(src: Dataset, scene: Scene, kind: str) -> tuple[tuple[float, float], list[float]]:
+    """Refuse a data set whose transforms under ``kind`` ``scene`` cannot render; returns the
+    workspace centre (x0, y0) and the re-rendering error of each of the first ``CHECK_EPISODES``
+    episodes."""
     if not scene.renders_from_particles:
         raise ValueError(
-            f"{src.path}: the {src.scene} scene's view is not a function of its particles, so its mirror "
-            "images cannot be rendered; only scenes with renders_from_particles (granular) can be mirrored"
+            f"{src.path}: the {src.scene} scene's view is not a function of its particles, so its transformed "
+            "episodes cannot be rendered; only scenes with renders_from_particles (granular) can be augmented"
         )
     low, high = np.asarray(src.action_low, dtype=np.float64), np.asarray(src.action_high, dtype=np.float64)
-    x0 = float((low[0] + high[0]) / 2.0)
-    if not np.isclose(low[0], low[2]) or not np.isclose(high[0], high[2]):
-        raise ValueError(f"{src.path}: x_start and x_end have different bounds ({low}, {high}); cannot mirror")
+    centre = (float((low[0] + high[0]) / 2.0), float((low[1] + high[1]) / 2.0))
+    if not np.allclose(low[[0, 1]], low[[2, 3]]) or not np.allclose(high[[0, 1]], high[[2, 3]]):
+        raise ValueError(f"{src.path}: a push's start and end have different bounds ({low}, {high}); cannot augment")
+    if kind == "dihedral" and not np.isclose(high[0] - low[0], high[1] - low[1]):
+        raise ValueError(
+            f"{src.path}: the workspace is not square (x in [{low[0]}, {high[0]}], y in [{low[1]}, {high[1]}]): "
+            "its rotations leave it; use --mirror"
+        )
     scene.reset(int(src.seeds[0]))
     check = min(CHECK_EPISODES, src.num_episodes)
     errors = [rerender_error(scene, src.episode_images(i), src.particles[i]) for i in range(check)]
@@ -114,16 +163,20 @@ def _check_mirrorable(src: Dataset, scene: Scene) -> tuple[float, list[float]]:
             f"levels on average (tolerance {RERENDER_TOLERANCE}): this scene config or simulator build does not "
             "reproduce the data set's views"
         )
-    return x0, errors
+    return centre, errors
 
 
-def _mirror_spec(src: Dataset, x0: float, errors: list[float]) -> DatasetSpec:
-    """The output's spec: twice the episodes of ``src``, its params naming the source (``augment``)."""
+def _augmented_spec(src: Dataset, kind: str, centre: tuple[float, float], errors: list[float]) -> DatasetSpec:
+    """The output's spec: ``len(SYMMETRIES[kind])`` times the episodes of ``src``, its params
+    naming the source and the transforms (``augment``)."""
     e = src.num_episodes
+    copies = len(SYMMETRIES[kind])
     params: dict[str, Any] = dict(src.params)
     params["augment"] = {
-        "kind": "mirror_x",
-        "about_x": x0,
+        "kind": kind,
+        "about_x": centre[0],
+        "about_y": centre[1],
+        "transforms": [[list(row) for row in m] for m in SYMMETRIES[kind]],
         "source": src.path.name,
         "source_sha256": src.content_sha256(),
         "source_episodes": e,
@@ -132,13 +185,13 @@ def _mirror_spec(src: Dataset, x0: float, errors: list[float]) -> DatasetSpec:
     images0 = src.episode_images(0)
     return DatasetSpec(
         scene=src.scene,
-        episodes=2 * e,
+        episodes=copies * e,
         frames=src.num_frames,
         image_size=tuple(images0.shape[1:3]),
         num_particles=int(src.particles.shape[2]),
         action_low=np.asarray(src.action_low, dtype=np.float64).tolist(),
         action_high=np.asarray(src.action_high, dtype=np.float64).tolist(),
-        seeds=[int(s) for s in src.seeds] * 2,
+        seeds=[int(s) for s in src.seeds] * copies,
         params=params,
     )
 
@@ -146,18 +199,24 @@ def _mirror_spec(src: Dataset, x0: float, errors: list[float]) -> DatasetSpec:
 # ---------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``augment``."""
-    parser.add_argument("--mirror", required=True, metavar="DATA", help="data set to mirror (HDF5 from `wmvae collect`)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--mirror", metavar="DATA", help="2 x: each episode and its mirror image (HDF5 from `wmvae collect`)")
+    which.add_argument(
+        "--dihedral", metavar="DATA",
+        help="8 x: each episode under the rotations and reflections of the square workspace",
+    )
     parser.add_argument("--out", required=True, help="output HDF5 file (written as OUT.partial until complete)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``augment``; returns the exit status."""
-    if not Path(args.mirror).expanduser().exists():
-        print(f"error: --mirror {args.mirror}: no such file", file=sys.stderr)
+    option, source, kind = ("--mirror", args.mirror, "mirror_x") if args.mirror else ("--dihedral", args.dihedral, "dihedral")
+    if not Path(source).expanduser().exists():
+        print(f"error: {option} {source}: no such file", file=sys.stderr)
         return 2
     try:
-        path = mirror_data_set(args.mirror, args.out, progress=not args.no_progress)
+        path = augment_data_set(source, args.out, kind, progress=not args.no_progress)
     except (ValueError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

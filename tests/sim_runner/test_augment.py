@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from sim_runner.augment import mirror_data_set, mirror_episode
+from sim_runner.augment import SYMMETRIES, augment_data_set, mirror_data_set, mirror_episode, transform_episode
 from sim_runner.collect import CollectConfig, collect
 from sim_runner.goals import check_goal_data, recorded_scene_config
 from sim_runner.scenes import make_scene
@@ -97,3 +97,78 @@ def test_cli_resumes_and_refuses_bad_input(source, mirrored, tmp_path):
     assert twice.returncode == 2 and "already augmented" in twice.stderr
     missing = cli("--mirror", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
     assert missing.returncode == 2 and "nope.h5" in missing.stderr
+    missing = cli("--dihedral", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
+    assert missing.returncode == 2 and "--dihedral" in missing.stderr and "nope.h5" in missing.stderr
+    both = cli("--mirror", str(source), "--dihedral", str(source), "--out", str(tmp_path / "z.h5"))
+    assert both.returncode == 2 and "not allowed with" in both.stderr
+
+
+def test_dihedral_transforms_are_the_square_group():
+    mats = [np.array(m) for m in SYMMETRIES["dihedral"]]
+    assert len({m.tobytes() for m in mats}) == 8 and (mats[0] == np.eye(2)).all()
+    for m in mats:
+        np.testing.assert_array_equal(m @ m.T, np.eye(2))  # orthogonal: distances between particles kept
+        for n in mats:  # closed: a transform of a transform is one of the eight
+            assert any(((m @ n) == k).all() for k in mats)
+    corners = np.array([[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]])
+    for m in mats:  # the square workspace maps onto itself
+        assert {tuple(np.round(c, 6)) for c in corners @ m.T} == {tuple(c) for c in corners}
+
+
+def test_transform_episode_moves_both_push_ends_and_the_particles():
+    actions = np.array([[0.1, 0.2, -0.05, 0.25]], dtype=np.float32)
+    particles = np.array([[[0.01, 0.02, 0.011], [-0.2, 0.1, 0.01]]], dtype=np.float32)
+    rot90 = SYMMETRIES["dihedral"][1]
+    a, p = transform_episode(actions, particles, rot90, (0.0, 0.0))
+    np.testing.assert_allclose(a, [[-0.2, 0.1, -0.25, -0.05]])
+    np.testing.assert_allclose(p, [[[-0.02, 0.01, 0.011], [-0.1, -0.2, 0.01]]])
+    a, _ = transform_episode(actions, particles, rot90, (0.1, 0.0))  # about the workspace's centre
+    np.testing.assert_allclose(a[0, :2], [0.1 - 0.2, 0.0 + 0.0], atol=1e-7)
+
+
+@pytest.fixture(scope="module")
+def dihedral(source, tmp_path_factory):
+    out = tmp_path_factory.mktemp("d4") / "d4.h5"
+    assert augment_data_set(source, out, "dihedral", progress=False) == out
+    return out
+
+
+def test_dihedral_keeps_the_recorded_episodes_and_renders_seven_transforms(source, dihedral):
+    with open_dataset(source) as src, open_dataset(dihedral) as out:
+        e = src.num_episodes
+        assert out.num_episodes == 8 * e and out.params["augment"]["kind"] == "dihedral"
+        assert out.params["augment"]["transforms"] == [[list(r) for r in m] for m in SYMMETRIES["dihedral"]]
+        for i in range(e):
+            np.testing.assert_array_equal(out.episode_images(i), src.episode_images(i))
+        with make_scene("granular", config=recorded_scene_config(src)) as scene:
+            scene.reset(int(src.seeds[0]))
+            for g, m in enumerate(SYMMETRIES["dihedral"][1:], start=1):
+                a, p = transform_episode(src.actions[1], src.particles[1], m, (0.0, 0.0))
+                np.testing.assert_array_equal(out.actions[g * e + 1], a)
+                np.testing.assert_array_equal(out.particles[g * e + 1], p)
+                assert out.seeds[g * e + 1] == src.seeds[1]
+                np.testing.assert_array_equal(out.episode_images(g * e + 1)[2], scene.render_particles(p[2]))
+        # Pairwise distances between particles are those of the recording: a rigid motion of the heap.
+        d = np.linalg.norm(src.particles[0][2][:, None] - src.particles[0][2][None], axis=-1)
+        d4 = np.linalg.norm(out.particles[3 * e][2][:, None] - out.particles[3 * e][2][None], axis=-1)
+        np.testing.assert_allclose(d4, d, atol=1e-6)
+    with open_training_data(dihedral) as aug:
+        np.testing.assert_array_equal(aug.episode_groups, np.arange(8 * e) % e)
+
+
+def test_dihedral_refuses_a_workspace_that_is_not_square(source, tmp_path, monkeypatch):
+    from sim_runner import augment
+
+    real = augment.open_dataset
+
+    def oblong(path):  # the source as if its pushes were bounded by a 0.6 x 0.4 m workspace
+        ds = real(path)
+        ds.action_low = np.array([-0.3, -0.2, -0.3, -0.2], dtype=np.float32)
+        ds.action_high = np.array([0.3, 0.2, 0.3, 0.2], dtype=np.float32)
+        return ds
+
+    monkeypatch.setattr(augment, "open_dataset", oblong)
+    with pytest.raises(ValueError, match="not square"):
+        augment_data_set(source, tmp_path / "x.h5", "dihedral", progress=False)
+    with pytest.raises(ValueError, match="unknown augmentation"):
+        augment_data_set(source, tmp_path / "y.h5", "shear", progress=False)
