@@ -1,6 +1,9 @@
 """``wmvae eval`` on a tiny trained run: the report's numbers are consistent and its files exist."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +11,7 @@ import torch
 
 from wmvae import cli
 from wmvae.config import tiny_config
-from wmvae.evaluation import EvalConfig, evaluate
+from wmvae.evaluation import EvalConfig, evaluate, paired_skill_difference
 from wmvae.evaluation.heldout import _bootstrap_skill
 from wmvae.models.inference import InferencePredictor
 from wmvae.training import TrainConfig, train
@@ -51,6 +54,19 @@ def test_cli_writes_the_report_and_prints_the_summary(trained, tmp_path, capsys)
     assert report["targets"]["skill_5"]["measured"] is None and "n/a" in printed  # 3 steps cannot judge a 5-step target
     for name in ("eval.md", "skill.png", "strip_ep000.png"):
         assert (out / name).is_file()
+    # Each episode's summed errors are kept, and add up to the report's means.
+    per = report["per_episode"]
+    assert per["episode"] == [0, 1, 2] and sum(per["windows"]) == report["windows"] and len(report["data_sha256"]) == 64
+    for k in range(3):
+        assert sum(row[k] for row in per["sum_mse_model"]) / report["windows"] == pytest.approx(report["mse_model"][k], rel=1e-9)
+        assert sum(row[k] for row in per["sum_mse_copy"]) / report["windows"] == pytest.approx(report["mse_copy"][k], rel=1e-9)
+    # A report compared with itself differs by exactly nothing; the script prints that table.
+    same = paired_skill_difference(report, report, draws=200)
+    assert same["difference"] == [0.0] * 3 and all(lo == hi == 0.0 for lo, hi in same["ci"])
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "compare_evals.py"
+    table = subprocess.run([sys.executable, str(script), str(out), str(out / "eval.json"), "--draws", "200"],
+                           capture_output=True, text=True, timeout=120)
+    assert table.returncode == 0 and "| 1 |" in table.stdout and "+0.000 [+0.000, +0.000]" in table.stdout
 
 
 def test_evaluating_on_the_training_data_is_flagged(trained, tmp_path):
@@ -100,6 +116,32 @@ def test_bootstrap_interval_covers_the_point_estimate():
     err_model = err_copy * 0.5
     ci = _bootstrap_skill(err_model, err_copy, np.repeat(np.arange(10), 4), 200, 0)
     assert np.allclose(ci, 0.5)
+
+
+def _report(sum_model, sum_copy, sha="a" * 64, windows=None):
+    e = len(sum_model)
+    return {"data_sha256": sha, "skill": [0.0] * len(sum_model[0]), "per_episode": {
+        "episode": list(range(e)), "windows": windows or [4] * e, "sum_mse_model": sum_model, "sum_mse_copy": sum_copy}}
+
+
+def test_paired_skill_difference_sees_a_small_consistent_gain_and_refuses_other_data():
+    rng = np.random.default_rng(0)
+    copy = rng.uniform(1, 3, (24, 2))
+    a_err = copy * rng.uniform(0.5, 0.9, (24, 1))  # episodes differ a lot in how well A does ...
+    b_err = a_err * 0.97  # ... and B is 3 % better on every one of them
+    a, b = _report(a_err.tolist(), copy.tolist()), _report(b_err.tolist(), copy.tolist())
+    r = paired_skill_difference(a, b, draws=2000)
+    expected = (a_err.sum(0) - b_err.sum(0)) / copy.sum(0)
+    np.testing.assert_allclose(r["difference"], expected)
+    for (lo, hi), d in zip(r["ci"], r["difference"]):
+        assert 0 < lo <= d <= hi  # paired: the interval excludes 0 although the unpaired ones overlap
+    assert r["share_b_not_better"] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="different data"):
+        paired_skill_difference(a, _report(b_err.tolist(), copy.tolist(), sha="b" * 64))
+    with pytest.raises(ValueError, match="different episodes"):
+        paired_skill_difference(a, _report(b_err.tolist(), copy.tolist(), windows=[3] * 24))
+    with pytest.raises(ValueError, match="re-run `wmvae eval`"):
+        paired_skill_difference({"skill": [0.1]}, b)
 
 
 def test_bad_options_are_clear_errors():

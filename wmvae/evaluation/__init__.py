@@ -17,7 +17,9 @@ episodes the model never saw (collected with another seed), this measures:
 - **decoded strips**: the frames, their decoded latents and the decoded open-loop predictions.
 
 Outputs in OUT (default RUN_DIR/eval-<data stem>/): ``eval.json``, ``eval.md``,
-``skill.png`` and ``strip_epNNN.png``.
+``skill.png`` and ``strip_epNNN.png``. ``eval.json`` keeps each episode's summed errors, so two
+models evaluated on the same data compare pairwise (:func:`paired_skill_difference`,
+``benchmarks/compare_evals.py``).
 """
 
 from wmvae.evaluation.heldout import (
@@ -29,6 +31,7 @@ from wmvae.evaluation.heldout import (
     EvalConfig,
     EvalReport,
     evaluate,
+    paired_skill_difference,
     summary_lines,
 )
 
@@ -41,5 +44,6 @@ __all__ = [
     "EvalConfig",
     "EvalReport",
     "evaluate",
+    "paired_skill_difference",
     "summary_lines",
 ]

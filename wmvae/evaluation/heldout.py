@@ -100,6 +100,12 @@ class EvalReport:
     top10_share: float
     top10_chance: float
     same_data_as_training: bool
+    data_sha256: str = ""
+    """Content hash of the held-out data: two reports compare pairwise only on the same data."""
+    per_episode: dict[str, Any] = field(default_factory=dict)
+    """Per held-out episode (E entries): ``episode`` its index, ``windows`` its rollout windows,
+    ``sum_mse_model`` / ``sum_mse_copy`` (E, K) the sums of its windows' MSEs, from which any
+    subset's skill follows (:func:`paired_skill_difference`)."""
     files: dict[str, str] = field(default_factory=dict)
     targets: dict[str, dict[str, Any]] = field(default_factory=dict)
     novelty: dict[str, Any] | None = None
@@ -111,17 +117,24 @@ class EvalReport:
         return asdict(self)
 
 
+def _episode_sums(err_model: np.ndarray, err_copy: np.ndarray, episode_of: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per episode: (E,) its index, (E,) its window count, (E, K) the sums of its windows' MSEs
+    of the model and of copying. err_model, err_copy: (W, K); episode_of: (W,)."""
+    episodes, inverse, counts = np.unique(episode_of, return_inverse=True, return_counts=True)
+    sum_m = np.zeros((len(episodes), err_model.shape[1]))
+    sum_c = np.zeros_like(sum_m)
+    np.add.at(sum_m, inverse, err_model)
+    np.add.at(sum_c, inverse, err_copy)
+    return episodes, counts, sum_m, sum_c
+
+
 def _bootstrap_skill(err_model: np.ndarray, err_copy: np.ndarray, episode_of: np.ndarray, draws: int, seed: int) -> np.ndarray:
     """(K, 2) 95 % interval of the skill per horizon, resampling whole episodes.
 
     err_model, err_copy: (W, K) per-window MSEs; episode_of: (W,) episode of each window.
     """
-    episodes, inverse = np.unique(episode_of, return_inverse=True)
-    e = len(episodes)
-    sum_m = np.zeros((e, err_model.shape[1]))
-    sum_c = np.zeros_like(sum_m)
-    np.add.at(sum_m, inverse, err_model)
-    np.add.at(sum_c, inverse, err_copy)
+    _, _, sum_m, sum_c = _episode_sums(err_model, err_copy, episode_of)
+    e = len(sum_m)
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, e, size=(draws, e))
     skills = 1.0 - sum_m[picks].sum(1) / np.maximum(sum_c[picks].sum(1), 1e-30)  # (draws, K)
@@ -170,6 +183,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
             )
             novelty = probe() if vae_ok else None
             dropout_novelty = probe(dropout_samples=cfg.dropout_samples) if cfg.dropout_samples else None
+        data_sha256 = data.sha256
         files = {"json": EVAL_JSON, "markdown": EVAL_MD, "skill": SKILL_PNG}
         if decoder_ok:
             files.update(_save_strips(model, data, latents, acts, episodes[: cfg.strips], horizon, out))
@@ -178,7 +192,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
         run_dir=str(run_dir), data=str(data_path), out_dir=str(out), scene=mcfg.scene,
         encoder=f"{getattr(model.encoder, 'readout_name', mcfg.encoder.name)} ({mcfg.encoder_weights_source})",
         encoder_random_init=model.encoder_random_init, episodes=int(len(episodes)), windows=int(len(index)),
-        horizon=int(horizon), **skill, **ranks, same_data_as_training=same_data, files=files, novelty=novelty,
+        horizon=int(horizon), **skill, **ranks, same_data_as_training=same_data, data_sha256=data_sha256, files=files, novelty=novelty,
         dropout_novelty=dropout_novelty,
     )
     report.targets = _targets(report)
@@ -223,10 +237,53 @@ def _skill(
     ci = _bootstrap_skill(err_model, err_copy, episode_of, cfg.bootstrap, cfg.seed)
     moving = err_copy[:, 0] >= np.median(err_copy[:, 0])  # the half of the transitions that changed most
     skill_moving = 1.0 - err_model[moving, 0].mean() / max(err_copy[moving, 0].mean(), 1e-30)
+    ids, counts, sum_m, sum_c = _episode_sums(err_model, err_copy, episode_of)
     return {
         "mse_model": [float(v) for v in mse_model], "mse_copy": [float(v) for v in mse_copy],
         "skill": [float(v) for v in skill], "skill_ci": [[float(lo), float(hi)] for lo, hi in ci],
         "skill_1_moving_half": float(skill_moving),
+        "per_episode": {
+            "episode": [int(v) for v in ids], "windows": [int(v) for v in counts],
+            "sum_mse_model": sum_m.tolist(), "sum_mse_copy": sum_c.tolist(),
+        },
+    }
+
+
+def paired_skill_difference(a: dict[str, Any], b: dict[str, Any], draws: int = 10000, seed: int = 0) -> dict[str, Any]:
+    """Skill of report ``b`` minus that of report ``a`` (eval.json dicts) per horizon, with a 95 %
+    interval from resampling the held-out episodes jointly (both models scored on each draw's
+    episodes), and the share of draws where b is not better.
+
+    Both reports must hold ``per_episode`` sums over the same data (``data_sha256``) and
+    episodes; older reports without them are refused with the command that remakes them.
+    """
+    for name, r in (("A", a), ("B", b)):
+        if not r.get("per_episode") or not r.get("data_sha256"):
+            raise ValueError(f"report {name} ({r.get('out_dir', '?')}) has no per-episode errors: re-run `wmvae eval` on it")
+    if a["data_sha256"] != b["data_sha256"]:
+        raise ValueError(f"the reports score different data (sha256 {a['data_sha256'][:12]} against {b['data_sha256'][:12]})")
+    pa, pb = a["per_episode"], b["per_episode"]
+    if pa["episode"] != pb["episode"] or pa["windows"] != pb["windows"]:
+        raise ValueError("the reports score different episodes or windows of the same data (another horizon or history?)")
+    k = min(len(a["skill"]), len(b["skill"]))
+    ma, ca = np.asarray(pa["sum_mse_model"])[:, :k], np.asarray(pa["sum_mse_copy"])[:, :k]
+    mb, cb = np.asarray(pb["sum_mse_model"])[:, :k], np.asarray(pb["sum_mse_copy"])[:, :k]
+    e = len(ma)
+    picks = np.random.default_rng(seed).integers(0, e, size=(draws, e))
+
+    def skill(m: np.ndarray, c: np.ndarray, rows) -> np.ndarray:
+        return 1.0 - m[rows].sum(-2) / np.maximum(c[rows].sum(-2), 1e-30)
+
+    everything = np.arange(e)
+    diff = skill(mb, cb, everything) - skill(ma, ca, everything)  # (K,)
+    draws_diff = skill(mb, cb, picks) - skill(ma, ca, picks)  # (draws, K)
+    return {
+        "episodes": e,
+        "skill_a": skill(ma, ca, everything).tolist(),
+        "skill_b": skill(mb, cb, everything).tolist(),
+        "difference": diff.tolist(),
+        "ci": np.stack([np.quantile(draws_diff, 0.025, axis=0), np.quantile(draws_diff, 0.975, axis=0)], axis=1).tolist(),
+        "share_b_not_better": (draws_diff <= 0).mean(axis=0).tolist(),
     }
 
 
