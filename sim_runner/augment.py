@@ -1,6 +1,7 @@
 """``wmvae augment``: more episodes without the simulator, from the scene's symmetries.
 
     wmvae augment --mirror data/granular-200x20.h5 --out data/granular-200x20-mirror.h5      # 2 x
+    wmvae augment --axes data/granular-100x20.h5 --out data/granular-100x20-axes.h5          # 4 x
     wmvae augment --dihedral data/granular-100x20.h5 --out data/granular-100x20-d4.h5        # 8 x
 
 The scene's physics is symmetric under the reflection x -> 2 * x0 - x about the vertical plane
@@ -20,11 +21,11 @@ episodes are re-rendered from their own particles and compared with the recordin
 command refuses a data set it cannot reproduce.
 
 The output holds episodes 0..E-1 as recorded and g * E + i as the g-th transform of episode i
-(g = 1 for the mirror; g = 1..7 for the dihedral group, in the order of ``SYMMETRIES``); its
-params name the source and the transforms (``augment``), so that training keeps an episode and
-its transforms on the same side of the validation split and reachable goals refuse the
-transformed episodes. Re-running the same command after an interruption resumes, as
-``collect`` does.
+(g = 1 for the mirror, 1..3 for ``--axes``, 1..7 for the dihedral group, in the order of
+``SYMMETRIES``); its params name the source and the transforms (``augment``), so that training
+keeps an episode and its transforms on the same side of the validation split and reachable
+goals refuse the transformed episodes. Re-running the same command after an interruption
+resumes, as ``collect`` does.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ an episode step changes ~4.5 on average, a wrong scene config or image size tens
 SYMMETRIES: dict[str, tuple[tuple[tuple[int, int], tuple[int, int]], ...]] = {
     # 2 x 2 matrices acting on (x - x0, y - y0); the identity first (the recorded episodes).
     "mirror_x": (((1, 0), (0, 1)), ((-1, 0), (0, 1))),
+    # The reflections that keep each axis an axis: x -> -x, y -> -y and both (rotation by 180).
+    "axes": (((1, 0), (0, 1)), ((-1, 0), (0, 1)), ((1, 0), (0, -1)), ((-1, 0), (0, -1))),
     "dihedral": (
         ((1, 0), (0, 1)),
         ((0, -1), (1, 0)),  # rotation by 90 degrees
@@ -202,6 +205,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--mirror", metavar="DATA", help="2 x: each episode and its mirror image (HDF5 from `wmvae collect`)")
     which.add_argument(
+        "--axes", metavar="DATA",
+        help="4 x: each episode, its mirror images in x and in y, and its rotation by 180 degrees",
+    )
+    which.add_argument(
         "--dihedral", metavar="DATA",
         help="8 x: each episode under the rotations and reflections of the square workspace",
     )
@@ -211,7 +218,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``augment``; returns the exit status."""
-    option, source, kind = ("--mirror", args.mirror, "mirror_x") if args.mirror else ("--dihedral", args.dihedral, "dihedral")
+    option, kind = next((o, k) for o, k in (("mirror", "mirror_x"), ("axes", "axes"), ("dihedral", "dihedral")) if getattr(args, o))
+    option, source = f"--{option}", getattr(args, option)
     if not Path(source).expanduser().exists():
         print(f"error: {option} {source}: no such file", file=sys.stderr)
         return 2

@@ -99,6 +99,8 @@ def test_cli_resumes_and_refuses_bad_input(source, mirrored, tmp_path):
     assert missing.returncode == 2 and "nope.h5" in missing.stderr
     missing = cli("--dihedral", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
     assert missing.returncode == 2 and "--dihedral" in missing.stderr and "nope.h5" in missing.stderr
+    missing = cli("--axes", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
+    assert missing.returncode == 2 and "--axes nope" in missing.stderr.replace(str(tmp_path) + "/", "")
     both = cli("--mirror", str(source), "--dihedral", str(source), "--out", str(tmp_path / "z.h5"))
     assert both.returncode == 2 and "not allowed with" in both.stderr
 
@@ -110,6 +112,9 @@ def test_dihedral_transforms_are_the_square_group():
         np.testing.assert_array_equal(m @ m.T, np.eye(2))  # orthogonal: distances between particles kept
         for n in mats:  # closed: a transform of a transform is one of the eight
             assert any(((m @ n) == k).all() for k in mats)
+    axes = [np.array(m) for m in SYMMETRIES["axes"]]  # the subgroup that never swaps x and y
+    assert len(axes) == 4 and all((m == np.diag(np.diag(m))).all() for m in axes)
+    assert all(any((m == k).all() for k in mats) for m in axes)
     corners = np.array([[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]])
     for m in mats:  # the square workspace maps onto itself
         assert {tuple(np.round(c, 6)) for c in corners @ m.T} == {tuple(c) for c in corners}
