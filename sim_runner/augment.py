@@ -10,9 +10,14 @@ cylinder). On a square workspace it is symmetric under the whole dihedral group 
 too: the rotations by 90, 180 and 270 degrees about the centre and the four reflections
 (``--dihedral``; the reset heap, a jittered grid on the axes, is drawn from a distribution that
 is invariant under them as well). So every recorded episode transformed is an episode the
-simulator could have produced: its particles and the (x, y) of its pushes are transformed, and
-its frames are rendered again from the transformed particles with the recorded camera and light
-(transforming the image would not do: the camera looks at the table from one side at 60
+physics could have produced. PyBullet itself keeps only the x mirror as well as it keeps its own
+replays: replayed from the transformed heap, one push departs from the recording by 0.87 mm
+(median) under the x mirror, as a 1e-7 m nudge of the heap does (0.73 mm), but by 1.7-2.0 mm
+under the transforms that reflect y or swap the axes, where the push moved the heap 6.1 mm;
+after three pushes the chaos makes them all alike (7.1-7.9 mm against 6.7;
+``benchmarks/mirror_symmetry.py --transform``). Each episode's particles and the (x, y) of its
+pushes are transformed, and its frames are rendered again from the transformed particles with
+the recorded camera and light (transforming the image would not do: the camera looks at the table from one side at 60
 degrees, and even a mirror-flipped frame differs from the reflected scene's view by ~8 grey
 levels on average, the light and the renderer's optical centre not being symmetric). Only
 scenes whose view is a function of the particles alone can be re-rendered so
