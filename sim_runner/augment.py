@@ -159,7 +159,7 @@ def _check_augmentable(src: Dataset, scene: Scene, kind: str) -> tuple[tuple[flo
     if kind == "dihedral" and not np.isclose(high[0] - low[0], high[1] - low[1]):
         raise ValueError(
             f"{src.path}: the workspace is not square (x in [{low[0]}, {high[0]}], y in [{low[1]}, {high[1]}]): "
-            "its rotations leave it; use --mirror"
+            "its rotations leave it; use --mirror or --axes"
         )
     scene.reset(int(src.seeds[0]))
     check = min(CHECK_EPISODES, src.num_episodes)
