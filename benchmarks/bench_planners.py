@@ -1,7 +1,7 @@
 """Plan quality against compute: CEM, iCEM, MPPI and gradient descent on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
-        [--episodes 24] [--weight 0] [--novelty-scale raw] [--json OUT.json]
+        [--episodes 24] [--weight 0] [--novelty-scale raw] [--json OUT.json] [--plot OUT.png]
 
 Problems: for each held-out episode e and start frame s (``--starts``), the start latent is
 frame s and the goal frame s + K (``--steps``), which the recorded actions reach; horizon K.
@@ -9,13 +9,15 @@ Every planner configuration plans every problem (all problems batched in one pla
 1000 + problem index) and is scored by the eq. 4 cost of its plan in the model. Compute is
 counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
 FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
-gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3).
+gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3,
+and its ``seed_samples`` candidates, scored forward only, 1 each).
 
 The reference is DINO-WM's CEM (300 samples, top-30, 30 iterations). A configuration "reaches"
 it when its median cost is at most the reference's median cost. Printed and written: per
 configuration, the median cost with a 95 % bootstrap interval over problems, the median of
 each problem's cost ratio to the reference, the rows per plan and their share of the
-reference's, and the recorded actions' cost for scale.
+reference's, the predictor FLOPs per plan (rows x one row's rollout, counted by torch's FLOP
+counter) and the recorded actions' cost for scale; ``--plot`` draws cost against FLOPs.
 """
 
 from __future__ import annotations
@@ -51,7 +53,13 @@ CONFIGS = [
     ("gd 8 restarts x 36", "gd", 8, 1, 36, None),
     ("gd 8 restarts x 20", "gd", 8, 1, 20, None),
     ("gd 4 restarts x 10", "gd", 4, 1, 10, None),
+    ("gd 8 restarts x 36 cosine", "gd", 8, 1, 36, {"lr_final": 0.1}),
+    ("gd 8 restarts x 36 lr 0.2 cosine", "gd", 8, 1, 36, {"lr": 0.2, "lr_final": 0.05}),
+    ("gd 128 seeds -> 8 x 30 cosine", "gd", 8, 1, 30, {"seed_samples": 128, "lr_final": 0.1}),
+    ("gd 256 seeds -> 4 x 50 cosine", "gd", 4, 1, 50, {"seed_samples": 256, "lr_final": 0.1}),
+    ("gd 64 seeds -> 4 x 20 cosine", "gd", 4, 1, 20, {"seed_samples": 64, "lr_final": 0.1}),
 ]
+# Labels hold no comma: --configs is a comma-separated list of them.
 
 
 def bootstrap_median_ci(values: np.ndarray, rng: np.random.Generator, draws: int = 2000) -> tuple[float, float]:
@@ -60,12 +68,21 @@ def bootstrap_median_ci(values: np.ndarray, rng: np.random.Generator, draws: int
     return float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))
 
 
-def rows_per_plan(planner, plans, samples: int) -> float:
-    """Predictor rows per plan; a gradient step (forward + backward) counts as 3 rows per sequence."""
-    stats = getattr(planner, "stats", None)
-    if stats is not None:
-        return stats.rows / len(plans)
-    return 3.0 * samples * sum(plan.iterations for plan in plans) / len(plans)
+def rows_per_plan(planner, plans) -> float:
+    """Predictor rows per plan; a row back-propagated through costs 2 more (a gradient step: 3 per sequence)."""
+    return (planner.stats.rows + 2 * planner.stats.backward_rows) / len(plans)
+
+
+def predictor_flops_per_row(model, problem) -> float:
+    """FLOPs of one trajectory's rollout through the predictor (torch's FLOP counter, matmuls and
+    convolutions): rows x this is a plan's predictor compute."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    z0, _, actions = problem
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        model.rollout(z0[None], actions[None])
+    return float(counter.get_total_flops())
 
 
 def load_problems(model, path: str, steps: int, starts: list[int], episodes: int):
@@ -109,12 +126,12 @@ def run_config(model, problems, steps: int, weight: float, config, novelty_scale
     plans = planner.plan(batch)
     return {
         "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
-        "costs": [plan.total_cost for plan in plans], "rows_per_plan": rows_per_plan(planner, plans, samples),
+        "costs": [plan.total_cost for plan in plans], "rows_per_plan": rows_per_plan(planner, plans),
         "seconds": time.perf_counter() - t0,
     }
 
 
-def table(results: dict, recorded: list[float], header: str) -> list[str]:
+def table(results: dict, recorded: list[float], header: str, flops_per_row: float) -> list[str]:
     """Markdown rows: median cost with its bootstrap CI, the ratio to the reference and the rows."""
     ref_label = CONFIGS[0][0]
     rng = np.random.default_rng(0)
@@ -122,8 +139,8 @@ def table(results: dict, recorded: list[float], header: str) -> list[str]:
     lines = [
         f"{header}; recorded actions: median cost {np.median(recorded):.5f}",
         "",
-        "| planner | median cost [95% CI] | median cost / reference's | rows per plan | share of reference rows | reaches reference |",
-        "|---|---|---|---|---|---|",
+        "| planner | median cost [95% CI] | median cost / reference's | rows per plan | predictor GFLOP per plan | share of reference rows | reaches reference |",
+        "|---|---|---|---|---|---|---|",
     ]
     for label, r in results.items():
         costs = np.asarray(r["costs"])
@@ -133,8 +150,44 @@ def table(results: dict, recorded: list[float], header: str) -> list[str]:
             ratio = f"{np.median(costs / ref):.3f}"
             share = f"{r['rows_per_plan'] / results[ref_label]['rows_per_plan']:.3f}"
             reaches = "yes" if np.median(costs) <= np.median(ref) else "no"
-        lines.append(f"| {label} | {np.median(costs):.5f} [{lo:.5f}, {hi:.5f}] | {ratio} | {r['rows_per_plan']:.0f} | {share} | {reaches} |")
+        gflop = r["rows_per_plan"] * flops_per_row / 1e9
+        lines.append(f"| {label} | {np.median(costs):.5f} [{lo:.5f}, {hi:.5f}] | {ratio} | {r['rows_per_plan']:.0f} | {gflop:.1f} | {share} | {reaches} |")
     return lines
+
+
+def plot(results: dict, flops_per_row: float, header: str, out: str) -> None:
+    """Median cost (95 % bootstrap interval) against predictor GFLOP per plan, one colour per planner."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colours = {"cem": "tab:blue", "icem": "tab:orange", "mppi": "tab:green", "gd": "tab:red"}
+    seen = set()
+    for label, r in results.items():
+        costs = np.asarray(r["costs"])
+        lo, hi = bootstrap_median_ci(costs, rng)
+        x, y = r["rows_per_plan"] * flops_per_row / 1e9, float(np.median(costs))
+        seeded = bool((r.get("options") or {}).get("seed_samples"))
+        ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="s" if seeded else "o", color=colours.get(r["planner"], "k"),
+                    capsize=2, label=None if r["planner"] in seen else r["planner"])
+        seen.add(r["planner"])
+        ax.annotate(label, (x, y), fontsize=5, xytext=(3, 2), textcoords="offset points")
+    ref = results.get(CONFIGS[0][0])
+    if ref is not None:
+        ref_x = ref["rows_per_plan"] * flops_per_row / 1e9
+        ax.axhline(float(np.median(ref["costs"])), color="grey", lw=0.8, ls="--", label="reference's median cost")
+        ax.axvline(ref_x / 10, color="grey", lw=0.8, ls=":", label="a tenth of the reference's FLOPs")
+    ax.set_xscale("log")
+    ax.set_xlabel("predictor GFLOP per plan")
+    ax.set_ylabel("median eq. 4 cost of the plan in the model")
+    ax.set_title(header, fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=150)
+    plt.close(fig)
 
 
 def main() -> int:
@@ -149,6 +202,7 @@ def main() -> int:
     p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
     p.add_argument("--precision", default="auto")
     p.add_argument("--json", default="", help="results file; configurations already in it are not rerun (resumable)")
+    p.add_argument("--plot", default="", help="PNG of median cost against predictor FLOPs per plan")
     args = p.parse_args()
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
     model.set_inference_dtype(args.precision)
@@ -165,6 +219,7 @@ def main() -> int:
         if old.get("key") == key:
             results = old["results"]
     recorded = recorded_costs(model, problems, args.steps, args.weight, args.novelty_scale)
+    flops_per_row = predictor_flops_per_row(model, problems[0])
     header = f"{len(problems)} problems (K = {args.steps}, starts {starts}), w = {args.weight:g} ({args.novelty_scale})"
     for config in [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]:
         if config[0] in results:
@@ -174,8 +229,11 @@ def main() -> int:
               f"{r['seconds']:.1f} s", flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps({"key": key, "problems": len(problems), "recorded_costs": recorded,
-                                                   "results": results, "table": table(results, recorded, header)}, indent=2))
-    print("\n".join(table(results, recorded, header)))
+                                                   "predictor_flops_per_row": flops_per_row, "results": results,
+                                                   "table": table(results, recorded, header, flops_per_row)}, indent=2))
+    print("\n".join(table(results, recorded, header, flops_per_row)))
+    if args.plot:
+        plot(results, flops_per_row, header, args.plot)
     return 0
 
 

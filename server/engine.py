@@ -73,7 +73,7 @@ from server.requests import (
 )
 from server.settings import EngineSettings
 from server.tickets import Job, PlanJob, Ticket, settle
-from wmvae.planning import PLANNERS
+from wmvae.planning import PLANNERS, widest_step
 from wmvae.planning.protocol import Planner
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
@@ -339,7 +339,7 @@ class Engine:
     def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
         checked, estimate = check_plan(name, self.models[name], self.estimators[name], self.plan_memory_budget, inp, self.settings)
         return PlanJob(
-            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=checked.samples,
+            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=widest_step(checked.samples, checked.planner_options),
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 

@@ -25,7 +25,7 @@ from server.metrics import Metrics
 from server.requests import EncodeInput, EncodeOutput, NoveltyInput, NoveltyOutput, PlanInput, RolloutInput, RolloutOutput, Timings
 from server.settings import EngineSettings, Limits
 from server.tickets import PlanJob, settle
-from wmvae.planning import PlanProblem, planner_spec
+from wmvae.planning import PlanProblem, planner_spec, widest_step
 from wmvae.planning.protocol import Planner
 from wmvae.world_model import WorldModel
 
@@ -74,7 +74,7 @@ def check_plan(
     """A plan request with its defaults filled in and checked (:mod:`server.validation`), and the
     memory it needs, which must fit ``budget``."""
     checked = validation.checked_plan(name, model, inp, settings)
-    samples, horizon = checked.samples, checked.horizon
+    samples, horizon = widest_step(checked.samples, checked.planner_options), checked.horizon
     estimate = estimator.plan(samples, horizon)
     estimator.check(estimate, budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps")
     return checked, estimate

@@ -28,7 +28,7 @@ from server.requests import (
     PlanInput,
 )
 from server.settings import EngineSettings, Limits
-from wmvae.planning import NOVELTY_SCALES, parse_options, planner_spec
+from wmvae.planning import NOVELTY_SCALES, parse_options, planner_spec, widest_step
 from wmvae.planning.problem import check_novelty_scale, novelty_unit
 from wmvae.planning.sampling import OptionError
 from wmvae.world_model import WorldModel
@@ -68,10 +68,14 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
         raise InvalidArgument("planner", str(exc)) from None
     try:
         options = parse_options(planner, inp.planner_options)
+        if hasattr(options, "check_samples"):
+            options.check_samples(samples)
     except OptionError as exc:
         raise InvalidArgument(f"planner_options.{exc.option}", f"planner_{exc}") from None
     except ValueError as exc:
         raise InvalidArgument("planner_options", f"planner_{exc}") from None
+    if widest_step(samples, options) > max_samples:
+        raise InvalidArgument("planner_options.seed_samples", f"must be at most {max_samples} (the samples limit), got {options.seed_samples}")
     start = check_start(model, inp.start, lim)
     goal = check_goal(model, inp.goal, lim)
     warm = None

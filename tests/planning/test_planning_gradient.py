@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from wmvae.planning import PlanProblem
-from wmvae.planning.gradient import GradientPlanner
+from wmvae.planning.gradient import GDOptions, GradientPlanner, annealed_lr
 
 from planning_toys import LinearToyModel, nearest_neighbour_novelty, upper_arc
 
@@ -59,16 +59,48 @@ def test_the_novelty_gradient_bends_the_route():
     assert midpoint_height(2.0) > midpoint_height(0.0) + 0.2
 
 
+def test_the_cosine_schedule_runs_from_lr_to_lr_final_and_settles_nearer_the_optimum():
+    options = GDOptions(lr=0.2, lr_final=0.05)
+    assert annealed_lr(options, 1, 40) == pytest.approx(0.2)
+    assert annealed_lr(options, 39, 40) == pytest.approx(0.01)  # the last step that is scored
+    assert annealed_lr(options, 40, 40) == pytest.approx(0.01)
+    assert annealed_lr(options, 10, 40) > annealed_lr(options, 20, 40) > annealed_lr(options, 30, 40)
+    assert annealed_lr(GDOptions(lr=0.2), 30, 40) == 0.2
+    planner = GradientPlanner(_slot_toy())
+    # A step size too large for the bowl: at a constant lr Adam circles the optimum.
+    constant, annealed = (planner.plan([_problem(iterations=60, options={"lr": 1.0, "lr_final": f})])[0] for f in (1.0, 0.01))
+    assert annealed.total_cost < constant.total_cost / 1.5
+
+
+def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best():
+    planner = GradientPlanner(_slot_toy())
+    state = planner.start(_problem(samples=4, options={"lr": 0.1, "seed_samples": 64}))
+    assert state.actions.shape[0] == 64 and not state.seeded
+    candidates = state.actions.clone()
+    costs = ((candidates - GOAL).pow(2).sum(dim=(1, 2))) / 6  # the slot toy's eq. 4 cost
+    planner.step([state])
+    assert state.seeded and state.iteration == 0 and state.actions.shape[0] == 4
+    torch.testing.assert_close(state.actions, candidates[torch.sort(costs, stable=True).indices[:4]])
+    assert state.best_cost == pytest.approx(float(costs.min()), rel=1e-5)
+    assert planner.stats.rows == 64 and planner.stats.backward_rows == 0
+    planner.step([state])
+    assert state.iteration == 1 and planner.stats.rows == 68 and planner.stats.backward_rows == 4
+    assert state.result().total_cost <= float(costs.min()) + 1e-9
+
+
 @pytest.mark.parametrize("chunk", [None, 4])
-def test_batched_and_chunked_plans_match_solo_plans(chunk):
-    problems = [_problem(seed=s, samples=n, iterations=20) for s, n in ((0, 4), (1, 6), (2, 3))]
+@pytest.mark.parametrize("seed_samples", [0, 16])
+def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples):
+    options = {"lr": 0.1, "seed_samples": seed_samples, "lr_final": 0.2 if seed_samples else 1.0}
+    problems = [_problem(seed=s, samples=n, iterations=20, options=options) for s, n in ((0, 4), (1, 6), (2, 3))]
     solo = [GradientPlanner(_slot_toy()).plan([p])[0] for p in problems]
     model = _slot_toy()
     batched = GradientPlanner(model, chunk=chunk).plan(problems)
     for a, b in zip(solo, batched):
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
     if chunk:
-        assert max(model.rollout_rows) <= 1  # chunk 4 / 4: one row per backward pass
+        # chunk 4 / 4: one row per backward pass; the seeds' forward-only passes take the whole chunk
+        assert max(model.rollout_rows) <= (4 if seed_samples else 1)
 
 
 def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
@@ -87,6 +119,12 @@ def test_misuse_and_bad_options_raise_value_errors():
         planner.start(_problem(planner="cem", options=None))
     with pytest.raises(ValueError, match=r"options.lr must be in \(0, 10\]"):
         _problem(options={"lr": 0.0})
+    with pytest.raises(ValueError, match=r"options.lr_final must be in \[0, 1\]"):
+        _problem(options={"lr_final": 1.5})
+    with pytest.raises(ValueError, match="options.seed_samples must be an integer"):
+        _problem(options={"seed_samples": 2.5})
+    with pytest.raises(ValueError, match="PlanProblem.options.seed_samples must be 0 or at least samples = 4"):
+        _problem(options={"seed_samples": 3})
     with pytest.raises(RuntimeError, match="no gradient step"):
         planner.start(_problem()).result()
 

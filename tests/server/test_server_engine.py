@@ -79,9 +79,10 @@ def test_cem_and_icem_plans_share_batches_and_match_their_solo_runs(world_model,
 
 
 def test_gradient_plans_run_beside_cem_plans_on_their_own_planner(world_model, gate):
-    requests = [_plan(0), _plan(1, planner="gd"), _plan(2, planner="gd")]
+    seeded = {"planner": "gd", "planner_options": {"seed_samples": 32, "lr_final": 0.1}}
+    requests = [_plan(0), _plan(1, planner="gd"), _plan(2, planner="gd"), _plan(3, **seeded)]
     solo, _, engine = _solo_then_batched(world_model, gate, requests, exact=False)
-    assert [p.iterations for p in solo] == [SMALL_PLAN["iterations"]] * 3
+    assert [p.iterations for p in solo] == [SMALL_PLAN["iterations"]] * 4
     assert type(engine.planners["test"][PLANNERS["gd"].planner_class]).__name__ == "GradientPlanner"
 
 
@@ -196,6 +197,8 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),
         ({"planner": "icem", "planner_options": {"population_decay": float("nan")}}, "planner_options.population_decay"),
         ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options
+        ({"planner": "gd", "planner_options": {"seed_samples": 8}}, "planner_options.seed_samples"),  # < samples = 16
+        ({"planner": "gd", "planner_options": {"seed_samples": 100_000}}, "planner_options.seed_samples"),  # > the samples limit
         ({"novelty_scale": "per_scene"}, "novelty_scale"),
         ({"novelty_weight": 0.5, "novelty_scale": "calibrated"}, "novelty_scale"),  # an untrained VAE has no training mean
     ],

@@ -138,6 +138,7 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"deadline_s": 1e9}, "deadline_s"),
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
+        ({"planner": "gd", "planner_options": {"seed_samples": 1.0}}, "planner_options.seed_samples"),  # < samples
         ({"novelty_scale": "per_scene"}, "novelty_scale"),
     ],
 )

@@ -269,6 +269,8 @@ def test_goals_equal_to_their_start_are_flagged(heldout, tmp_path):
         (["--goals", "episode", "--goal-data", "{data}", "--image-size", "56"], "image_size=56"),
         (["--goals", "episode", "--goal-data", "{missing}"], "does not exist"),
         (["--goal-data", "{data}"], "is only read with --goals episode"),
+        (["--planner", "gd", "--samples", "8", "--planner-option", "seed_samples=4"],
+         "--planner gd --planner-option: options.seed_samples must be 0 or at least samples = 8"),
     ],
 )
 def test_bad_goal_options_are_clear_errors(heldout, tmp_path, capsys, args, message):

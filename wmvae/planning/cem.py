@@ -82,6 +82,8 @@ class PlannerStats:
     """CEM iterations advanced, summed over problems."""
     rows: int = 0
     """Trajectories rolled out."""
+    backward_rows: int = 0
+    """Trajectories back-propagated through (gradient planners; a backward pass costs about two rollouts)."""
     model_time_s: float = 0.0
     """Seconds inside rollout + novelty."""
     step_time_s: float = 0.0
@@ -93,7 +95,7 @@ class PlannerStats:
         return self.model_time_s / self.step_time_s if self.step_time_s > 0 else float("nan")
 
     def reset(self) -> None:
-        self.steps = self.state_iterations = self.rows = 0
+        self.steps = self.state_iterations = self.rows = self.backward_rows = 0
         self.model_time_s = self.step_time_s = 0.0
 
 

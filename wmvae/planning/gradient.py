@@ -7,6 +7,12 @@ noise. Every iteration rolls all of them out with gradients, takes the eq. 4 cos
 own gradient, then clamps it to the action bounds (projected gradient descent). The plan is
 the lowest-cost sequence evaluated in any iteration, as for CEM.
 
+Two options spend the gradient steps better (:class:`GDOptions`): ``seed_samples`` draws that
+many candidates the same way and scores them once without gradients (a forward pass each,
+a third of a gradient step), so that the restarts begin at the lowest-cost of them rather
+than at random; ``lr_final`` anneals the step size along a cosine, so that the last steps
+settle into the minimum instead of circling it at the full step size.
+
 Batching. :meth:`GradientPlanner.step` stacks the sequences of every state into one rollout
 per chunk of rows; the rows are independent, so each chunk's cost is back-propagated on its
 own and a chunk's activations are freed before the next chunk runs.
@@ -27,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wmvae.planning.cem import PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
 from wmvae.planning.progress import PlanProgress, action_bounds, initial_mean
 from wmvae.planning.protocol import PlanningModel
@@ -44,13 +51,34 @@ class GDOptions:
     """Adam step size, in normalised action units."""
     beta1: float = 0.9
     beta2: float = 0.999
+    lr_final: float = 1.0
+    """Step size of the last evaluated step as a share of ``lr``, reached along a cosine; 1: constant."""
+    seed_samples: int = 0
+    """Candidates scored once (forward only) before the first step; the restarts start from the
+    ``samples`` lowest-cost of them. 0: the restarts are drawn directly."""
 
     def __post_init__(self) -> None:
         checks = (("lr", 0.0 < self.lr <= 10.0, "in (0, 10]"), ("beta1", 0.0 <= self.beta1 < 1.0, "in [0, 1)"),
-                  ("beta2", 0.0 <= self.beta2 < 1.0, "in [0, 1)"))
+                  ("beta2", 0.0 <= self.beta2 < 1.0, "in [0, 1)"), ("lr_final", 0.0 <= self.lr_final <= 1.0, "in [0, 1]"),
+                  ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"))
         for name, ok, wanted in checks:
             if not (math.isfinite(getattr(self, name)) and ok):
                 raise OptionError(name, f"must be {wanted}, got {getattr(self, name)!r}")
+
+    def check_samples(self, samples: int) -> None:
+        """The options' rule that involves the problem's ``samples`` (the restarts)."""
+        if 0 < self.seed_samples < samples:
+            raise OptionError("seed_samples", f"must be 0 or at least samples = {samples} (the restarts are picked from them), got {self.seed_samples}")
+
+
+def annealed_lr(options: GDOptions, step: int, iterations: int) -> float:
+    """Adam's step size at gradient step ``step`` (1-based) of ``iterations``: ``lr`` at the first
+    step, falling along a cosine to ``lr * lr_final`` at the last step whose result is evaluated
+    (step ``iterations - 1``; the update after the last evaluation is never scored)."""
+    if options.lr_final == 1.0:
+        return options.lr
+    progress = min(1.0, (step - 1) / max(1, iterations - 2))
+    return options.lr * (options.lr_final + (1.0 - options.lr_final) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 @dataclass(eq=False)
@@ -58,7 +86,9 @@ class GDState(PlanProgress):
     """One problem between gradient steps (create with :meth:`GradientPlanner.start`)."""
 
     actions: Tensor = field(kw_only=True)
-    """(R, T, A) the current sequences, normalised."""
+    """(R, T, A) the current sequences, normalised; before seeding, the (seed_samples, T, A) candidates."""
+    seeded: bool = True
+    """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
     last_costs: Tensor | None = None
     """(R,) eq. 4 cost of each sequence in the last iteration."""
     _planner: "GradientPlanner | None" = field(default=None, repr=False)
@@ -102,6 +132,8 @@ class GradientPlanner:
         self.model = model
         self.device = torch.device(device) if device is not None else torch.device(model.device)
         self.chunk = chunk
+        self.stats = PlannerStats()
+        """Rows rolled out (``rows``) and back-propagated (``backward_rows``) so far."""
 
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
         states = [self.start(p) for p in problems]
@@ -119,38 +151,63 @@ class GradientPlanner:
                 f"PlanProblem.planner 'gd' descends the VAE's novelty score only; this model scores novelty by {source!r} "
                 "(plan with cem, icem or mppi, or set novelty_weight 0)"
             )
+        seeds = problem.options.seed_samples
         dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
         low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
         mean = initial_mean(problem, a, dev)
         generator = torch.Generator(device="cpu").manual_seed(problem.seed)
-        noise = torch.randn(problem.samples, t, a, generator=generator).to(dev) * problem.init_std
-        noise[0] = 0.0  # restart 0 is the warm start itself
+        noise = torch.randn(seeds or problem.samples, t, a, generator=generator).to(dev) * problem.init_std
+        noise[0] = 0.0  # restart (or candidate) 0 is the warm start itself
         actions = torch.minimum(torch.maximum(mean + noise, norm_low), norm_high)
         divisor = problem.novelty_divisor(self.model)
+        moments = torch.zeros(problem.samples, t, a, device=dev)
         return GDState(
-            problem=problem, actions=actions, _planner=self, _m=torch.zeros_like(actions), _v=torch.zeros_like(actions),
+            problem=problem, actions=actions, seeded=seeds == 0, _planner=self, _m=moments, _v=moments.clone(),
             _low=norm_low, _high=norm_high, _scene_low=low, _scene_high=high, _novelty_divisor=divisor, _t_start=time.perf_counter(),
         )
 
     def step(self, states: Sequence[GDState]) -> None:
-        """One Adam step of every unfinished state; all their sequences share the rollouts."""
+        """One Adam step of every unfinished state; all their sequences share the rollouts.
+
+        A state still to be seeded (``seed_samples``) instead has its candidates scored, without
+        gradients, and its restarts picked; its first Adam step comes with the next call."""
         active = [s for s in states if not s.done]
         for s in active:
             if s._planner is not self:
                 raise ValueError("step() got a state that this planner did not start")
-        if not active:
-            return
-        rows = [(s, r) for s in active for r in range(s.problem.samples)]
-        chunk = max(1, (self.chunk or getattr(self.model, "inference_chunk", None) or len(rows)) // BACKWARD_CHUNK_SHARE)
-        costs: dict[int, list[Tensor]] = {id(s): [] for s in active}
-        grads: dict[int, list[Tensor]] = {id(s): [] for s in active}
-        for r0 in range(0, len(rows), chunk):
-            self._chunk(active, rows[r0 : r0 + chunk], costs, grads)
-        for s in active:
-            self._update(s, torch.cat(costs[id(s)]), torch.cat(grads[id(s)]))
+        t0 = time.perf_counter()
+        seeding = [s for s in active if not s.seeded]
+        descending = [s for s in active if s.seeded]
+        chunk = self.chunk or getattr(self.model, "inference_chunk", None)
+        for group, share, with_grad in ((seeding, 1, False), (descending, BACKWARD_CHUNK_SHARE, True)):
+            if not group:
+                continue
+            rows = [(s, r) for s in group for r in range(s.actions.shape[0])]
+            costs: dict[int, list[Tensor]] = {id(s): [] for s in group}
+            grads: dict[int, list[Tensor]] = {id(s): [] for s in group}
+            size = max(1, (chunk or len(rows)) // share)
+            for r0 in range(0, len(rows), size):
+                self._chunk(group, rows[r0 : r0 + size], costs, grads, with_grad)
+            self.stats.rows += len(rows)
+            self.stats.backward_rows += len(rows) if with_grad else 0
+            for s in group:
+                if with_grad:
+                    self._update(s, torch.cat(costs[id(s)]), torch.cat(grads[id(s)]))
+                else:
+                    self._pick_restarts(s, torch.cat(costs[id(s)]))
+        if active:
+            self.stats.steps += 1
+            self.stats.state_iterations += len(descending)
+            self.stats.step_time_s += time.perf_counter() - t0
 
-    def _chunk(self, active: list[GDState], rows: list[tuple[GDState, int]], costs: dict, grads: dict) -> None:
-        """Roll out ``rows`` with gradients, cost them (eq. 4) and collect d cost / d actions per state.
+    def _pick_restarts(self, s: GDState, costs: Tensor) -> None:
+        """Keep the ``samples`` lowest-cost candidates (ties: the earlier) as the restarts."""
+        order = torch.sort(costs[:, 0], stable=True).indices[: s.problem.samples]
+        s.actions = s.actions[order.to(s.actions.device)]
+        s.seeded = True
+
+    def _chunk(self, active: list[GDState], rows: list[tuple[GDState, int]], costs: dict, grads: dict, with_grad: bool = True) -> None:
+        """Roll out ``rows``, cost them (eq. 4) and, ``with_grad``, collect d cost / d actions per state.
 
         Rows of states with the same horizon go through the model in one call.
         """
@@ -165,7 +222,7 @@ class GradientPlanner:
         for states in groups.values():
             picked = [by_state[id(s)] for s in states]
             counts = [len(p) for p in picked]
-            x = torch.cat([s.actions[p] for s, p in zip(states, picked)]).detach().requires_grad_(True)  # (r, T, A)
+            x = torch.cat([s.actions[p] for s, p in zip(states, picked)]).detach().requires_grad_(with_grad)  # (r, T, A)
             z_hist = torch.cat([s.problem.z_start.to(self.device)[None].expand(n, *s.problem.z_start.shape)
                                 for s, n in zip(states, counts)])
             z_goal = torch.cat([s.problem.z_goal.to(self.device)[None].expand(n, *s.problem.z_goal.shape)
@@ -173,16 +230,19 @@ class GradientPlanner:
             w = torch.cat([torch.full((n,), s.problem.novelty_weight / s._novelty_divisor, device=self.device)
                            for s, n in zip(states, counts)])
             autocast = torch.autocast(self.device.type, dtype=dtype) if dtype != torch.float32 else nullcontext()
-            with torch.enable_grad(), autocast:
+            t_model = time.perf_counter()
+            with torch.set_grad_enabled(with_grad), autocast:
                 z = self.model.rollout(z_hist, x)  # (r, T, N, D)
                 goal = (z[:, -1].float() - z_goal).pow(2).mean(dim=(1, 2))
                 novelty = self.model.novelty(z).float() if bool((w > 0).any()) else None  # (r, T)
                 total = goal + (w * novelty.sum(dim=1) if novelty is not None else 0.0)
-                (grad,) = torch.autograd.grad(total.sum(), x)
+                grad = torch.autograd.grad(total.sum(), x)[0] if with_grad else None
+            self.stats.model_time_s += time.perf_counter() - t_model
             for s, part in zip(states, torch.arange(x.shape[0]).split(counts)):
                 i0, i1 = int(part[0]), int(part[-1]) + 1
                 costs[id(s)].append(torch.stack([total[i0:i1].detach(), goal[i0:i1].detach()], dim=1).double())
-                grads[id(s)].append(grad[i0:i1].detach())
+                if grad is not None:
+                    grads[id(s)].append(grad[i0:i1].detach())
                 nov = novelty[i0:i1].detach() if novelty is not None and s.problem.novelty_weight > 0 else None
                 self._track_best(s, total[i0:i1].detach().double(), goal[i0:i1].detach().double(), x[i0:i1].detach(),
                                  z[i0:i1].detach().float(), nov)
@@ -202,7 +262,8 @@ class GradientPlanner:
         s._v = o.beta2 * s._v + (1 - o.beta2) * grad.square()
         m_hat = s._m / (1 - o.beta1**s.iteration)
         v_hat = s._v / (1 - o.beta2**s.iteration)
-        step = torch.nan_to_num(o.lr * m_hat / (v_hat.sqrt() + 1e-8))  # a diverged sequence stays where it is
+        lr = annealed_lr(o, s.iteration, s.problem.iterations)
+        step = torch.nan_to_num(lr * m_hat / (v_hat.sqrt() + 1e-8))  # a diverged sequence stays where it is
         s.actions = torch.minimum(torch.maximum(s.actions - step, s._low), s._high)
         s.last_costs = costs[:, 0]
         best_now = float(costs[:, 0].min())

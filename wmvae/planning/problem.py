@@ -155,6 +155,8 @@ class PlanProblem:
 
         try:
             self.options = parse_options(self.planner, self.options)
+            if hasattr(self.options, "check_samples"):
+                self.options.check_samples(self.samples)
         except ValueError as exc:
             raise ValueError(f"PlanProblem.{exc}") from None
 

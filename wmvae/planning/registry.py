@@ -54,6 +54,12 @@ def planner_spec(name: str) -> PlannerSpec:
         raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {name!r}") from None
 
 
+def widest_step(samples: int, options: Any) -> int:
+    """The most trajectories one step of a plan rolls out: its ``samples``, or the candidates of a
+    ``gd`` plan's seeding step (``seed_samples``) when there are more (what admission counts)."""
+    return max(int(samples), int(getattr(options, "seed_samples", 0) or 0))
+
+
 def option_fields(name: str) -> dict[str, Any]:
     """Planner ``name``'s options and their defaults."""
     return {f.name: f.default for f in dataclasses.fields(planner_spec(name).options)}
