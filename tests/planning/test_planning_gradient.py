@@ -86,6 +86,11 @@ def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best
     planner.step([state])
     assert state.iteration == 1 and planner.stats.rows == 68 and planner.stats.backward_rows == 4
     assert state.result().total_cost <= float(costs.min()) + 1e-9
+    cancelled = planner.start(_problem(samples=4, options={"seed_samples": 64}))
+    planner.step([cancelled])
+    cancelled.cancel()  # after the seeding step alone: the best candidate is the plan
+    plan = cancelled.result()
+    assert plan.iterations == 0 and plan.stop_reason == "cancelled" and plan.total_cost == pytest.approx(float(costs.min()), rel=1e-5)
 
 
 @pytest.mark.parametrize("chunk", [None, 4])

@@ -204,6 +204,7 @@ class GradientPlanner:
         """Keep the ``samples`` lowest-cost candidates (ties: the earlier) as the restarts."""
         order = torch.sort(costs[:, 0], stable=True).indices[: s.problem.samples]
         s.actions = s.actions[order.to(s.actions.device)]
+        s.last_costs = costs[order, 0]
         s.seeded = True
 
     def _chunk(self, active: list[GDState], rows: list[tuple[GDState, int]], costs: dict, grads: dict, with_grad: bool = True) -> None:
