@@ -58,6 +58,8 @@ CONFIGS = [
     ("gd 128 seeds -> 8 x 30 cosine", "gd", 8, 1, 30, {"seed_samples": 128, "lr_final": 0.1}),
     ("gd 256 seeds -> 4 x 50 cosine", "gd", 4, 1, 50, {"seed_samples": 256, "lr_final": 0.1}),
     ("gd 64 seeds -> 4 x 20 cosine", "gd", 4, 1, 20, {"seed_samples": 64, "lr_final": 0.1}),
+    ("gd 512 seeds -> 4 x 30 cosine", "gd", 4, 1, 30, {"seed_samples": 512, "lr_final": 0.1}),
+    ("gd 256 seeds -> 8 x 25 cosine", "gd", 8, 1, 25, {"seed_samples": 256, "lr_final": 0.1}),
 ]
 # Labels hold no comma: --configs is a comma-separated list of them.
 
