@@ -67,9 +67,7 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
     except ValueError as exc:
         raise InvalidArgument("planner", str(exc)) from None
     try:
-        options = parse_options(planner, inp.planner_options)
-        if hasattr(options, "check_samples"):
-            options.check_samples(samples)
+        options = parse_options(planner, inp.planner_options, samples)
     except OptionError as exc:
         raise InvalidArgument(f"planner_options.{exc.option}", f"planner_{exc}") from None
     except ValueError as exc:

@@ -187,9 +187,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     if args.video and importlib.util.find_spec("cv2") is None:
         raise ValueError('--video needs opencv-python-headless: pip install -e ".[video]"')
     try:
-        options = parse_options(args.planner, dict(args.planner_option))
-        if hasattr(options, "check_samples"):
-            options.check_samples(args.samples)
+        parse_options(args.planner, dict(args.planner_option), args.samples)
     except ValueError as exc:
         raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
     settings = settings_from_args(

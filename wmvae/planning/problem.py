@@ -154,9 +154,7 @@ class PlanProblem:
         from wmvae.planning.registry import parse_options  # the registry imports the planners, which import this
 
         try:
-            self.options = parse_options(self.planner, self.options)
-            if hasattr(self.options, "check_samples"):
-                self.options.check_samples(self.samples)
+            self.options = parse_options(self.planner, self.options, self.samples)
         except ValueError as exc:
             raise ValueError(f"PlanProblem.{exc}") from None
 

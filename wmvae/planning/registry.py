@@ -65,12 +65,20 @@ def option_fields(name: str) -> dict[str, Any]:
     return {f.name: f.default for f in dataclasses.fields(planner_spec(name).options)}
 
 
-def parse_options(name: str, options: Mapping[str, Any] | Any | None) -> Any:
-    """Planner ``name``'s options from a map of numbers (None: the defaults), checked field by field.
+def parse_options(name: str, options: Mapping[str, Any] | Any | None, samples: int | None = None) -> Any:
+    """Planner ``name``'s options from a map of numbers (None: the defaults), checked field by field,
+    and, given the plan's ``samples``, against them too (an options type's ``check_samples``).
 
     Unknown names, non-numbers, fractional values of integer options and values out of range
     raise ValueError naming the option.
     """
+    parsed = _parse_options(name, options)
+    if samples is not None and hasattr(parsed, "check_samples"):
+        parsed.check_samples(samples)
+    return parsed
+
+
+def _parse_options(name: str, options: Mapping[str, Any] | Any | None) -> Any:
     spec = planner_spec(name)
     if options is None:
         return spec.options()
