@@ -43,7 +43,8 @@ class EncodedState:
 
 @dataclass(frozen=True)
 class Matrix:
-    """A (T, A) action matrix as it goes on the wire: nested lists in JSON, a ``Tensor`` over gRPC."""
+    """A (T, A) action matrix, or an (E, T, A) stack of them, as it goes on the wire: nested lists
+    in JSON, a ``Tensor`` over gRPC."""
 
     array: np.ndarray
 
@@ -81,7 +82,17 @@ def check_actions(actions: Any, name: str = "actions") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-_NOT_SCALAR = ("model", "warm_start", "planner_options")
+def check_elites(elites: Any, name: str = "warm_elites") -> np.ndarray:
+    """(E, T, A) finite float32 trajectories in scene units, or ValueError."""
+    arr = np.asarray(elites, dtype=np.float32)
+    if arr.ndim != 3 or 0 in arr.shape:
+        raise ValueError(f"{name} must be (E, T, A) with E, T >= 1, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return np.ascontiguousarray(arr)
+
+
+_NOT_SCALAR = ("model", "warm_start", "warm_elites", "planner_options")
 """The PlanSettings fields each wire writes in its own form."""
 
 
@@ -102,6 +113,8 @@ class PlanSettings:
     seed: int | None = None
     warm_start: np.ndarray | None = None
     """(T', 4) scene units, checked by :func:`check_actions`."""
+    warm_elites: np.ndarray | None = None
+    """(E, T', A) scene units, checked by :func:`check_elites`."""
     planner: str | None = None
     """'cem', 'icem', 'mppi' or 'gd' (None: the server's default, cem)."""
     planner_options: Mapping[str, float] | None = None
@@ -158,11 +171,15 @@ class PlannerClient(abc.ABC):
         planner_options: Mapping[str, float] | None = None,
         novelty_scale: str | None = None,
         timeout_s: float | None = None,
+        warm_elites: np.ndarray | None = None,
     ) -> PlanResult:
         """Plan from ``observation`` to ``goal`` with the eq. 4 cost (weight ``novelty_weight``).
 
         ``warm_start`` (T', 4) scene units seeds the sampling mean (e.g. the previous plan's
-        unexecuted remainder); the server pads or truncates it to the horizon. ``planner``
+        unexecuted remainder); the server pads or truncates it to the horizon. ``warm_elites``
+        (E, T', A) scene units join the first iteration's candidates (at most samples - 1): send
+        back the previous answer's ``elites`` past the executed actions for iCEM's elite memory
+        across MPC steps (:func:`wmvae.planning.mpc.shifted_elites`). ``planner``
         ('cem', 'icem', 'mppi', 'gd') and its ``planner_options`` are checked by the server.
         ``novelty_scale`` says how ``novelty_weight`` is read: 'raw' (the paper's eq. 4),
         'train_mean' or 'calibrated' (one w for every scene; see ``wmvae.planning.NOVELTY_SCALES``).
@@ -170,16 +187,19 @@ class PlannerClient(abc.ABC):
         """
         if warm_start is not None:
             warm_start = check_actions(warm_start, "warm_start")
+        if warm_elites is not None:
+            warm_elites = check_elites(warm_elites, "warm_elites")
         options = None
         if planner_options:
             options = {str(k): float(v) for k, v in planner_options.items()}
         settings = PlanSettings(
             model=model, novelty_weight=novelty_weight, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
-            seed=seed, warm_start=warm_start, planner=planner or None, planner_options=options, novelty_scale=novelty_scale or None,
+            seed=seed, warm_start=warm_start, warm_elites=warm_elites, planner=planner or None, planner_options=options, novelty_scale=novelty_scale or None,
         )
         fields: Fields = {
             "model": settings.model or None, "start": encode_state(observation, "observation"), "goal": encode_state(goal, "goal"),
             **settings.scalar_options(), "warm_start": None if warm_start is None else Matrix(warm_start),
+            "warm_elites": None if warm_elites is None else Matrix(warm_elites),
             "planner_options": settings.planner_options,
         }
         return plan_result(*self._send("plan", fields, timeout_s))
@@ -322,11 +342,14 @@ def _need(data: Fields, key: str, op: str) -> Any:
     return data[key]
 
 
-_PLAN_FIELDS = {"model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "timings"}
+_PLAN_FIELDS = {
+    "model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "elites", "timings",
+}
 
 
 def plan_result(data: Fields, timings: Timings) -> PlanResult:
     actions = check_actions(as_array(_need(data, "actions", "plan"), "plan.actions"), "plan.actions")
+    elites = data.get("elites")
     return PlanResult(
         actions=actions,
         total_cost=float(_need(data, "total_cost", "plan")),
@@ -337,6 +360,7 @@ def plan_result(data: Fields, timings: Timings) -> PlanResult:
         model=str(data.get("model", "")),
         stop_reason=str(data.get("stop_reason", "")),
         novelty_cost=float(data.get("novelty_cost", 0.0)),
+        elites=None if elites is None or not np.size(elites) else check_elites(as_array(elites, "plan.elites"), "plan.elites"),
         extra={k: v for k, v in data.items() if k not in _PLAN_FIELDS},
     )
 

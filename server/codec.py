@@ -103,6 +103,20 @@ def check_count(field: str, count: int, limit: int) -> None:
         raise InvalidArgument(field, f"at most {limit} items per request, got {count}")
 
 
+def check_stack(values: np.ndarray, field: str, columns: int, max_rows: int, max_count: int) -> np.ndarray:
+    """An (E, T, columns) array of finite numbers with 1 <= E <= max_count and 1 <= T <= max_rows, as float32."""
+    values = np.asarray(values, dtype=np.float32)
+    if values.ndim != 3 or values.shape[2] != columns or not 1 <= values.shape[1] <= max_rows:
+        raise InvalidArgument(
+            field, f"must be (E, T, A) with 1 <= T <= {max_rows} and A = {columns}, got shape {list(values.shape)}"
+        )
+    if not 1 <= values.shape[0] <= max_count:
+        raise InvalidArgument(field, f"must hold 1 to {max_count} trajectories (samples - 1), got {values.shape[0]}")
+    if not np.isfinite(values).all():
+        raise InvalidArgument(field, "contains NaN or infinite values")
+    return values
+
+
 def check_matrix(values: np.ndarray, field: str, columns: int, max_rows: int) -> np.ndarray:
     """A (T, columns) array of finite numbers with 1 <= T <= max_rows, as float32."""
     values = np.asarray(values, dtype=np.float32)

@@ -87,7 +87,8 @@ def _scalar(req: Any, name: str) -> Any:
 def plan_input(req: pb.PlanRequest, received_at: float) -> PlanInput:
     return PlanInput(
         model=req.model, start=_observation(req, "start"), goal=_observation(req, "goal"),
-        warm_start=_matrix(req, "warm_start", required=False), planner_options=dict(req.planner_options) or None,
+        warm_start=_matrix(req, "warm_start", required=False), warm_elites=_matrix(req, "warm_elites", required=False),
+        planner_options=dict(req.planner_options) or None,
         received_at=received_at, **{name: _scalar(req, name) for name in PLAN_SCALAR_FIELDS},
     )
 
@@ -154,6 +155,7 @@ def plan_response(out: PlanOutput, received_at: float) -> pb.PlanResponse:
         model=out.model, actions=_tensor(p.actions), total_cost=p.total_cost, goal_cost=p.goal_cost,
         novelty_cost=p.novelty_cost, novelty=p.novelty.tolist(), iterations=p.iterations,
         stop_reason=p.stop_reason, seed=p.seed, timings=_timings(out.timings, received_at),
+        elites=None if p.elites is None else _tensor(p.elites),
     )
 
 

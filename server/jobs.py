@@ -60,10 +60,13 @@ def plan_problem(model: WorldModel, inp: PlanInput, z_start: torch.Tensor, z_goa
     warm = None
     if inp.warm_start is not None:
         warm = model.normalize_actions(torch.from_numpy(inp.warm_start).to(model.device))
+    elites = None
+    if inp.warm_elites is not None:
+        elites = model.normalize_actions(torch.from_numpy(inp.warm_elites).to(model.device))
     return PlanProblem(
         z_start=history(model, z_start), z_goal=z_goal, horizon=inp.horizon, samples=inp.samples,
         topk=inp.topk, iterations=inp.iterations, novelty_weight=inp.novelty_weight, seed=inp.seed,
-        warm_start=warm, planner=inp.planner, options=inp.planner_options, novelty_scale=inp.novelty_scale or "raw",
+        warm_start=warm, warm_elites=elites, planner=inp.planner, options=inp.planner_options, novelty_scale=inp.novelty_scale or "raw",
     )
 
 

@@ -47,6 +47,9 @@ class PlanInput:
     seed: int | None = None
     warm_start: np.ndarray | None = None
     """(T', A) initial mean in scene units."""
+    warm_elites: np.ndarray | None = None
+    """(E, T', A) scene units: trajectories that join the first iteration's candidates (iCEM's
+    elite memory across MPC steps: the previous answer's ``elites``, shifted)."""
     planner: str | None = None
     """A name of :data:`wmvae.planning.PLANNERS` (None: 'cem')."""
     planner_options: Mapping[str, Any] | None = None
@@ -59,7 +62,7 @@ class PlanInput:
 
 
 PLAN_SCALAR_FIELDS: tuple[str, ...] = tuple(
-    f.name for f in dataclasses.fields(PlanInput) if f.name not in ("model", "start", "goal", "warm_start", "planner_options", "received_at")
+    f.name for f in dataclasses.fields(PlanInput) if f.name not in ("model", "start", "goal", "warm_start", "warm_elites", "planner_options", "received_at")
 )
 """The plan options that are one number or name: each transport copies them by these names (the
 JSON schema's fields and the proto's are named alike; a test holds them to it), so a new option

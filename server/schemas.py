@@ -77,6 +77,10 @@ class PlanRequest(_Strict):
     novelty_weight: float | None = Field(None, description=f"w of eq. 4, finite and >= 0 (default {req.DEFAULT_NOVELTY_WEIGHT:g})")
     seed: int | None = Field(None, description=f"seed of the sampler (default {req.DEFAULT_SEED})")
     warm_start: list[list[float]] | None = Field(None, description="(T', A) initial mean in scene units")
+    warm_elites: list[list[list[float]]] | None = Field(
+        None, description="(E, T', A) trajectories in scene units that join the first iteration's candidates, at most "
+        "samples - 1: iCEM's elite memory across MPC steps (the previous answer's elites past the executed actions)",
+    )
     planner: str | None = Field(None, description=f"planner: {req.PLANNER_CHOICES} (default {req.DEFAULT_PLANNER})")
     planner_options: dict[str, float] | None = Field(
         None, description=f"the planner's own settings by name (default: its defaults): {req.PLANNER_OPTIONS_DOC}"
@@ -97,7 +101,7 @@ class PlanRequest(_Strict):
         )
         return req.PlanInput(
             model=self.model, start=start, goal=goal, warm_start=_matrix(self.warm_start, "warm_start"),
-            planner_options=self.planner_options, received_at=received_at,
+            warm_elites=_stack(self.warm_elites, "warm_elites"), planner_options=self.planner_options, received_at=received_at,
             **{name: getattr(self, name) for name in req.PLAN_SCALAR_FIELDS},
         )
 
@@ -114,6 +118,10 @@ class PlanResponse(BaseModel):
     iterations: int = Field(description="CEM iterations run")
     stop_reason: str
     seed: int
+    elites: list[list[list[float]]] | None = Field(
+        None, description="(K', T, A) scene units, lowest cost first: the elites the planner keeps (icem), to send back "
+        "shifted as the next plan's warm_elites; absent for planners that keep none",
+    )
     timings: Timings
 
     @classmethod
@@ -122,7 +130,8 @@ class PlanResponse(BaseModel):
         return cls(
             model=out.model, actions=p.actions.tolist(), total_cost=p.total_cost, goal_cost=p.goal_cost,
             novelty_cost=p.novelty_cost, novelty=p.novelty.tolist(), iterations=p.iterations,
-            stop_reason=p.stop_reason, seed=p.seed, timings=Timings.of(out.timings, received_at),
+            stop_reason=p.stop_reason, seed=p.seed, elites=None if p.elites is None else p.elites.tolist(),
+            timings=Timings.of(out.timings, received_at),
         )
 
 
@@ -291,6 +300,16 @@ class ErrorResponse(BaseModel):
 
 class Status(BaseModel):
     status: str
+
+
+def _stack(matrices: list[list[list[float]]] | None, field: str) -> np.ndarray | None:
+    """Nested lists (E, T, A) -> a float32 array (the engine checks E, T, A and finiteness)."""
+    if matrices is None:
+        return None
+    arrays = [_matrix(m, f"{field}[{i}]") for i, m in enumerate(matrices)]
+    if len({a.shape for a in arrays}) > 1:
+        raise InvalidArgument(field, "must be an (E, T, A) stack: every matrix of the same shape")
+    return np.stack(arrays) if arrays else np.zeros((0, 0, 0), dtype=np.float32)
 
 
 def _matrix(rows: list[list[float]] | None, field: str) -> np.ndarray | None:

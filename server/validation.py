@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from server.codec import Observation, check_matrix, decode_image
+from server.codec import Observation, check_matrix, check_stack, decode_image
 from server.errors import InvalidArgument
 from server.requests import (
     DEFAULT_HORIZON,
@@ -79,9 +79,14 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
     warm = None
     if inp.warm_start is not None:
         warm = check_matrix(inp.warm_start, "warm_start", model.step_action_dim, lim.max_horizon)
+    elites = None
+    if inp.warm_elites is not None:
+        if samples < 2:
+            raise InvalidArgument("warm_elites", "needs samples >= 2 (sample 0 is the mean)")
+        elites = check_stack(inp.warm_elites, "warm_elites", model.step_action_dim, lim.max_horizon, samples - 1)
     return PlanInput(
         model=name, start=start, goal=goal, horizon=horizon, samples=samples, topk=topk, iterations=iterations,
-        novelty_weight=float(w), seed=seed, warm_start=warm, planner=planner, planner_options=options,
+        novelty_weight=float(w), seed=seed, warm_start=warm, warm_elites=elites, planner=planner, planner_options=options,
         novelty_scale=novelty_scale, deadline_s=inp.deadline_s, received_at=inp.received_at,
     )
 

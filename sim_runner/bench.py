@@ -135,6 +135,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_settings_arguments(parser, d)
     parser.add_argument(
+        "--no-elite-memory", dest="elite_memory", action="store_false",
+        help="do not send a plan's kept elites (icem's) back with the next plan: iCEM without its elite memory across MPC steps",
+    )
+    parser.add_argument(
         "--novelty-scale", choices=NOVELTY_SCALES, default=d.novelty_scale,
         help="how the server reads each w: raw (eq. 4, the paper's; default), train_mean (in units of the model's mean "
         "training novelty) or calibrated (w x the start's goal cost per step of typical novelty: one w for every scene)",
@@ -192,7 +196,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         raise ValueError(f"--planner {args.planner} --planner-option: {exc}") from None
     settings = settings_from_args(
         args, planner=args.planner, shrink_horizon=args.shrink_horizon, novelty_scale=args.novelty_scale,
-        planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
+        elite_memory=args.elite_memory, planner_options=tuple(sorted((k, float(v)) for k, v in args.planner_option)),
     )
     params = dict(args.scene_param)
     if args.image_size:

@@ -40,7 +40,7 @@ from client.results import PlanResult
 from sim_runner.episode_files import save_episode_data, save_figures, write_json
 from sim_runner.episode_spec import EpisodeSpec, start_goal_seeds
 from wmvae.data import ACTION_DIM
-from wmvae.planning.mpc import Turn
+from wmvae.planning.mpc import Turn, elites_for
 
 if TYPE_CHECKING:
     from sim_runner.baselines import BaselineSpec
@@ -269,7 +269,7 @@ def run_episode(
             turn = schedule.turn()
             plan = _plan_turn(planner, spec, turn, trace, timings)
             _execute(scene, plan, turn.execute, trace, timings)
-            schedule.advance(plan.actions, turn.execute)
+            schedule.advance(plan.actions, turn.execute, plan.elites if spec.settings.elite_memory else None)
         timings.wall_s = time.perf_counter() - t_start
         timings.other_s = max(0.0, timings.wall_s - timings.setup_s - timings.sim_s - timings.plan_round_trip_s - timings.retry_wait_s)
         result = _result(spec, start, trace, timings, encoder_label)
@@ -334,13 +334,14 @@ class _Trace:
 
 def _plan_turn(planner: PlannerClient, spec: EpisodeSpec, turn: Turn, trace: _Trace, timings: EpisodeTimings) -> PlanResult:
     """Plan from the latest observation; the warm start is the previous plan's unexecuted
-    remainder (scene units), which the server pads with its prior mean up to the horizon."""
+    remainder (scene units), which the server pads with its prior mean up to the horizon; the
+    warm elites, the previous plan's kept elites shifted alike (iCEM's memory across steps)."""
     s = spec.settings
     plan_seed = (spec.seeds[2] + len(trace.plans)) % (2**31)
     plan = planner.plan(
         trace.frames[-1], trace.goal_image, model=spec.model or spec.scene, novelty_weight=spec.novelty_weight,
         horizon=turn.horizon, samples=s.samples, topk=s.topk, iterations=s.iterations, seed=plan_seed,
-        warm_start=turn.warm_start, planner=s.planner, planner_options=dict(s.planner_options) or None,
+        warm_start=turn.warm_start, warm_elites=elites_for(turn.warm_elites, s.samples), planner=s.planner, planner_options=dict(s.planner_options) or None,
         novelty_scale=None if s.novelty_scale == "raw" else s.novelty_scale,
     )
     timings.plan_round_trip_s += plan.timings.round_trip_s

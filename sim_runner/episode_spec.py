@@ -47,6 +47,19 @@ class PlannerSettings:
     fixed horizon (DINO-WM) the last plans aim at a goal they have no actions left to reach."""
     novelty_scale: str = "raw"
     """How the server reads w: 'raw' (eq. 4), 'train_mean' or 'calibrated' (wmvae.planning.NOVELTY_SCALES)."""
+    elite_memory: bool = True
+    """Send each plan's kept elites (iCEM's), shifted past the executed actions, back as the next
+    plan's ``warm_elites``: iCEM's elite memory across MPC steps. Planners that keep no elites
+    are unaffected."""
+
+    @property
+    def keeps_elites(self) -> bool:
+        """Whether a plan of these settings keeps elites for the next one (iCEM with keep_elites > 0)."""
+        from wmvae.planning import parse_options  # torch: only the keys of planner settings need it
+
+        options = parse_options(self.planner, dict(self.planner_options), self.samples)
+        kept = getattr(options, "kept_elites", None)  # the CEM family's rule; gd keeps none
+        return kept is not None and kept(self.topk) > 0
 
     @property
     def key_payload(self) -> dict[str, Any]:
@@ -61,6 +74,8 @@ class PlannerSettings:
             del out["shrink_horizon"]
         if self.novelty_scale == "raw":
             del out["novelty_scale"]
+        if not (self.elite_memory and self.keeps_elites):  # as before the memory existed
+            del out["elite_memory"]
         return out
 
     def schedule(self) -> RecedingHorizon:
@@ -72,7 +87,9 @@ class PlannerSettings:
         options = "".join(f", {k} {v:g}" for k, v in self.planner_options)
         horizon = f"horizon {self.horizon}" + (" (shrinking to the budget left)" if self.shrink_horizon else "")
         scale = "" if self.novelty_scale == "raw" else f", w {self.novelty_scale}"
-        return f"{self.planner.upper()}: {horizon}, {self.samples} samples, top-{self.topk}, {self.iterations} iterations{options}{scale}"
+        memory = ", elites kept across MPC steps" if self.elite_memory and self.keeps_elites else ""
+        return (f"{self.planner.upper()}: {horizon}, {self.samples} samples, top-{self.topk}, {self.iterations} iterations"
+                f"{options}{scale}{memory}")
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "topk", "iterations", "actions_per_plan", "budget"):

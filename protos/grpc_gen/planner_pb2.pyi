@@ -29,7 +29,7 @@ class Timings(_message.Message):
     def __init__(self, queue_s: _Optional[float] = ..., encode_s: _Optional[float] = ..., compute_s: _Optional[float] = ..., total_s: _Optional[float] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("model", "start_image", "start_latent", "goal_image", "goal_latent", "horizon", "samples", "topk", "iterations", "novelty_weight", "seed", "warm_start", "deadline_s", "planner", "planner_options", "novelty_scale")
+    __slots__ = ("model", "start_image", "start_latent", "goal_image", "goal_latent", "horizon", "samples", "topk", "iterations", "novelty_weight", "seed", "warm_start", "deadline_s", "planner", "planner_options", "novelty_scale", "warm_elites")
     class PlannerOptionsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -53,6 +53,7 @@ class PlanRequest(_message.Message):
     PLANNER_FIELD_NUMBER: _ClassVar[int]
     PLANNER_OPTIONS_FIELD_NUMBER: _ClassVar[int]
     NOVELTY_SCALE_FIELD_NUMBER: _ClassVar[int]
+    WARM_ELITES_FIELD_NUMBER: _ClassVar[int]
     model: str
     start_image: bytes
     start_latent: Tensor
@@ -69,10 +70,11 @@ class PlanRequest(_message.Message):
     planner: str
     planner_options: _containers.ScalarMap[str, float]
     novelty_scale: str
-    def __init__(self, model: _Optional[str] = ..., start_image: _Optional[bytes] = ..., start_latent: _Optional[_Union[Tensor, _Mapping]] = ..., goal_image: _Optional[bytes] = ..., goal_latent: _Optional[_Union[Tensor, _Mapping]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., topk: _Optional[int] = ..., iterations: _Optional[int] = ..., novelty_weight: _Optional[float] = ..., seed: _Optional[int] = ..., warm_start: _Optional[_Union[Tensor, _Mapping]] = ..., deadline_s: _Optional[float] = ..., planner: _Optional[str] = ..., planner_options: _Optional[_Mapping[str, float]] = ..., novelty_scale: _Optional[str] = ...) -> None: ...
+    warm_elites: Tensor
+    def __init__(self, model: _Optional[str] = ..., start_image: _Optional[bytes] = ..., start_latent: _Optional[_Union[Tensor, _Mapping]] = ..., goal_image: _Optional[bytes] = ..., goal_latent: _Optional[_Union[Tensor, _Mapping]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., topk: _Optional[int] = ..., iterations: _Optional[int] = ..., novelty_weight: _Optional[float] = ..., seed: _Optional[int] = ..., warm_start: _Optional[_Union[Tensor, _Mapping]] = ..., deadline_s: _Optional[float] = ..., planner: _Optional[str] = ..., planner_options: _Optional[_Mapping[str, float]] = ..., novelty_scale: _Optional[str] = ..., warm_elites: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "seed", "timings")
+    __slots__ = ("model", "actions", "total_cost", "goal_cost", "novelty_cost", "novelty", "iterations", "stop_reason", "seed", "timings", "elites")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_COST_FIELD_NUMBER: _ClassVar[int]
@@ -83,6 +85,7 @@ class PlanResponse(_message.Message):
     STOP_REASON_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    ELITES_FIELD_NUMBER: _ClassVar[int]
     model: str
     actions: Tensor
     total_cost: float
@@ -93,7 +96,8 @@ class PlanResponse(_message.Message):
     stop_reason: str
     seed: int
     timings: Timings
-    def __init__(self, model: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., total_cost: _Optional[float] = ..., goal_cost: _Optional[float] = ..., novelty_cost: _Optional[float] = ..., novelty: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., stop_reason: _Optional[str] = ..., seed: _Optional[int] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+    elites: Tensor
+    def __init__(self, model: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., total_cost: _Optional[float] = ..., goal_cost: _Optional[float] = ..., novelty_cost: _Optional[float] = ..., novelty: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., stop_reason: _Optional[str] = ..., seed: _Optional[int] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., elites: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class RolloutRequest(_message.Message):
     __slots__ = ("model", "start_image", "start_latent", "actions", "return_latents", "return_frames", "deadline_s")

@@ -129,6 +129,7 @@ def make_http_app(script: Script):
             "iterations": int(body.get("iterations", 30)),
             "stop_reason": "iterations",
             "seed": int(body.get("seed", 0)),
+            "elites": body.get("warm_elites"),  # echoed: the client's reading of them is what is tested
             "timings": TIMINGS,
             "start_shape": start,
         }
@@ -238,6 +239,7 @@ def make_grpc_server(script: Script):
                 model=request.model or "granular", actions=tensor(fake_plan_actions(horizon, warm)), total_cost=1.5, goal_cost=1.0,
                 novelty_cost=0.5, novelty=[0.1] * horizon, iterations=request.iterations if request.HasField("iterations") else 30,
                 stop_reason="iterations", seed=request.seed, timings=timings,
+                elites=request.warm_elites if request.HasField("warm_elites") else None,  # echoed
             )
 
         def Rollout(self, request, context):

@@ -52,6 +52,7 @@ def test_plan_with_images_and_warm_start(fake):
     assert isinstance(plan, PlanResult)
     assert plan.actions.shape == (3, 4) and plan.actions.dtype == np.float32
     np.testing.assert_allclose(plan.actions[:2], warm)
+    assert plan.elites is None
     assert plan.total_cost == pytest.approx(1.5) and plan.goal_cost == pytest.approx(1.0)
     assert plan.novelty.shape == (3,) and plan.iterations == 2
     assert plan.timings.server_total_s == pytest.approx(0.01)
@@ -65,6 +66,19 @@ def test_plan_with_images_and_warm_start(fake):
     else:
         assert req.novelty_weight == 0.25 and req.samples == 16 and req.start_image[:4] == b"\x89PNG"
         assert req.planner == "icem" and dict(req.planner_options) == {"noise_beta": 1.5} and req.novelty_scale == "calibrated"
+
+
+def test_warm_elites_go_out_and_elites_come_back(fake):
+    url, _ = fake
+    elites = np.arange(24, dtype=np.float32).reshape(3, 2, 4) / 24
+    with client.connect(url, retry=FAST_RETRY) as c:
+        plan = c.plan(_image(0), _image(1), horizon=3, planner="icem", warm_elites=elites)
+        np.testing.assert_array_equal(plan.elites, elites)  # the fake server echoes them as its elites
+        assert plan.elites.dtype == np.float32 and "elites" not in plan.extra
+        with pytest.raises(ValueError, match=r"warm_elites must be \(E, T, A\)"):
+            c.plan(_image(0), _image(1), warm_elites=elites[0])
+        with pytest.raises(ValueError, match="warm_elites must be finite"):
+            c.plan(_image(0), _image(1), warm_elites=np.full((1, 2, 4), np.nan, np.float32))
 
 
 def test_plan_with_latents(fake):

@@ -62,14 +62,16 @@ class RecordingPlanner(PlannerClient):
 
     def _send(self, operation, fields, timeout_s):
         assert operation == "plan", "figures are off: only plans are asked"
-        warm = fields.get("warm_start")
+        warm, elites = fields.get("warm_start"), fields.get("warm_elites")
         self.calls.append(SimpleNamespace(
             horizon=fields.get("horizon"), novelty_weight=fields.get("novelty_weight"), novelty_scale=fields.get("novelty_scale"),
-            warm_start=None if warm is None else warm.array,
+            warm_start=None if warm is None else warm.array, warm_elites=None if elites is None else elites.array,
         ))
         horizon = fields["horizon"]
         actions = np.linspace(-0.1, 0.1, horizon * 4, dtype=np.float32).reshape(horizon, 4) + 0.01 * len(self.calls)
         answer = {"actions": actions, "total_cost": 1.0, "goal_cost": 0.5, "novelty": np.full(horizon, 0.2, np.float32), "iterations": 1}
+        if fields.get("planner") == "icem":  # as the server: icem answers the elites it kept
+            answer["elites"] = np.stack([actions, -actions]) + 0.001 * len(self.calls)
         return answer, Timings(round_trip_s=0.02, server_total_s=0.015)
 
     def models(self, **kw):
@@ -116,3 +118,25 @@ def test_a_calibrated_novelty_scale_is_asked_of_every_plan(fast_scene):
     run_episode(planner, EpisodeSpec("granular", 0.5, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
     assert [c.novelty_scale for c in planner.calls] == ["calibrated", "calibrated"]
     assert "w calibrated" in settings.describe()
+
+
+@pytest.mark.parametrize("memory", [True, False])
+def test_icem_elites_are_sent_back_past_the_executed_actions(fast_scene, memory):
+    planner = RecordingPlanner()
+    settings = PlannerSettings(horizon=3, samples=8, topk=4, iterations=1, actions_per_plan=1, budget=3, planner="icem",
+                               elite_memory=memory)
+    run_episode(planner, EpisodeSpec("granular", 0.0, 1, seed=0, settings=settings, scene_kwargs=fast_scene), figures=False)
+    assert planner.calls[0].warm_elites is None
+    if memory:
+        for i in (1, 2):
+            previous = planner.calls[i - 1].horizon
+            actions = np.linspace(-0.1, 0.1, previous * 4, dtype=np.float32).reshape(previous, 4) + 0.01 * i
+            expected = np.stack([actions, -actions]) + 0.001 * i
+            np.testing.assert_allclose(planner.calls[i].warm_elites, expected[:, 1:])
+        assert settings.key_payload["elite_memory"] is True and "elites kept" in settings.describe()
+    else:
+        assert all(c.warm_elites is None for c in planner.calls)
+        assert "elite_memory" not in settings.key_payload  # keyed as before the memory existed
+    # Planners that keep no elites key as before too.
+    assert "elite_memory" not in PlannerSettings(planner="gd", topk=1).key_payload
+    assert "elite_memory" not in PlannerSettings(planner="icem", planner_options=(("keep_elites", 0.0),)).key_payload

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from wmvae.planning import CEMPlanner, MPCController, Plan, PlanProblem, RecedingHorizon, split_plan
+from wmvae.planning.mpc import elites_for
 
 from planning_toys import LinearToyModel
 
@@ -118,3 +119,46 @@ def test_receding_horizon_rejects_an_executed_count_the_plan_does_not_have():
     schedule = RecedingHorizon(2, execute=1)
     with pytest.raises(ValueError, match="executed"):
         schedule.advance(np.zeros((2, 4), np.float32), 3)
+
+
+def test_receding_horizon_shifts_the_elites_as_it_shifts_the_remainder():
+    schedule = RecedingHorizon(3, execute=1, budget=3)
+    turn = schedule.turn()
+    assert turn.warm_elites is None
+    elites = np.arange(12, dtype=np.float32).reshape(2, 3, 2)
+    schedule.advance(np.zeros((3, 2), np.float32), 1, elites)
+    np.testing.assert_array_equal(schedule.turn().warm_elites, elites[:, 1:])
+    schedule.advance(np.zeros((3, 2), np.float32), 1)  # a plan without elites forgets them
+    assert schedule.turn().warm_elites is None
+    schedule.reset()
+    assert schedule.elite_remainder is None
+    with pytest.raises(ValueError, match="elites must be"):
+        RecedingHorizon(3, execute=1).advance(np.zeros((3, 2), np.float32), 1, np.zeros((3, 2), np.float32))
+
+
+def test_elites_for_keeps_at_most_samples_minus_one():
+    elites = np.zeros((5, 2, 2), np.float32)
+    assert elites_for(elites, 4).shape == (3, 2, 2)
+    assert elites_for(elites, None) is elites and elites_for(elites, 1) is None and elites_for(None, 8) is None
+
+
+def test_mpc_controller_carries_icem_elites_into_the_next_problem():
+    model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-0.5, action_high=0.5)
+    planner = CEMPlanner(model)
+    seen = []
+
+    def plan_fn(problem: PlanProblem) -> Plan:
+        seen.append(problem.warm_elites)
+        return planner.plan([problem])[0]
+
+    controller = MPCController(plan_fn, execute=1)
+    z = torch.zeros(1, 2)
+    for step in range(3):
+        out = controller.act(PlanProblem(z, torch.ones(1, 2), horizon=3, samples=16, topk=4, iterations=2, seed=step,
+                                         planner="icem", options={"keep_elites": 0.5}))
+        z = model.rollout(z[None], torch.as_tensor(out.actions_normalized)[None])[0, -1]
+        np.testing.assert_array_equal(controller.warm_elites, out.plan.elites_normalized[:, 1:])
+    assert seen[0] is None
+    assert all(e is not None and e.shape == (2, 2, 2) for e in seen[1:])
+    controller.reset()
+    assert controller.warm_elites is None

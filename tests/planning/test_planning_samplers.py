@@ -157,3 +157,53 @@ def test_every_registered_planner_satisfies_the_protocol_and_plans():
                               planner=name)
         plan = planner.plan([problem])[0]
         assert plan.actions.shape == (3, 2) and plan.iterations == 2
+
+
+def test_warm_elites_join_the_first_iteration_and_icem_returns_its_kept_elites():
+    goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
+    model = _slot_toy()
+    optimum = model.normalize_actions(goal)  # the slot toy's optimal sequence, normalised
+    problem = dict(z_start=torch.zeros(1, 3, 2), z_goal=goal, horizon=3, samples=32, topk=8, iterations=1, seed=5)
+    for planner_name in ("cem", "icem", "gd"):
+        planner = PLANNERS[planner_name].planner_class(model)
+        cold = planner.plan([PlanProblem(**problem, planner=planner_name)])[0]
+        warm = planner.plan([PlanProblem(**problem, planner=planner_name, warm_elites=optimum[None])])[0]
+        # With the optimum among the first candidates, the first iteration already ends at it.
+        assert warm.total_cost < 1e-6 < cold.total_cost, planner_name
+    plan = CEMPlanner(model).plan([PlanProblem(**problem, planner="icem", options={"keep_elites": 0.5})])[0]
+    assert plan.elites_normalized.shape == (4, 3, 2) and plan.elites.shape == (4, 3, 2)
+    np.testing.assert_allclose(plan.elites_normalized[0], plan.actions_normalized)  # best first
+    np.testing.assert_allclose(plan.elites[0], plan.actions, atol=1e-6)  # scene units
+    assert CEMPlanner(model).plan([PlanProblem(**problem)])[0].elites is None  # CEM keeps none
+
+
+def test_warm_elites_are_padded_truncated_and_bounded_by_the_samples():
+    model = _slot_toy()
+    state = CEMPlanner(model).start(PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2,
+                                                warm_elites=torch.ones(2, 1, 2)))
+    torch.testing.assert_close(state.kept_elites, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]]).expand(2, 3, 2))
+    with pytest.raises(ValueError, match="warm_elites may hold at most samples - 1 = 3"):
+        PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2, warm_elites=torch.ones(4, 3, 2))
+    with pytest.raises(ValueError, match=r"warm_elites must be \(E, T', A\)"):
+        PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2, warm_elites=torch.ones(3, 2))
+    with pytest.raises(ValueError, match="warm_elites must have A = 2 columns"):
+        CEMPlanner(model).start(PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2,
+                                            warm_elites=torch.ones(1, 3, 5)))
+    with pytest.raises(ValueError, match="warm_elites contains"):
+        PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2,
+                    warm_elites=torch.full((1, 3, 2), float("nan")))
+
+
+def test_icem_with_warm_elites_batched_equals_solo():
+    model = _slot_toy()
+    elites = torch.linspace(-1, 1, 18).reshape(3, 3, 2)
+    problems = [
+        PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2) * (i + 1) / 3, horizon=3, samples=24, topk=6, iterations=3,
+                    seed=i, planner="icem", warm_elites=elites[: i + 1])
+        for i in range(3)
+    ]
+    solo = [CEMPlanner(model).plan([p])[0] for p in problems]
+    batched = CEMPlanner(model).plan(problems)
+    for s, b in zip(solo, batched):
+        np.testing.assert_array_equal(s.actions, b.actions)
+        np.testing.assert_array_equal(s.elites, b.elites)

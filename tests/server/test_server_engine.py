@@ -192,6 +192,10 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"deadline_s": 0.0}, "deadline_s"),
         ({"warm_start": np.zeros((2, 3), np.float32)}, "warm_start"),
         ({"warm_start": np.full((2, 4), np.nan, np.float32)}, "warm_start"),
+        ({"warm_elites": np.zeros((1, 2, 3), np.float32)}, "warm_elites"),
+        ({"warm_elites": np.zeros((16, 2, 4), np.float32)}, "warm_elites"),  # > samples - 1 = 15
+        ({"warm_elites": np.full((1, 2, 4), np.inf, np.float32)}, "warm_elites"),
+        ({"samples": 1, "topk": 1, "warm_elites": np.zeros((1, 2, 4), np.float32)}, "warm_elites"),
         ({"model": "rope"}, "model"),
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": -1.0}}, "planner_options.noise_beta"),

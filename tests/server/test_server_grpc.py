@@ -102,6 +102,18 @@ def test_each_planner_is_selectable_per_request_and_deterministic(stub):
     for name in ("mppi", "gd"):
         plan = stub.Plan(pb.PlanRequest(planner=name, **fields), metadata=AUTH, timeout=TIMEOUT_S)
         assert _array(plan.actions).shape == (3, 4) and plan.iterations == SMALL_PLAN["iterations"]
+        assert not plan.HasField("elites")  # they keep no elites
+
+
+def test_icem_answers_its_kept_elites_and_takes_them_back_as_warm_elites(stub):
+    z = np.random.default_rng(1).normal(size=(2, 16, 32)).astype(np.float32)
+    fields = dict(start_latent=_tensor(z[0]), goal_latent=_tensor(z[1]), seed=5, planner="icem", **SMALL_PLAN)
+    plan = stub.Plan(pb.PlanRequest(**fields), metadata=AUTH, timeout=TIMEOUT_S)
+    elites = _array(plan.elites)
+    assert elites.shape == (1, 3, 4) and np.all(np.abs(elites) <= 1.0)  # int(0.3 x top-4) = 1, best first
+    np.testing.assert_allclose(elites[0], _array(plan.actions), atol=1e-6)
+    again = stub.Plan(pb.PlanRequest(warm_elites=_tensor(elites[:, 1:]), **fields), metadata=AUTH, timeout=TIMEOUT_S)
+    assert _array(again.actions).shape == (3, 4)
 
 
 def test_health_and_reflection_need_no_token(channel):
@@ -135,6 +147,8 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"samples": -3}, "samples"),
         ({"novelty_weight": float("nan")}, "novelty_weight"),
         ({"warm_start": _tensor(np.zeros((2, 7)))}, "warm_start"),
+        ({"warm_elites": _tensor(np.zeros((2, 4)))}, "warm_elites"),  # (T, A), not (E, T, A)
+        ({"warm_elites": _tensor(np.zeros((16, 2, 4)))}, "warm_elites"),  # > samples - 1
         ({"deadline_s": 1e9}, "deadline_s"),
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),

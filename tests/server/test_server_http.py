@@ -78,6 +78,14 @@ def test_plan_from_images_and_from_latents(client, world_model):
             "warm_start": [[0.1, 0.2, 0.3, 0.4]]}
     data = client.post("/v1/plan", json=body, headers=AUTH).json()
     assert np.asarray(data["actions"]).shape == (3, 4) and data["timings"]["encode_s"] == 0
+    assert data["elites"] is None  # CEM keeps none
+
+    icem = client.post("/v1/plan", json={**body, "planner": "icem", "planner_options": {"keep_elites": 0.5}}, headers=AUTH).json()
+    elites = np.asarray(icem["elites"])
+    assert elites.shape == (2, 3, 4)  # half of the top 4, best first
+    np.testing.assert_allclose(elites[0], icem["actions"], atol=1e-6)
+    warm = {**body, "planner": "icem", "warm_elites": elites[:, 1:].tolist()}
+    assert np.asarray(client.post("/v1/plan", json=warm, headers=AUTH).json()["actions"]).shape == (3, 4)
 
 
 def test_rollout_returns_latents_and_frames_on_request(client):
@@ -138,6 +146,10 @@ NAN_LATENT = {"data": b64(np.full((16, 32), np.nan, "<f4").tobytes()), "shape": 
         ({"samples": "many"}, "samples"),
         ({"unknown_field": 1}, "unknown_field"),
         ({"warm_start": [[0.0, 0.0], [0.0]]}, "warm_start"),
+        ({"warm_elites": [[[0.0] * 4], [[0.0] * 4] * 2]}, "warm_elites"),
+        ({"warm_elites": [[[0.0] * 4, [0.0] * 3]]}, "warm_elites[0]"),
+        ({"warm_elites": [[[0.0] * 5]]}, "warm_elites"),
+        ({"warm_elites": []}, "warm_elites"),
         ({"deadline_s": -1}, "deadline_s"),
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"keep_elites": 2}}, "planner_options.keep_elites"),

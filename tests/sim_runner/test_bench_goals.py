@@ -144,7 +144,7 @@ def test_result_keys_differ_between_goal_modes(heldout):
     teleport = EpisodeSpec("granular", 0.25, 0, seed=0, settings=SETTINGS)
     # Teleport keys are what they were before goal modes existed (old results files resume).
     # So do CEM keys since the planner and the horizon mode became selectable: the settings as they were then.
-    legacy_settings = {k: v for k, v in asdict(SETTINGS).items() if k not in ("planner", "planner_options", "shrink_horizon", "novelty_scale")}
+    legacy_settings = {k: v for k, v in asdict(SETTINGS).items() if k not in ("planner", "planner_options", "shrink_horizon", "novelty_scale", "elite_memory")}
     legacy = {"scene": "granular", "w": 0.25, "episode": 0, "seed": 0, "settings": legacy_settings, "scene_kwargs": [], "model": "granular"}
     digest = hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:16]
     assert teleport.key == f"granular-w0.25-e0-s0-{digest}"

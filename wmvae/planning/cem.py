@@ -56,7 +56,7 @@ from wmvae.planning.problem import (
     Plan,
     PlanProblem,
 )
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_mean
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import CEMOptions
 from wmvae.runtime import retain_freed_memory
@@ -114,7 +114,8 @@ class PlanState(PlanProgress):
     """(K,) sample indices of the last iteration's elites, lowest cost first."""
     elite_costs: Tensor | None = None
     kept_elites: Tensor | None = field(default=None, repr=False)
-    """(K', T, A) the last iteration's best elites that join the next candidates (iCEM), or None."""
+    """(K', T, A) the last iteration's best elites that join the next candidates (iCEM), or None;
+    before the first iteration, the problem's ``warm_elites``."""
     # Fixed at start: device copies of the problem and its bounds.
     _planner: "CEMPlanner | None" = field(default=None, repr=False)
     _z_start: Tensor | None = field(default=None, repr=False)  # (H, N, D)
@@ -137,8 +138,15 @@ class PlanState(PlanProgress):
         if self.iteration == 0 or self.best_actions is None:
             raise RuntimeError("no CEM iteration has run for this problem yet: call CEMPlanner.step first")
         assert self._planner is not None
-        actions = self._scene_actions(self._planner.model, self._low, self._high)
+        model = self._planner.model
+        actions = self._scene_actions(model, self._low, self._high)
         end = self._t_end if self._t_end is not None else time.perf_counter()
+        elites = elites_normalized = None
+        if self.kept_elites is not None:
+            elites_normalized = self.kept_elites.detach().float().cpu().numpy()
+            with torch.no_grad():
+                scene = torch.minimum(torch.maximum(model.denormalize_actions(self.kept_elites), self._low), self._high)
+            elites = scene.detach().float().cpu().numpy()
         return Plan(
             actions=actions.detach().float().cpu().numpy(),
             actions_normalized=self.best_actions.detach().float().cpu().numpy(),
@@ -155,6 +163,8 @@ class PlanState(PlanProgress):
             elite_indices=self.elite_indices.cpu().numpy().astype(np.int64),
             elite_costs=self.elite_costs.cpu().numpy().astype(np.float64),
             cost_history=list(self.cost_history),
+            elites=elites,
+            elites_normalized=elites_normalized,
             predicted_latents=self.best_latents,
         )
 
@@ -256,6 +266,7 @@ class CEMPlanner:
             mean=mean,
             std=std,
             _planner=self,
+            kept_elites=initial_elites(problem, a, dev),
             _z_start=problem.z_start.to(dev),
             _z_goal=problem.z_goal.to(dev),
             _sample_low=sample_low,
@@ -345,8 +356,8 @@ class CEMPlanner:
         """Step 1, the candidates (P, S_max, T_max, A), normalised and clamped to the sample bounds.
 
         Sample 0 of each problem is its current mean (DINO-WM); its last rows are the elites
-        it kept from the previous iteration, if its options keep any (iCEM); steps after a
-        problem's horizon hold the prior mean 0.
+        it kept from the previous iteration, if its options keep any (iCEM), or in the first
+        iteration its ``warm_elites``; steps after a problem's horizon hold the prior mean 0.
         """
         dev = self.device
         a = int(self.model.step_action_dim)

@@ -1,8 +1,8 @@
 """Gradient descent on the action sequence through the differentiable rollout (``planner='gd'``).
 
 Each problem optimises ``samples`` action sequences at once (restarts): sequence 0 starts at
-the warm start (or the prior mean 0), the others at the warm start plus ``init_std`` Gaussian
-noise. Every iteration rolls all of them out with gradients, takes the eq. 4 cost of each,
+the warm start (or the prior mean 0), the next ones at the problem's ``warm_elites`` if it has
+any, the others at the warm start plus ``init_std`` Gaussian noise. Every iteration rolls all of them out with gradients, takes the eq. 4 cost of each,
 ``MSE(z_T, z_goal) + w * sum_t L_r(z_t)``, and moves each sequence one Adam step down its
 own gradient, then clamps it to the action bounds (projected gradient descent). The plan is
 the lowest-cost sequence evaluated in any iteration, as for CEM.
@@ -35,7 +35,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_mean
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -158,7 +158,11 @@ class GradientPlanner:
         generator = torch.Generator(device="cpu").manual_seed(problem.seed)
         noise = torch.randn(seeds or problem.samples, t, a, generator=generator).to(dev) * problem.init_std
         noise[0] = 0.0  # restart (or candidate) 0 is the warm start itself
-        actions = torch.minimum(torch.maximum(mean + noise, norm_low), norm_high)
+        actions = mean + noise
+        elites = initial_elites(problem, a, dev)
+        if elites is not None:  # restarts (or candidates) 1..E start at the warm elites
+            actions[1 : 1 + elites.shape[0]] = elites
+        actions = torch.minimum(torch.maximum(actions, norm_low), norm_high)
         divisor = problem.novelty_divisor(self.model)
         moments = torch.zeros(problem.samples, t, a, device=dev)
         return GDState(

@@ -1,5 +1,6 @@
 """Model-predictive control: plan, execute the first ``k`` actions, observe, re-plan from
-the new state, warm-started with the shifted remainder of the old plan.
+the new state, warm-started with the shifted remainder of the old plan (and, for iCEM, of its
+kept elites: the elite memory across MPC steps).
 
 :class:`RecedingHorizon` is the one MPC loop of the project: how many actions each plan
 executes, how far each plan looks ahead, and the warm start carried from one plan to the
@@ -34,6 +35,9 @@ class Turn:
     """(T' <= T, A) the previous plan's unexecuted remainder, in the units it was given to
     :meth:`RecedingHorizon.advance`, or None for the first plan (and when nothing was left).
     The planner pads it with its prior mean up to ``T``."""
+    warm_elites: np.ndarray | None = None
+    """(E, T' <= T, A) the previous plan's elites, shifted past its executed actions as
+    ``warm_start`` is, or None (the planner kept none, or nothing was left)."""
 
 
 class RecedingHorizon:
@@ -50,9 +54,9 @@ class RecedingHorizon:
         schedule = RecedingHorizon(horizon=5, execute=1, budget=5)
         while not schedule.done:
             turn = schedule.turn()
-            actions = plan(horizon=turn.horizon, warm_start=turn.warm_start)
+            actions, elites = plan(horizon=turn.horizon, warm_start=turn.warm_start, warm_elites=turn.warm_elites)
             execute(actions[: turn.execute])
-            schedule.advance(actions, turn.execute)
+            schedule.advance(actions, turn.execute, elites)
     """
 
     def __init__(self, horizon: int, *, execute: int = 5, budget: int | None = None, shrink: bool = False) -> None:
@@ -71,6 +75,8 @@ class RecedingHorizon:
         """Actions executed so far."""
         self.remainder: np.ndarray | None = None
         """(T', A) the last plan's unexecuted actions, or None."""
+        self.elite_remainder: np.ndarray | None = None
+        """(E, T', A) the unexecuted steps of the last plan's elites, or None."""
 
     @property
     def done(self) -> bool:
@@ -91,10 +97,12 @@ class RecedingHorizon:
         left = None if self.budget is None else self.budget - self.executed
         execute = min(self.execute, horizon) if left is None else min(self.execute, horizon, left)
         warm = None if self.remainder is None or len(self.remainder) == 0 else self.remainder[:horizon]
-        return Turn(horizon=horizon, execute=execute, warm_start=warm)
+        elites = None if self.elite_remainder is None else self.elite_remainder[:, :horizon]
+        return Turn(horizon=horizon, execute=execute, warm_start=warm, warm_elites=elites)
 
-    def advance(self, actions: Any, executed: int) -> None:
-        """Record that the first ``executed`` of a plan's ``actions`` (T, A) were executed."""
+    def advance(self, actions: Any, executed: int, elites: Any = None) -> None:
+        """Record that the first ``executed`` of a plan's ``actions`` (T, A) were executed;
+        ``elites`` (E, T, A), the plan's kept elites in the same units, are shifted alike."""
         actions = np.asarray(actions, dtype=np.float32)
         if actions.ndim != 2:
             raise ValueError(f"a plan's actions must be (T, A), got shape {actions.shape}")
@@ -102,11 +110,34 @@ class RecedingHorizon:
             raise ValueError(f"executed must be in [1, {len(actions)}] (the plan's horizon), got {executed}")
         self.executed += int(executed)
         self.remainder = actions[executed:].copy() if executed < len(actions) else None
+        self.elite_remainder = shifted_elites(elites, executed, actions.shape[1])
 
     def reset(self) -> None:
         """Start a new episode."""
         self.executed = 0
         self.remainder = None
+        self.elite_remainder = None
+
+
+def shifted_elites(elites: Any, executed: int, width: int) -> np.ndarray | None:
+    """(E, T - executed, A) float32: the steps of ``elites`` (E, T, A) after the executed ones;
+    None when there are none (no elites, or nothing left of them)."""
+    if elites is None:
+        return None
+    elites = np.asarray(elites, dtype=np.float32)
+    if elites.ndim != 3 or elites.shape[2] != width:
+        raise ValueError(f"a plan's elites must be (E, T, A = {width}), got shape {elites.shape}")
+    rest = elites[:, executed:]
+    return rest.copy() if rest.size else None
+
+
+def elites_for(elites: np.ndarray | None, samples: int | None) -> np.ndarray | None:
+    """The warm elites a plan of ``samples`` takes: at most ``samples - 1`` (sample 0 is its
+    mean), all of them when ``samples`` is None (the server's default, 300, takes more than any
+    plan keeps)."""
+    if elites is None or samples is None:
+        return elites
+    return elites[: samples - 1] if samples > 1 else None
 
 
 def padded(warm_start: np.ndarray | None, horizon: int, width: int) -> np.ndarray:
@@ -131,6 +162,9 @@ class MPCStep:
     padded with the prior mean 0."""
     plan: "Plan"
     """The plan these came from."""
+    warm_elites: np.ndarray | None = None
+    """(E, T - k, A) float32 normalised: the plan's kept elites past the executed actions (iCEM's
+    memory across MPC steps), or None."""
 
 
 def split_plan(plan: "Plan", execute: int, horizon: int | None = None) -> MPCStep:
@@ -150,6 +184,7 @@ def split_plan(plan: "Plan", execute: int, horizon: int | None = None) -> MPCSte
         actions_normalized=np.array(plan.actions_normalized[:execute], dtype=np.float32),
         warm_start=padded(plan.actions_normalized[execute:], horizon, width),
         plan=plan,
+        warm_elites=shifted_elites(plan.elites_normalized, execute, width),
     )
 
 
@@ -163,8 +198,9 @@ class MPCController:
     :class:`wmvae.planning.CEMPlanner`) or any callable ``PlanProblem -> Plan`` (for example
     a client of the planning server). Each :meth:`act` plans the given problem (built by the
     caller from the latest observation), warm-started with the shifted remainder of the
-    previous plan unless the problem brings its own warm start, and returns the first
-    ``execute`` actions (DINO-WM executes 5).
+    previous plan unless the problem brings its own warm start (and with the shifted elites it
+    kept, iCEM's memory, unless the problem brings its own ``warm_elites``), and returns the
+    first ``execute`` actions (DINO-WM executes 5).
     """
 
     def __init__(self, planner: Any, *, execute: int = 5) -> None:
@@ -177,20 +213,26 @@ class MPCController:
         self.schedule = RecedingHorizon(horizon=1, execute=execute)
         self.warm_start: np.ndarray | None = None
         """(T, A) normalised warm start of the next plan, or None before the first plan."""
+        self.warm_elites: np.ndarray | None = None
+        """(E, T', A) normalised warm elites of the next plan, or None."""
 
     def reset(self) -> None:
         """Forget the previous plan (a new episode)."""
         self.schedule.reset()
         self.warm_start = None
+        self.warm_elites = None
 
     def act(self, problem: "PlanProblem") -> MPCStep:
         """Plan ``problem`` and return the actions to execute now."""
         turn = self.schedule.turn(horizon=problem.horizon)
         if problem.warm_start is None and self.warm_start is not None:
             problem = dataclasses.replace(problem, warm_start=self.warm_start)
+        elites = elites_for(self.warm_elites, problem.samples)
+        if problem.warm_elites is None and elites is not None:
+            problem = dataclasses.replace(problem, warm_elites=elites)
         plan = self._plan(problem)
         execute = min(turn.execute, len(plan.actions))
-        self.schedule.advance(plan.actions_normalized, execute)
+        self.schedule.advance(plan.actions_normalized, execute, plan.elites_normalized)
         step = split_plan(plan, execute, horizon=problem.horizon)
-        self.warm_start = step.warm_start
+        self.warm_start, self.warm_elites = step.warm_start, step.warm_elites
         return step

@@ -124,6 +124,11 @@ class PlanProblem:
     """Seed of this problem's own generator: same seed, same samples, whatever else is planned alongside."""
     warm_start: Tensor | None = None
     """(T', A) normalised initial mean; T' < horizon is padded with the prior mean 0, T' > horizon truncated."""
+    warm_elites: Tensor | None = None
+    """(E, T', A) normalised trajectories that join the first iteration's candidates after
+    sample 0, padded or truncated to the horizon as ``warm_start``: iCEM's elite memory across
+    MPC steps (the previous plan's ``elites_normalized``, shifted past what was executed). For
+    ``gd`` they are restarts (or seed candidates) 1..E. At most ``samples - 1``."""
     action_low: Tensor | None = None
     """Override of the model's lower action bound in scene units, (A,) or (action_dim,)."""
     action_high: Tensor | None = None
@@ -217,6 +222,16 @@ class PlanProblem:
             if self.warm_start.ndim != 2:
                 raise ValueError(f"PlanProblem.warm_start must be (T', A), got shape {tuple(self.warm_start.shape)}")
             _check_finite(self.warm_start, "warm_start")
+        if self.warm_elites is not None:
+            self.warm_elites = _as_float_tensor(self.warm_elites, "warm_elites")
+            if self.warm_elites.ndim != 3 or 0 in self.warm_elites.shape:
+                raise ValueError(f"PlanProblem.warm_elites must be (E, T', A), got shape {tuple(self.warm_elites.shape)}")
+            if self.warm_elites.shape[0] > self.samples - 1:
+                raise ValueError(
+                    f"PlanProblem.warm_elites may hold at most samples - 1 = {self.samples - 1} trajectories "
+                    f"(sample 0 is the mean), got {self.warm_elites.shape[0]}"
+                )
+            _check_finite(self.warm_elites, "warm_elites")
 
     def _check_action_bounds(self) -> None:
         """Check the action bound overrides, stored as flat float32 tensors; given together or not at all."""
@@ -254,6 +269,11 @@ class PlanProblem:
             raise ValueError(
                 f"PlanProblem.warm_start must have A = {a} columns (normalised model-step actions), "
                 f"got {self.warm_start.shape[1]}"
+            )
+        if self.warm_elites is not None and self.warm_elites.shape[2] != a:
+            raise ValueError(
+                f"PlanProblem.warm_elites must have A = {a} columns (normalised model-step actions), "
+                f"got {self.warm_elites.shape[2]}"
             )
         if self.action_low is not None and a % self.action_low.numel() != 0:
             raise ValueError(
@@ -318,6 +338,12 @@ class Plan:
     """(K,) float64 eq. 4 costs of those elites."""
     cost_history: list[float] = field(default_factory=list)
     """Best cost of each iteration."""
+    elites: np.ndarray | None = None
+    """(K', T, A) float32 scene units: the elites the planner would carry into another
+    iteration, lowest cost first (iCEM's kept elites; None for planners that keep none)."""
+    elites_normalized: np.ndarray | None = None
+    """(K', T, A) the same, normalised: shifted past the executed actions, the next MPC plan's
+    ``warm_elites``."""
     predicted_latents: Tensor | None = None
     """(T, N, D) latents the model predicted for the returned trajectory (for decoding)."""
 

@@ -53,6 +53,16 @@ def initial_mean(problem: PlanProblem, width: int, device: torch.device) -> Tens
     return mean
 
 
+def initial_elites(problem: PlanProblem, width: int, device: torch.device) -> Tensor | None:
+    """(E, T, A) the warm elites, padded after their end (or truncated) with the prior mean 0; None without."""
+    if problem.warm_elites is None:
+        return None
+    elites = torch.zeros(problem.warm_elites.shape[0], problem.horizon, width, device=device)
+    warm = problem.warm_elites[:, : problem.horizon].to(device)
+    elites[:, : warm.shape[1]] = warm
+    return elites
+
+
 @dataclass(eq=False)
 class PlanProgress:
     """The common part of a planner state; actions are normalised, tensors on the planner's device."""

@@ -12,8 +12,9 @@ iteration:
 iCEM (Pinneri et al., "Sample-efficient cross-entropy method for real-time planning",
 CoRL 2020) draws temporally correlated ("coloured", power spectrum 1/f^beta) noise, keeps a
 fraction of the elites across iterations and shrinks the population geometrically, so that
-later, narrower iterations cost less. Left out here: shifting the kept elites into the next
-MPC step (the warm start carries the mean across steps instead) and executing the mean.
+later, narrower iterations cost less. Its elite memory across MPC steps is the plan's
+``elites_normalized``, shifted past the executed actions into the next problem's
+``warm_elites`` (:mod:`wmvae.planning.mpc` does it). Left out here: executing the mean.
 
 Shapes: ``S`` samples, ``T`` horizon, ``A`` numbers in one model-step action.
 """
