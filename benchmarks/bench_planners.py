@@ -34,6 +34,7 @@ import torch
 from wmvae.checkpoint import load_checkpoint
 from wmvae.data import open_dataset
 from wmvae.planning import NOVELTY_SCALES, PLANNERS, PlanProblem
+from wmvae.planning.cem import BACKWARD_COST
 
 # (label, planner, samples, topk, iterations, options)
 CONFIGS = [
@@ -72,7 +73,7 @@ def bootstrap_median_ci(values: np.ndarray, rng: np.random.Generator, draws: int
 
 def rows_per_plan(planner, plans) -> float:
     """Predictor rows per plan; a row back-propagated through costs 2 more (a gradient step: 3 per sequence)."""
-    return (planner.stats.rows + 2 * planner.stats.backward_rows) / len(plans)
+    return (planner.stats.rows + BACKWARD_COST * planner.stats.backward_rows) / len(plans)
 
 
 def predictor_flops_per_row(model, problem) -> float:

@@ -15,9 +15,14 @@ work ahead of it is refused at submission with RESOURCE_EXHAUSTED and a Retry-Af
 about when that work is done. Admitting every plan into one shared batch would otherwise
 make every one of them miss its deadline.
 
-The time model is a rate in *units* per second, a unit being one sample for one step of
-its horizon (a CEM step of a batch costs the sum of samples x horizon of its plans),
-measured as an exponentially weighted average of the steps run (:class:`StepRate`).
+The time model is a rate in *units* per second, a unit being one rollout of one trajectory
+for one step of its horizon (a CEM step of a batch costs the sum of samples x horizon of its
+plans; a gradient step counts each restart 1 + ``BACKWARD_COST`` times, for its backward
+pass), measured as an exponentially weighted average of the steps run (:class:`StepRate`).
+A plan's ``units`` are its rollouts in all spread evenly over its iterations
+(:func:`wmvae.planning.plan_rows`), so that iCEM's shrinking population and gd's one seeding
+step of ``seed_samples`` candidates count what they cost; each step run is measured by what
+its plans' states say it costs (``next_step_rows``).
 """
 
 from __future__ import annotations
@@ -78,7 +83,7 @@ class StepRate:
 
 
 def plan_units(samples: int, horizon: int) -> int:
-    """Cost units of one CEM step of a plan."""
+    """Cost units of one step that rolls out ``samples`` trajectories of ``horizon`` steps."""
     return samples * horizon
 
 

@@ -73,7 +73,7 @@ from server.requests import (
 )
 from server.settings import EngineSettings
 from server.tickets import Job, PlanJob, Ticket, settle
-from wmvae.planning import PLANNERS, widest_step
+from wmvae.planning import PLANNERS, plan_rows, widest_step
 from wmvae.planning.protocol import Planner
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
@@ -338,8 +338,10 @@ class Engine:
 
     def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
         checked, estimate = check_plan(name, self.models[name], self.estimators[name], self.plan_memory_budget, inp, self.settings)
+        rows = plan_rows(checked.planner, checked.samples, checked.topk, checked.iterations, checked.planner_options)
         return PlanJob(
             ticket=Ticket(self, "plan"), model=name, inp=checked, samples=widest_step(checked.samples, checked.planner_options),
+            units=admission.plan_units(math.ceil(rows / checked.iterations), checked.horizon),
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 
@@ -443,7 +445,7 @@ class Engine:
         Plans are stepped per planner instance: one batched world-model call for each planner
         class that has active plans (CEM, iCEM and MPPI share one).
         """
-        step_units = sum(j.units for j in active)
+        step_units = sum(j.next_step_units() for j in active)  # before the step: it changes what the next one costs
         groups: dict[int, list[PlanJob]] = {}
         for job in active:
             groups.setdefault(id(job.planner), []).append(job)

@@ -66,14 +66,19 @@ class PlanJob:
     """Memory the plan needs once admitted (:mod:`server.budget`)."""
     admitted_at: float = 0.0
     encode_s: float = 0.0
+    units: int = 0
+    """Cost units of one step of this plan on average over its iterations: its rollouts in all
+    (:func:`wmvae.planning.plan_rows`: iCEM's shrinking population, gd's seed candidates and
+    backward passes) x horizon / iterations (:func:`server.admission.plan_units`)."""
     planner: Planner | None = None
     """The planner instance that runs it (set when it starts)."""
     state: PlannerState | None = None
 
-    @property
-    def units(self) -> int:
-        """Cost of one CEM step of this plan (:func:`server.admission.plan_units`)."""
-        return admission.plan_units(self.samples, self.inp.horizon)
+    def next_step_units(self) -> int:
+        """Cost units of the step it is about to run (the average before it has started)."""
+        if self.state is None:
+            return self.units
+        return admission.plan_units(self.state.next_step_rows, self.inp.horizon)
 
     def iterations_left(self) -> int:
         return self.inp.iterations - (self.state.iteration if self.state is not None else 0)

@@ -207,3 +207,30 @@ def test_icem_with_warm_elites_batched_equals_solo():
     for s, b in zip(solo, batched):
         np.testing.assert_array_equal(s.actions, b.actions)
         np.testing.assert_array_equal(s.elites, b.elites)
+
+
+@pytest.mark.parametrize(
+    "planner, samples, topk, iterations, options, expected",
+    [
+        ("cem", 32, 8, 4, None, 32 * 4),
+        ("icem", 32, 4, 4, {"population_decay": 2.0}, 32 + 16 + 8 + 8),
+        ("mppi", 32, 32, 3, None, 32 * 3),
+        ("gd", 4, 1, 5, None, 4 * 5 * 3),  # forward and back: 1 + BACKWARD_COST rollouts a restart
+        ("gd", 4, 1, 5, {"seed_samples": 40}, 40 + 4 * 5 * 3),
+    ],
+)
+def test_plan_rows_are_what_the_planner_counts_step_by_step(planner, samples, topk, iterations, options, expected):
+    from wmvae.planning import plan_rows
+    from wmvae.planning.cem import BACKWARD_COST
+
+    model = _slot_toy()
+    problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=samples, topk=topk, iterations=iterations,
+                          planner=planner, options=options)
+    assert plan_rows(planner, samples, topk, iterations, problem.options) == expected
+    solver = PLANNERS[planner].planner_class(model)
+    state = solver.start(problem)
+    announced = 0
+    while not state.done:
+        announced += state.next_step_rows
+        solver.step([state])
+    assert announced == expected == solver.stats.rows + BACKWARD_COST * solver.stats.backward_rows

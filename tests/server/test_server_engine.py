@@ -213,6 +213,19 @@ def test_invalid_plans_name_the_field(engine, overrides, field):
     assert info.value.field == field and field in info.value.message
 
 
+def test_a_plans_time_units_count_its_rollouts_in_all(engine):
+    """samples x horizon a step for CEM; iCEM's shrinking population and gd's seeding and
+    backward passes spread over the iterations (the time model's units)."""
+    units = {
+        planner: engine._validate_plan("test", _plan(0, planner=planner, planner_options=options)).units
+        for planner, options in (("cem", None), ("icem", {"population_decay": 2.0}), ("gd", {"seed_samples": 32}))
+    }
+    h, s, it = SMALL_PLAN["horizon"], SMALL_PLAN["samples"], SMALL_PLAN["iterations"]
+    assert units["cem"] == s * h
+    assert units["icem"] == -(-(16 + 8 + 8) // it) * h  # max(16 / 2^i, 2 x top-4)
+    assert units["gd"] == -(-(32 + it * s * 3) // it) * h
+
+
 def test_a_calibrated_weight_reaches_the_planner_as_the_raw_weight_it_stands_for():
     import torch
 

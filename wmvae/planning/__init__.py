@@ -21,7 +21,7 @@ _EXPORTS = {
     "wmvae.planning.mpc": ("MPCController", "MPCStep", "RecedingHorizon", "Turn", "split_plan"),
     "wmvae.planning.problem": ("NOVELTY_SCALES", "Plan", "PlanProblem"),
     "wmvae.planning.protocol": ("PlanningModel",),
-    "wmvae.planning.registry": ("DEFAULT_PLANNER", "PLANNERS", "PlannerSpec", "option_fields", "parse_options", "planner_spec", "widest_step"),
+    "wmvae.planning.registry": ("DEFAULT_PLANNER", "PLANNERS", "PlannerSpec", "option_fields", "parse_options", "plan_rows", "planner_spec", "widest_step"),
     "wmvae.planning.sampling": ("CEMOptions", "ICEMOptions", "MPPIOptions"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
@@ -49,6 +49,7 @@ __all__ = [
     "Turn",
     "option_fields",
     "parse_options",
+    "plan_rows",
     "planner_spec",
     "split_plan",
     "widest_step",
@@ -75,5 +76,5 @@ if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
     from wmvae.planning.mpc import MPCController, MPCStep, RecedingHorizon, Turn, split_plan
     from wmvae.planning.problem import NOVELTY_SCALES, Plan, PlanProblem
     from wmvae.planning.protocol import PlanningModel
-    from wmvae.planning.registry import DEFAULT_PLANNER, PLANNERS, PlannerSpec, option_fields, parse_options, planner_spec, widest_step
+    from wmvae.planning.registry import DEFAULT_PLANNER, PLANNERS, PlannerSpec, option_fields, parse_options, plan_rows, planner_spec, widest_step
     from wmvae.planning.sampling import CEMOptions, ICEMOptions, MPPIOptions

@@ -68,6 +68,11 @@ def _cost_dtype(device: torch.device) -> torch.dtype:
     return torch.float32 if device.type == "mps" else torch.float64
 
 
+BACKWARD_COST = 2
+"""Rollouts of one trajectory that back-propagating through it costs (about two: a gradient
+planner's row counts 1 + this many), wherever compute is compared or budgeted."""
+
+
 @dataclass
 class PlannerStats:
     """Where :meth:`CEMPlanner.step` spent its time (cumulative until :meth:`reset`).
@@ -83,7 +88,8 @@ class PlannerStats:
     rows: int = 0
     """Trajectories rolled out."""
     backward_rows: int = 0
-    """Trajectories back-propagated through (gradient planners; a backward pass costs about two rollouts)."""
+    """Trajectories back-propagated through (gradient planners; a backward pass costs
+    :data:`BACKWARD_COST` rollouts)."""
     model_time_s: float = 0.0
     """Seconds inside rollout + novelty."""
     step_time_s: float = 0.0
@@ -132,6 +138,11 @@ class PlanState(PlanProgress):
         """Samples the next iteration draws (the problem's ``samples``, or fewer as iCEM shrinks)."""
         p = self.problem
         return p.options.population(p.samples, p.topk, self.iteration)
+
+    @property
+    def next_step_rows(self) -> int:
+        """Rollouts of one trajectory that the next step costs (what the server's time model counts)."""
+        return self.population
 
     def result(self) -> Plan:
         """The plan so far: the lowest-cost trajectory evaluated, in scene units and normalised."""
@@ -225,6 +236,11 @@ class CEMPlanner:
             retain_freed_memory()
 
     # --- public API --------------------------------------------------------------------------
+    @staticmethod
+    def plan_rows(samples: int, topk: int, iterations: int, options: CEMOptions) -> int:
+        """Trajectories a plan of these settings rolls out in all (iCEM's shrink included)."""
+        return sum(options.population(samples, topk, i) for i in range(iterations))
+
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
         """Plan every problem to completion, all of them batched in each iteration."""
         states = []

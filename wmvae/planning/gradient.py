@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wmvae.planning.cem import PlannerStats
+from wmvae.planning.cem import BACKWARD_COST, PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
 from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
 from wmvae.planning.protocol import PlanningModel
@@ -100,6 +100,14 @@ class GDState(PlanProgress):
     _scene_high: Tensor | None = field(default=None, repr=False)
     _novelty_divisor: float = field(default=1.0, repr=False)
 
+    @property
+    def next_step_rows(self) -> int:
+        """Rollouts of one trajectory that the next step costs: the seed candidates (forward
+        only), or every restart forward and back."""
+        if not self.seeded:
+            return int(self.actions.shape[0])
+        return self.problem.samples * (1 + BACKWARD_COST)
+
     def result(self) -> Plan:
         if self.best_actions is None:
             raise RuntimeError("no gradient step has run for this problem yet: call GradientPlanner.step first")
@@ -140,6 +148,12 @@ class GradientPlanner:
         while not all(s.done for s in states):
             self.step(states)
         return [s.result() for s in states]
+
+    @staticmethod
+    def plan_rows(samples: int, topk: int, iterations: int, options: GDOptions) -> int:
+        """Rollouts of one trajectory that a plan of these settings costs in all: its seed
+        candidates, then every restart forward and back in each iteration."""
+        return options.seed_samples + iterations * samples * (1 + BACKWARD_COST)
 
     def start(self, problem: PlanProblem) -> GDState:
         if not isinstance(problem.options, GDOptions):

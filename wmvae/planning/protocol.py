@@ -11,7 +11,7 @@ channels, ``A`` numbers in one model-step action (``frameskip * action_dim``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -75,6 +75,12 @@ class PlannerState(Protocol):
     iteration: int
     """Iterations run so far."""
 
+    @property
+    def next_step_rows(self) -> int:
+        """Rollouts of one trajectory that its next step costs (a back-propagated one counts
+        1 + :data:`wmvae.planning.cem.BACKWARD_COST`)."""
+        ...
+
     def cancel(self) -> None:
         """Stop planning it; :meth:`result` then returns the best plan so far."""
         ...
@@ -92,6 +98,11 @@ class Planner(Protocol):
     over every unfinished state of the model, one iteration at a time, so that requests
     arriving mid-plan join the next world-model batch; :meth:`plan` runs problems to the end.
     """
+
+    @staticmethod
+    def plan_rows(samples: int, topk: int, iterations: int, options: Any) -> int:
+        """Rollouts of one trajectory that a plan of these settings costs in all (as :attr:`PlannerState.next_step_rows`)."""
+        ...
 
     def start(self, problem: "PlanProblem") -> PlannerState:
         """Validate ``problem`` against the model and set up its state (no model call); ValueError names the field."""

@@ -60,6 +60,12 @@ def widest_step(samples: int, options: Any) -> int:
     return max(int(samples), int(getattr(options, "seed_samples", 0) or 0))
 
 
+def plan_rows(name: str, samples: int, topk: int, iterations: int, options: Any) -> int:
+    """Rollouts of one trajectory that a plan costs in all, a back-propagated trajectory counted as
+    1 + :data:`wmvae.planning.cem.BACKWARD_COST` of them (the server's time model counts these)."""
+    return int(planner_spec(name).planner_class.plan_rows(samples, topk, iterations, options))
+
+
 def option_fields(name: str) -> dict[str, Any]:
     """Planner ``name``'s options and their defaults."""
     return {f.name: f.default for f in dataclasses.fields(planner_spec(name).options)}
