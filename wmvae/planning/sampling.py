@@ -14,7 +14,9 @@ CoRL 2020) draws temporally correlated ("coloured", power spectrum 1/f^beta) noi
 fraction of the elites across iterations and shrinks the population geometrically, so that
 later, narrower iterations cost less. Its elite memory across MPC steps is the plan's
 ``elites_normalized``, shifted past the executed actions into the next problem's
-``warm_elites`` (:mod:`wmvae.planning.mpc` does it). Left out here: executing the mean.
+``warm_elites`` (:mod:`wmvae.planning.mpc` does it). As iCEM does, and unlike DINO-WM's CEM,
+which executes the final mean, every planner of the family answers the best trajectory it
+evaluated (the mean is sample 0 of each iteration, so it is never worse in the model).
 
 Shapes: ``S`` samples, ``T`` horizon, ``A`` numbers in one model-step action.
 """
