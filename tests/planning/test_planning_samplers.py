@@ -234,3 +234,11 @@ def test_plan_rows_are_what_the_planner_counts_step_by_step(planner, samples, to
         announced += state.next_step_rows
         solver.step([state])
     assert announced == expected == solver.stats.rows + BACKWARD_COST * solver.stats.backward_rows
+
+
+@pytest.mark.parametrize("horizon", [2, 3])
+def test_colored_noise_of_a_short_horizon_is_white(horizon):
+    # One non-zero frequency, which the zero frequency copies: nothing to shape.
+    pink = colored_noise(16, horizon, 2, 2.0, torch.Generator().manual_seed(0))
+    white = colored_noise(16, horizon, 2, 0.0, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(pink, white)

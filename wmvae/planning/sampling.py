@@ -140,6 +140,7 @@ def colored_noise(samples: int, horizon: int, width: int, beta: float, generator
 
     White noise is shaped in the frequency domain; the zero frequency takes the weight of the
     lowest non-zero one, so that beta > 0 does not put unbounded power into a constant offset.
+    A horizon of 3 or less has one non-zero frequency, so its noise is white whatever beta.
     """
     white = torch.randn(samples, width, horizon, generator=generator)
     if beta == 0 or horizon == 1:
