@@ -56,7 +56,7 @@ from wmvae.planning.problem import (
     Plan,
     PlanProblem,
 )
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean, scene_units
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import CEMOptions
 from wmvae.runtime import retain_freed_memory
@@ -155,9 +155,7 @@ class PlanState(PlanProgress):
         elites = elites_normalized = None
         if self.kept_elites is not None:
             elites_normalized = self.kept_elites.detach().float().cpu().numpy()
-            with torch.no_grad():
-                scene = torch.minimum(torch.maximum(model.denormalize_actions(self.kept_elites), self._low), self._high)
-            elites = scene.detach().float().cpu().numpy()
+            elites = scene_units(model, self.kept_elites, self._low, self._high).float().cpu().numpy()
         return Plan(
             actions=actions.detach().float().cpu().numpy(),
             actions_normalized=self.best_actions.detach().float().cpu().numpy(),

@@ -53,6 +53,12 @@ def initial_mean(problem: PlanProblem, width: int, device: torch.device) -> Tens
     return mean
 
 
+def scene_units(model: "PlanningModel", actions: Tensor, low: Tensor, high: Tensor) -> Tensor:
+    """(..., A) normalised actions -> scene units, clamped to [low, high] (A,)."""
+    with torch.no_grad():
+        return torch.minimum(torch.maximum(model.denormalize_actions(actions), low), high)
+
+
 def initial_elites(problem: PlanProblem, width: int, device: torch.device) -> Tensor | None:
     """(E, T, A) the warm elites, padded after their end (or truncated) with the prior mean 0; None without."""
     if problem.warm_elites is None:
@@ -106,7 +112,7 @@ class PlanProgress:
         with torch.no_grad():
             if self.best_novelty is None:
                 self.best_novelty = step_novelty(model, self.problem.z_start, self.best_actions, self.best_latents)
-            return torch.minimum(torch.maximum(model.denormalize_actions(self.best_actions), low), high)
+            return scene_units(model, self.best_actions, low, high)
 
     def _finish(self, reason: str) -> None:
         self.done = True
