@@ -41,16 +41,21 @@ def test_split_plan_rejects_an_impossible_execute_count(execute):
         split_plan(_plan(np.zeros((5, 2), np.float32)), execute=execute)
 
 
+def _recording(planner: CEMPlanner) -> tuple:
+    """A plan function for MPCController that plans with ``planner`` and keeps every problem it got."""
+    seen: list[PlanProblem] = []
+
+    def plan_fn(problem: PlanProblem) -> Plan:
+        seen.append(problem)
+        return planner.plan([problem])[0]
+
+    return plan_fn, seen
+
+
 def test_mpc_closed_loop_reaches_the_goal_and_warm_starts_each_replan():
     model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-0.5, action_high=0.5)
     goal = torch.tensor([[1.5, -1.0]])
-    planner = CEMPlanner(model)
-    seen_warm_starts = []
-
-    def plan_fn(problem: PlanProblem) -> Plan:
-        seen_warm_starts.append(problem.warm_start)
-        return planner.plan([problem])[0]
-
+    plan_fn, seen = _recording(CEMPlanner(model))
     controller = MPCController(plan_fn, execute=2)
     z = torch.zeros(1, 2)
     for step in range(4):
@@ -60,8 +65,8 @@ def test_mpc_closed_loop_reaches_the_goal_and_warm_starts_each_replan():
         # The "environment" is the toy's own dynamics: execute the actions, observe.
         z = model.rollout(z[None], torch.as_tensor(out.actions_normalized)[None])[0, -1]
     assert float((z - goal).square().mean()) < 1e-2
-    assert seen_warm_starts[0] is None
-    assert all(w is not None and w.shape == (4, 2) for w in seen_warm_starts[1:])
+    assert seen[0].warm_start is None
+    assert all(p.warm_start is not None and p.warm_start.shape == (4, 2) for p in seen[1:])
     controller.reset()
     assert controller.warm_start is None
 
@@ -144,13 +149,7 @@ def test_elites_for_keeps_at_most_samples_minus_one():
 
 def test_mpc_controller_carries_icem_elites_into_the_next_problem():
     model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-0.5, action_high=0.5)
-    planner = CEMPlanner(model)
-    seen = []
-
-    def plan_fn(problem: PlanProblem) -> Plan:
-        seen.append(problem.warm_elites)
-        return planner.plan([problem])[0]
-
+    plan_fn, seen = _recording(CEMPlanner(model))
     controller = MPCController(plan_fn, execute=1)
     z = torch.zeros(1, 2)
     for step in range(3):
@@ -158,7 +157,7 @@ def test_mpc_controller_carries_icem_elites_into_the_next_problem():
                                          planner="icem", options={"keep_elites": 0.5}))
         z = model.rollout(z[None], torch.as_tensor(out.actions_normalized)[None])[0, -1]
         np.testing.assert_array_equal(controller.warm_elites, out.plan.elites_normalized[:, 1:])
-    assert seen[0] is None
-    assert all(e is not None and e.shape == (2, 2, 2) for e in seen[1:])
+    assert seen[0].warm_elites is None
+    assert all(p.warm_elites is not None and p.warm_elites.shape == (2, 2, 2) for p in seen[1:])
     controller.reset()
     assert controller.warm_elites is None
