@@ -119,7 +119,7 @@ class PlanResponse(BaseModel):
     stop_reason: str
     seed: int
     elites: list[list[list[float]]] | None = Field(
-        None, description="(K', T, A) scene units, lowest cost first: the elites the planner keeps (icem), to send back "
+        None, description="(K', T, A) scene units, lowest cost first: the elites the planner keeps (icem; gd with keep_elites), to send back "
         "shifted as the next plan's warm_elites; absent for planners that keep none",
     )
     timings: Timings

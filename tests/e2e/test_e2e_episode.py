@@ -139,4 +139,5 @@ def test_icem_elites_are_sent_back_past_the_executed_actions(fast_scene, memory)
         assert "elite_memory" not in settings.key_payload  # keyed as before the memory existed
     # Planners that keep no elites key as before too.
     assert "elite_memory" not in PlannerSettings(planner="gd", topk=1).key_payload
+    assert PlannerSettings(planner="gd", samples=4, topk=4, planner_options=(("keep_elites", 1.0),)).key_payload["elite_memory"]
     assert "elite_memory" not in PlannerSettings(planner="icem", planner_options=(("keep_elites", 0.0),)).key_payload

@@ -143,3 +143,15 @@ def test_tiny_world_model_plans_with_gradients(tiny_model):
     assert plan.actions.shape == (2, 4) and np.isfinite(plan.total_cost)
     assert plan.cost_history[-1] <= plan.cost_history[0]
     assert plan.novelty.shape == (2,) and plan.novelty_cost > 0
+
+
+def test_keep_elites_answers_the_last_evaluated_sequences_lowest_cost_first():
+    plan = GradientPlanner(_slot_toy()).plan([_problem(samples=4, topk=4, iterations=5, options={"keep_elites": 0.5})])[0]
+    assert plan.elites.shape == plan.elites_normalized.shape == (2, 3, 2)
+    assert plan.total_cost <= plan.elite_costs[0] <= plan.elite_costs[1]  # the best of any iteration, then the last's
+    model = _slot_toy()
+    z = model.rollout(torch.zeros(2, 1, 3, 2), torch.as_tensor(plan.elites_normalized))[:, -1]
+    np.testing.assert_allclose((z - GOAL).square().mean(dim=(1, 2)).numpy(), plan.elite_costs[:2], rtol=1e-5)  # as evaluated
+    assert GradientPlanner(_slot_toy()).plan([_problem(samples=4, topk=4, iterations=5)])[0].elites is None  # off by default
+    with pytest.raises(ValueError, match="keep_elites"):
+        _problem(options={"keep_elites": 1.5})

@@ -35,7 +35,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import BACKWARD_COST, PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean, scene_units
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -56,11 +56,15 @@ class GDOptions:
     seed_samples: int = 0
     """Candidates scored once (forward only) before the first step; the restarts start from the
     ``samples`` lowest-cost of them. 0: the restarts are drawn directly."""
+    keep_elites: float = 0.0
+    """Fraction of the ``topk`` reported sequences that the plan answers as its ``elites``, for
+    the next MPC step's ``warm_elites`` (its restarts then start where these ended); 0: none."""
 
     def __post_init__(self) -> None:
         checks = (("lr", 0.0 < self.lr <= 10.0, "in (0, 10]"), ("beta1", 0.0 <= self.beta1 < 1.0, "in [0, 1)"),
                   ("beta2", 0.0 <= self.beta2 < 1.0, "in [0, 1)"), ("lr_final", 0.0 <= self.lr_final <= 1.0, "in [0, 1]"),
-                  ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"))
+                  ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"),
+                  ("keep_elites", 0.0 <= self.keep_elites <= 1.0, "in [0, 1]"))
         for name, ok, wanted in checks:
             if not (math.isfinite(getattr(self, name)) and ok):
                 raise OptionError(name, f"must be {wanted}, got {getattr(self, name)!r}")
@@ -69,6 +73,10 @@ class GDOptions:
         """The options' rule that involves the problem's ``samples`` (the restarts)."""
         if 0 < self.seed_samples < samples:
             raise OptionError("seed_samples", f"must be 0 or at least samples = {samples} (the restarts are picked from them), got {self.seed_samples}")
+
+    def kept_elites(self, topk: int) -> int:
+        """How many of the ``topk`` reported sequences the plan answers as ``elites`` (as iCEM's rule)."""
+        return int(self.keep_elites * topk)
 
 
 def annealed_lr(options: GDOptions, step: int, iterations: int) -> float:
@@ -91,6 +99,8 @@ class GDState(PlanProgress):
     """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
     last_costs: Tensor | None = None
     """(R,) eq. 4 cost of each sequence in the last iteration."""
+    last_actions: Tensor | None = None
+    """(R, T, A) the sequences the last iteration evaluated (``actions`` is one step further)."""
     _planner: "GradientPlanner | None" = field(default=None, repr=False)
     _m: Tensor | None = field(default=None, repr=False)
     _v: Tensor | None = field(default=None, repr=False)
@@ -115,6 +125,8 @@ class GDState(PlanProgress):
         k = min(self.problem.topk, self.last_costs.numel())
         order = torch.sort(self.last_costs, stable=True).indices[:k]
         end = self._t_end if self._t_end is not None else time.perf_counter()
+        keep = self.problem.options.kept_elites(k) if self.last_actions is not None else 0
+        elites = self.last_actions[order[:keep].to(self.last_actions.device)] if keep > 0 else None
         return Plan(
             actions=actions.float().cpu().numpy(),
             actions_normalized=self.best_actions.float().cpu().numpy(),
@@ -124,6 +136,8 @@ class GDState(PlanProgress):
             final_mean=self.actions[0].detach().float().cpu().numpy(), final_std=np.zeros_like(self.actions[0].cpu().numpy()),
             elite_indices=order.cpu().numpy().astype(np.int64), elite_costs=self.last_costs[order].cpu().numpy().astype(np.float64),
             cost_history=list(self.cost_history), predicted_latents=self.best_latents,
+            elites=None if elites is None else scene_units(self._planner.model, elites, self._scene_low, self._scene_high).float().cpu().numpy(),
+            elites_normalized=None if elites is None else elites.float().cpu().numpy(),
         )
 
 
@@ -283,6 +297,7 @@ class GradientPlanner:
         v_hat = s._v / (1 - o.beta2**s.iteration)
         lr = annealed_lr(o, s.iteration, s.problem.iterations)
         step = torch.nan_to_num(lr * m_hat / (v_hat.sqrt() + 1e-8))  # a diverged sequence stays where it is
+        s.last_actions = s.actions
         s.actions = torch.minimum(torch.maximum(s.actions - step, s._low), s._high)
         s.last_costs = costs[:, 0]
         best_now = float(costs[:, 0].min())
