@@ -68,7 +68,7 @@ class PlanResult:
     novelty_cost: float = 0.0
     """w * sum_t L_r as the server computed it (0 when w = 0)."""
     elites: np.ndarray | None = None
-    """(K', T, 4) float32 scene units, lowest cost first: the elites the planner keeps (icem),
+    """(K', T, 4) float32 scene units, lowest cost first: the elites the planner keeps (icem; gd with keep_elites),
     to send back past the executed actions as the next plan's ``warm_elites``; None otherwise."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Fields of the answer this client does not model (kept for the record)."""

@@ -136,7 +136,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_settings_arguments(parser, d)
     parser.add_argument(
         "--no-elite-memory", dest="elite_memory", action="store_false",
-        help="do not send a plan's kept elites (icem's) back with the next plan: iCEM without its elite memory across MPC steps",
+        help="do not send a plan's kept elites (icem's; gd's with keep_elites) back with the next plan: "
+        "iCEM without its elite memory across MPC steps",
     )
     parser.add_argument(
         "--novelty-scale", choices=NOVELTY_SCALES, default=d.novelty_scale,

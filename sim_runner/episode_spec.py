@@ -48,18 +48,17 @@ class PlannerSettings:
     novelty_scale: str = "raw"
     """How the server reads w: 'raw' (eq. 4), 'train_mean' or 'calibrated' (wmvae.planning.NOVELTY_SCALES)."""
     elite_memory: bool = True
-    """Send each plan's kept elites (iCEM's), shifted past the executed actions, back as the next
-    plan's ``warm_elites``: iCEM's elite memory across MPC steps. Planners that keep no elites
-    are unaffected."""
+    """Send each plan's kept elites (iCEM's, or gd's with ``keep_elites``), shifted past the executed
+    actions, back as the next plan's ``warm_elites``: iCEM's elite memory across MPC steps.
+    Planners that keep no elites are unaffected."""
 
     @property
     def keeps_elites(self) -> bool:
-        """Whether a plan of these settings keeps elites for the next one (iCEM with keep_elites > 0)."""
+        """Whether a plan of these settings answers elites for the next one (the options' ``kept_elites``:
+        iCEM's by default, gd's with ``keep_elites``)."""
         from wmvae.planning import parse_options  # torch: only the keys of planner settings need it
 
-        options = parse_options(self.planner, dict(self.planner_options), self.samples)
-        kept = getattr(options, "kept_elites", None)  # the CEM family's rule; gd keeps none
-        return kept is not None and kept(self.topk) > 0
+        return parse_options(self.planner, dict(self.planner_options), self.samples).kept_elites(self.topk) > 0
 
     @property
     def key_payload(self) -> dict[str, Any]:

@@ -2,7 +2,8 @@
 
 Each problem optimises ``samples`` action sequences at once (restarts): sequence 0 starts at
 the warm start (or the prior mean 0), the next ones at the problem's ``warm_elites`` if it has
-any, the others at the warm start plus ``init_std`` Gaussian noise. Every iteration rolls all of them out with gradients, takes the eq. 4 cost of each,
+any, the others at the warm start plus ``init_std`` Gaussian noise. Every iteration rolls all of
+them out with gradients, takes the eq. 4 cost of each,
 ``MSE(z_T, z_goal) + w * sum_t L_r(z_t)``, and moves each sequence one Adam step down its
 own gradient, then clamps it to the action bounds (projected gradient descent). The plan is
 the lowest-cost sequence evaluated in any iteration, as for CEM.

@@ -340,7 +340,7 @@ class Plan:
     """Best cost of each iteration."""
     elites: np.ndarray | None = None
     """(K', T, A) float32 scene units: the elites the planner would carry into another
-    iteration, lowest cost first (iCEM's kept elites; None for planners that keep none)."""
+    iteration, lowest cost first (iCEM's kept elites, gd's with keep_elites; None for planners that keep none)."""
     elites_normalized: np.ndarray | None = None
     """(K', T, A) the same, normalised: shifted past the executed actions, the next MPC plan's
     ``warm_elites``."""
