@@ -64,7 +64,9 @@ from server.metrics import Metrics
 from server.requests import (
     DEFAULT_HORIZON,
     DEFAULT_ITERATIONS,
+    DEFAULT_PLANNER,
     DEFAULT_SAMPLES,
+    DEFAULT_TOPK,
     ModelInfo,
     PlanInput,
     PlanOutput,
@@ -73,17 +75,29 @@ from server.requests import (
 )
 from server.settings import EngineSettings
 from server.tickets import Job, PlanJob, Ticket, settle
-from wmvae.planning import PLANNERS, plan_rows, widest_step
+from wmvae.planning import PLANNERS, parse_options, plan_rows, widest_step
 from wmvae.planning.protocol import Planner
 from wmvae.runtime import release_freed_memory
 from wmvae.world_model import WorldModel
 
 log = logging.getLogger(__name__)
 
+
 # How long an idle worker sleeps before it looks at its state again (it is woken on work).
 IDLE_WAIT_S = 0.5
 # Idle this long after work, the worker returns freed memory to the system.
 TRIM_AFTER_IDLE_S = 1.0
+
+
+# The plan request fields that :meth:`Engine.precheck_plan` reads, by their names in both transports.
+PRECHECKED_PLAN_FIELDS: tuple[str, ...] = ("samples", "topk", "iterations", "horizon", "planner", "planner_options", "deadline_s")
+
+
+def plan_step_units(planner: str, samples: int, topk: int, iterations: int, horizon: int, options: Any) -> int:
+    """Cost units of one step of a plan, on average: what it costs in all
+    (:func:`wmvae.planning.plan_rows`) spread over its iterations (the engine's time model)."""
+    rows = plan_rows(planner, samples, topk, iterations, options)
+    return admission.plan_units(math.ceil(rows / iterations), horizon)
 
 
 # --- the engine ------------------------------------------------------------------------------
@@ -236,27 +250,38 @@ class Engine:
         return name
 
     # --- submission (any thread) -------------------------------------------------------------
-    def precheck_plan(
-        self, model: str | None, samples: Any, horizon: Any, iterations: Any, deadline_s: Any, received_at: float
-    ) -> None:
+    def precheck_plan(self, model: str | None, fields: Mapping[str, Any], received_at: float) -> None:
         """The refusals that need no decoding: draining, a full queue, a deadline it cannot meet.
 
-        Transports call it before they decode the request's images, so that a refusal costs
-        milliseconds; :meth:`submit_plan` checks again. Ill-typed values are left to the
-        validation of :meth:`submit_plan`.
+        ``fields``: the request's ``samples``, ``topk``, ``horizon``, ``iterations``, ``planner``,
+        ``planner_options`` and ``deadline_s`` as sent (missing or None: the defaults). Transports
+        call it before they decode the request's images, so that a refusal costs milliseconds;
+        :meth:`submit_plan` checks again. A plan is counted as :meth:`submit_plan` counts it (a
+        ``gd`` plan's seeding and backward passes included); ill-typed values are left to its
+        validation, and only the queue's room is checked then.
         """
         name = self.resolve_model(model)
-        values = [validation.int_or_none(v, d) for v, d in ((samples, DEFAULT_SAMPLES), (horizon, DEFAULT_HORIZON), (iterations, DEFAULT_ITERATIONS))]
+        ints = [validation.int_or_none(fields.get(k), d) for k, d in (("samples", DEFAULT_SAMPLES), ("topk", DEFAULT_TOPK), ("iterations", DEFAULT_ITERATIONS), ("horizon", DEFAULT_HORIZON))]
+        units = None
+        if None not in ints:
+            samples, topk, iterations, horizon = ints
+            planner = fields.get("planner") or DEFAULT_PLANNER
+            try:
+                options = parse_options(planner, fields.get("planner_options"), samples)
+                units = plan_step_units(planner, samples, topk, iterations, horizon, options)
+            except (KeyError, TypeError, ValueError):
+                units = None  # submit_plan names what is wrong
+        deadline_s = fields.get("deadline_s")
         deadline = math.inf
         if isinstance(deadline_s, (int, float)) and not isinstance(deadline_s, bool) and 0 < deadline_s < math.inf:
             deadline = received_at + deadline_s
         with self._cond:
             self._check_accepting()
             self._purge_queue_locked()
-            if None in values:
+            if units is None:
                 self._check_queue_locked()
             else:
-                self._check_room_locked(name, admission.plan_units(values[0], values[1]), values[2], deadline, received_at)
+                self._check_room_locked(name, units, iterations, deadline, received_at)
 
     def submit_plan(self, inp: PlanInput) -> Ticket:
         """Validate a plan request and queue it; raises InvalidArgument, QueueFull, DeadlineExceeded or Unavailable."""
@@ -338,10 +363,9 @@ class Engine:
 
     def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
         checked, estimate = check_plan(name, self.models[name], self.estimators[name], self.plan_memory_budget, inp, self.settings)
-        rows = plan_rows(checked.planner, checked.samples, checked.topk, checked.iterations, checked.planner_options)
         return PlanJob(
             ticket=Ticket(self, "plan"), model=name, inp=checked, samples=widest_step(checked.samples, checked.planner_options),
-            units=admission.plan_units(math.ceil(rows / checked.iterations), checked.horizon),
+            units=plan_step_units(checked.planner, checked.samples, checked.topk, checked.iterations, checked.horizon, checked.planner_options),
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 

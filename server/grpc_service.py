@@ -31,7 +31,7 @@ from grpc_reflection.v1alpha import reflection
 from protos.codec import encode_tensor
 from server.auth import bearer_matches
 from server.codec import Observation, WireTensor, decode_observation, decode_tensor
-from server.engine import Engine
+from server.engine import PRECHECKED_PLAN_FIELDS, Engine
 from server.jobs import JOBS
 from server.requests import PLAN_SCALAR_FIELDS, ModelInfo, PlanInput, PlanOutput, Timings
 from server.errors import Code, InvalidArgument, ServiceError, clip, retry_after_header
@@ -176,10 +176,8 @@ class PlannerService(pb_grpc.PlannerServicer):
     async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
         async def work(received: float) -> pb.PlanResponse:
             # Refusals that need no decoding come first: a full queue answers in milliseconds.
-            self.engine.precheck_plan(
-                request.model, _optional(request, "samples"), _optional(request, "horizon"), _optional(request, "iterations"),
-                _optional(request, "deadline_s"), received,
-            )
+            fields = {k: _scalar(request, k) for k in PRECHECKED_PLAN_FIELDS if k != "planner_options"}
+            self.engine.precheck_plan(request.model, {**fields, "planner_options": dict(request.planner_options) or None}, received)
             ticket = await self._offload(lambda: self.engine.submit_plan(plan_input(request, received)))
             out = await await_ticket(ticket, deadline_at=_deadline_at(request, received))
             return plan_response(out, received)

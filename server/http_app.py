@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server import schemas
-from server.engine import Engine
+from server.engine import PRECHECKED_PLAN_FIELDS, Engine
 from server.auth import bearer_matches, default_allowed_hosts, host_allowed
 from server.errors import CODE_OF_HTTP_STATUS, HTTP_STATUS, Code, ServiceError, clip, retry_after_header
 from server.metrics import CONTENT_TYPE, Metrics
@@ -100,7 +100,7 @@ def _add_work_routes(app: FastAPI, engine: Engine, settings: ServerSettings, exe
         """Plan actions from a start to a goal observation (CEM, eq. 4)."""
         received = request.scope[RECEIVED_AT]
         # Refusals that need no decoding come first: a full queue answers in milliseconds.
-        engine.precheck_plan(body.model, body.samples, body.horizon, body.iterations, body.deadline_s, received)
+        engine.precheck_plan(body.model, {k: getattr(body, k) for k in PRECHECKED_PLAN_FIELDS}, received)
         ticket = await offload(lambda: engine.submit_plan(body.to_input(received)))
         return schemas.PlanResponse.of(await wait(ticket, request, body.deadline_s), received)
 

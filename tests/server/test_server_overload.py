@@ -74,6 +74,26 @@ def test_a_plan_that_cannot_meet_its_deadline_is_refused_at_once(world_model, ga
         engine.close(drain=False)
 
 
+def test_the_refusal_before_decoding_counts_a_plan_as_admission_does(world_model):
+    engine = make_engine(world_model)
+    try:
+        engine.step_rate.observe("test", 3000, 3.0)  # about 1,000 units per second, up to 3,000-unit steps
+        small = {**SMALL_PLAN, "deadline_s": 2.0}
+        engine.precheck_plan(None, small, time.perf_counter())  # 3 x 16 x 3 units: 0.15 s
+        # gd with 4 restarts but 3,000 seeding candidates: samples x horizon alone would say
+        # 0.04 s; its seeding and backward passes make it ~9 s, past the deadline.
+        seeded = {**small, "planner": "gd", "samples": 4, "topk": 1, "planner_options": {"seed_samples": 3000}}
+        with pytest.raises(DeadlineExceeded, match="even alone"):
+            engine.precheck_plan(None, seeded, time.perf_counter())
+        with pytest.raises(DeadlineExceeded, match="even alone"):
+            engine.submit_plan(_latent_plan(world_model, **seeded))
+        # Options the planner refuses are left to submit_plan, which names them.
+        engine.precheck_plan(None, {**seeded, "planner_options": {"seed_samples": 2.5}}, time.perf_counter())
+        engine.precheck_plan(None, {**seeded, "planner": "no such planner"}, time.perf_counter())
+    finally:
+        engine.close(drain=False)
+
+
 def test_no_estimate_refuses_a_plan_much_larger_than_any_step_measured(world_model):
     engine = make_engine(world_model)
     try:
