@@ -59,6 +59,25 @@ def test_the_novelty_gradient_bends_the_route():
     assert midpoint_height(2.0) > midpoint_height(0.0) + 0.2
 
 
+def test_without_the_novelty_gradient_the_steps_follow_the_goal_cost_and_eq4_still_picks():
+    start, goal = torch.zeros(1, 2), torch.tensor([[2.0, 0.0]])
+    model = LinearToyModel(torch.eye(2), latent_shape=(1, 2), action_low=-1.5, action_high=1.5,
+                           novelty_fn=nearest_neighbour_novelty(upper_arc()))
+    planner = GradientPlanner(model)
+
+    def plan(w: float, share: float):
+        problem = PlanProblem(start, goal, horizon=2, samples=8, topk=1, iterations=150, seed=1, novelty_weight=w,
+                              planner="gd", options={"lr": 0.05, "novelty_gradient": share}, init_std=0.3)
+        return planner.plan([problem])[0]
+
+    straight, undescended, bent = plan(0.0, 1.0), plan(2.0, 0.0), plan(2.0, 1.0)
+    # The same descent as w = 0: restart 0 ends where it ends there ...
+    np.testing.assert_allclose(undescended.final_mean, straight.final_mean, atol=1e-6)
+    # ... while the plan's cost is eq. 4's, the term included, and only the full gradient bends the route.
+    assert undescended.novelty_cost > 0 and undescended.total_cost == pytest.approx(undescended.goal_cost + undescended.novelty_cost)
+    assert bent.actions[0, 1] > undescended.actions[0, 1] + 0.2
+
+
 def test_the_cosine_schedule_runs_from_lr_to_lr_final_and_settles_nearer_the_optimum():
     options = GDOptions(lr=0.2, lr_final=0.05)
     assert annealed_lr(options, 1, 40) == pytest.approx(0.2)
@@ -126,6 +145,8 @@ def test_misuse_and_bad_options_raise_value_errors():
         _problem(options={"lr": 0.0})
     with pytest.raises(ValueError, match=r"options.lr_final must be in \[0, 1\]"):
         _problem(options={"lr_final": 1.5})
+    with pytest.raises(ValueError, match=r"options.novelty_gradient must be in \[0, 1\]"):
+        _problem(options={"novelty_gradient": -0.5})
     with pytest.raises(ValueError, match="options.seed_samples must be an integer"):
         _problem(options={"seed_samples": 2.5})
     with pytest.raises(ValueError, match="PlanProblem.options.seed_samples must be 0 or at least samples = 4"):

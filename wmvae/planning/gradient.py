@@ -12,7 +12,9 @@ Two options spend the gradient steps better (:class:`GDOptions`): ``seed_samples
 many candidates the same way and scores them once without gradients (a forward pass each,
 a third of a gradient step), so that the restarts begin at the lowest-cost of them rather
 than at random; ``lr_final`` anneals the step size along a cosine, so that the last steps
-settle into the minimum instead of circling it at the full step size.
+settle into the minimum instead of circling it at the full step size. ``novelty_gradient``
+scales the novelty term's share of the descent (0: the steps follow the goal cost alone, and
+eq. 4 only picks the plan among the sequences evaluated).
 
 Batching. :meth:`GradientPlanner.step` stacks the sequences of every state into one rollout
 per chunk of rows; the rows are independent, so each chunk's cost is back-propagated on its
@@ -60,12 +62,18 @@ class GDOptions:
     keep_elites: float = 0.0
     """Fraction of the ``topk`` reported sequences that the plan answers as its ``elites``, for
     the next MPC step's ``warm_elites`` (its restarts then start where these ended); 0: none."""
+    novelty_gradient: float = 1.0
+    """Share of the novelty term's gradient in each step: 1 descends eq. 4 itself; 0 descends the
+    goal cost alone while eq. 4 (the term included) still picks the plan among the sequences
+    evaluated, so that the steps cannot chase what lowers the VAE's score rather than what the
+    scene does."""
 
     def __post_init__(self) -> None:
         checks = (("lr", 0.0 < self.lr <= 10.0, "in (0, 10]"), ("beta1", 0.0 <= self.beta1 < 1.0, "in [0, 1)"),
                   ("beta2", 0.0 <= self.beta2 < 1.0, "in [0, 1)"), ("lr_final", 0.0 <= self.lr_final <= 1.0, "in [0, 1]"),
                   ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"),
-                  ("keep_elites", 0.0 <= self.keep_elites <= 1.0, "in [0, 1]"))
+                  ("keep_elites", 0.0 <= self.keep_elites <= 1.0, "in [0, 1]"),
+                  ("novelty_gradient", 0.0 <= self.novelty_gradient <= 1.0, "in [0, 1]"))
         for name, ok, wanted in checks:
             if not (math.isfinite(getattr(self, name)) and ok):
                 raise OptionError(name, f"must be {wanted}, got {getattr(self, name)!r}")
@@ -263,6 +271,8 @@ class GradientPlanner:
                                 for s, n in zip(states, counts)])
             w = torch.cat([torch.full((n,), s.problem.novelty_weight / s._novelty_divisor, device=self.device)
                            for s, n in zip(states, counts)])
+            w_descent = torch.cat([torch.full((n,), s.problem.options.novelty_gradient, device=self.device)
+                                   for s, n in zip(states, counts)]) * w
             autocast = torch.autocast(self.device.type, dtype=dtype) if dtype != torch.float32 else nullcontext()
             t_model = time.perf_counter()
             with torch.set_grad_enabled(with_grad), autocast:
@@ -270,7 +280,8 @@ class GradientPlanner:
                 goal = (z[:, -1].float() - z_goal).pow(2).mean(dim=(1, 2))
                 novelty = self.model.novelty(z).float() if bool((w > 0).any()) else None  # (r, T)
                 total = goal + (w * novelty.sum(dim=1) if novelty is not None else 0.0)
-                grad = torch.autograd.grad(total.sum(), x)[0] if with_grad else None
+                descent = goal + (w_descent * novelty.sum(dim=1) if novelty is not None else 0.0)
+                grad = torch.autograd.grad(descent.sum(), x)[0] if with_grad else None
             self.stats.model_time_s += time.perf_counter() - t_model
             for s, part in zip(states, torch.arange(x.shape[0]).split(counts)):
                 i0, i1 = int(part[0]), int(part[-1]) + 1
