@@ -1,17 +1,18 @@
 """Planning in the model on reachable goals: is the model exploited, or is the search too weak?
 
     python benchmarks/plan_in_model.py RUN_DIR --data HELDOUT.h5 [--episodes 20] [--steps 3]
-        [--samples 64 --topk 8 --iterations 5] [--weights 0,0.25] [--json OUT.json]
+        [--samples 64 --topk 8 --iterations 5] [--planner gd --planner-option seed_samples=64]
+        [--weights 0,0.25] [--json OUT.json]
         [--novelty-source dropout --dropout-samples 2]
 
 For each held-out episode, the start is frame 0 and the goal frame K (``--steps``), which the
 recorded actions reach. In the model, the goal cost L_g = MSE(z_K, z_goal) is computed for
-the recorded actions, for no action (the start latent itself), and for CEM's plan of horizon K
+the recorded actions, for no action (the start latent itself), and for the planner's plan of horizon K
 (one open-loop plan, novelty weight w). The plan is then executed in the simulator from the
 same start (the scene is reset with the episode's recorded seed) and its final Chamfer distance
-to the goal is compared with the start's. Read the result as the issue does:
+to the goal is compared with the start's. Read the result as one of three cases:
 
-- CEM's plan costs less in the model than the recorded actions, yet ends further in the
+- the plan costs less in the model than the recorded actions, yet ends further in the
   simulator: the model is wrong where the planner goes (the failure novelty is for);
 - it costs more: the search is too weak;
 - the recorded actions do not score well either: the cost itself is the problem.
@@ -35,7 +36,8 @@ from sim_runner.scenes import make_scene
 from wmvae.checkpoint import load_checkpoint
 from wmvae.config import NOVELTY_SOURCES
 from wmvae.data import open_dataset
-from wmvae.planning import CEMPlanner, PlanProblem
+from wmvae.planning import PLANNERS, PlanProblem, parse_options, planner_spec
+from wmvae.planning.protocol import Planner
 
 
 def parse_args() -> argparse.Namespace:
@@ -47,6 +49,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=64)
     p.add_argument("--topk", type=int, default=8)
     p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--planner", default="cem", choices=list(PLANNERS), help="the planner (as wmvae bench --planner)")
+    p.add_argument("--planner-option", type=_option, action="append", default=[], metavar="KEY=NUMBER",
+                   help="one of the planner's own options, repeatable (as wmvae bench --planner-option)")
     p.add_argument("--weights", default="0")
     p.add_argument("--init-std", type=float, default=1.0, help="initial CEM std in normalised units (Algorithm 1: 1)")
     p.add_argument("--precision", default="auto")
@@ -56,9 +61,20 @@ def parse_args() -> argparse.Namespace:
     return p.parse_args()
 
 
-def episode_row(args: argparse.Namespace, model, planner: CEMPlanner, scene, ds, e: int, weights: list[float]) -> dict:
+def _option(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = None
+    if not sep or not key.strip() or number is None:
+        raise argparse.ArgumentTypeError(f"expected KEY=NUMBER, got {text!r}")
+    return key.strip(), number
+
+
+def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e: int, weights: list[float]) -> dict:
     """Held-out episode ``e``: the model's goal cost of the recorded actions, of no action and of
-    CEM's plan for every w, and the final Chamfer distance of each plan executed in ``scene``."""
+    the planner's plan for every w, and the final Chamfer distance of each plan executed in ``scene``."""
     k = args.steps
     frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
     z0, zg = model.encode(frames)
@@ -74,7 +90,8 @@ def episode_row(args: argparse.Namespace, model, planner: CEMPlanner, scene, ds,
            "novelty_recorded": float(nov_rec[0].sum())}
     for w in weights:
         problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
-                              novelty_weight=w, seed=1000 + e, init_std=args.init_std)
+                              novelty_weight=w, seed=1000 + e, init_std=args.init_std, planner=args.planner,
+                              options=dict(args.planner_option) or None)
         plan = planner.plan([problem])[0]
         episode_start(scene, ds, e)
         for action in plan.actions.reshape(-1, 4):
@@ -113,13 +130,17 @@ def summarize(rows: list[dict], weights: list[float]) -> dict:
 
 def main() -> int:
     args = parse_args()
+    try:
+        parse_options(args.planner, dict(args.planner_option), args.samples)
+    except ValueError as exc:
+        raise SystemExit(f"error: --planner {args.planner} --planner-option: {exc}") from None
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
     model.set_inference_dtype(args.precision)
     try:
         model.set_novelty_source(args.novelty_source, args.dropout_samples)
     except ValueError as exc:
         raise SystemExit(f"error: --novelty-source {args.novelty_source} --dropout-samples {args.dropout_samples}: {exc}") from None
-    planner = CEMPlanner(model)
+    planner = planner_spec(args.planner).planner_class(model)
     weights = [float(w) for w in args.weights.split(",")]
     rows = []
     with open_dataset(args.data) as ds:

@@ -1,4 +1,4 @@
-"""benchmarks/plan_in_model.py end to end at a tiny size, with the dropout disagreement as the novelty."""
+"""benchmarks/plan_in_model.py end to end at a tiny size: CEM with the dropout disagreement as the novelty, and gd."""
 
 from __future__ import annotations
 
@@ -33,3 +33,16 @@ def test_plan_in_model_smoke(live_server, tmp_path: Path):
         assert summary[key]["median_novelty_plan"] > 0 and all(r[key]["final_cd_mm"] >= 0 for r in rows)
     bad = subprocess.run(cmd[:-2] + ["--dropout-samples", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--dropout-samples 1" in bad.stderr and ">= 2" in bad.stderr
+
+    # Another planner, with its own options (gd descends the VAE's score, so the VAE is the novelty here).
+    gd_json = tmp_path / "plan-gd.json"
+    gd = [sys.executable, str(ROOT / "benchmarks" / "plan_in_model.py"), live_server["checkpoint"], "--data", str(data),
+          "--episodes", "1", "--steps", "2", "--samples", "2", "--topk", "1", "--iterations", "2", "--weights", "0,1",
+          "--precision", "float32", "--planner", "gd", "--planner-option", "seed_samples=4", "--json", str(gd_json)]
+    out = subprocess.run(gd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(gd_json.read_text())
+    assert report["args"]["planner"] == "gd" and report["summary"]["episodes"] == 1
+    assert report["summary"]["w1"]["median_novelty_plan"] > 0
+    bad = subprocess.run(gd[:-4] + ["--planner-option", "seed_samples=1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "--planner gd --planner-option" in bad.stderr and "seed_samples" in bad.stderr
