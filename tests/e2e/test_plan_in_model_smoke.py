@@ -13,6 +13,12 @@ pytestmark = [pytest.mark.benchmark, pytest.mark.e2e]
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def _command(checkpoint: str, data: Path, *args: str) -> list[str]:
+    return [sys.executable, str(ROOT / "benchmarks" / "plan_in_model.py"), checkpoint, "--data", str(data),
+            "--steps", "2", "--iterations", "2", "--weights", "0,1",
+            "--precision", "float32", *args]
+
+
 def test_plan_in_model_smoke(live_server, tmp_path: Path):
     from sim_runner.collect import CollectConfig, collect
 
@@ -20,9 +26,8 @@ def test_plan_in_model_smoke(live_server, tmp_path: Path):
     fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
     collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
     out_json = tmp_path / "plan.json"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "plan_in_model.py"), live_server["checkpoint"], "--data", str(data),
-           "--episodes", "2", "--steps", "2", "--samples", "8", "--topk", "2", "--iterations", "2", "--weights", "0,1",
-           "--precision", "float32", "--novelty-source", "dropout", "--dropout-samples", "2", "--json", str(out_json)]
+    cmd = _command(live_server["checkpoint"], data, "--planner", "cem", "--episodes", "2", "--samples", "8", "--topk", "2",
+                   "--novelty-source", "dropout", "--dropout-samples", "2", "--json", str(out_json))
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     report = json.loads(out_json.read_text())
@@ -36,9 +41,8 @@ def test_plan_in_model_smoke(live_server, tmp_path: Path):
 
     # Another planner, with its own options (gd descends the VAE's score, so the VAE is the novelty here).
     gd_json = tmp_path / "plan-gd.json"
-    gd = [sys.executable, str(ROOT / "benchmarks" / "plan_in_model.py"), live_server["checkpoint"], "--data", str(data),
-          "--episodes", "1", "--steps", "2", "--samples", "2", "--topk", "1", "--iterations", "2", "--weights", "0,1",
-          "--precision", "float32", "--planner", "gd", "--planner-option", "seed_samples=4", "--json", str(gd_json)]
+    gd = _command(live_server["checkpoint"], data, "--planner", "gd", "--episodes", "1", "--samples", "2", "--topk", "1",
+                  "--planner-option", "seed_samples=4", "--json", str(gd_json))
     out = subprocess.run(gd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     report = json.loads(gd_json.read_text())
