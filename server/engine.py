@@ -82,7 +82,6 @@ from wmvae.world_model import WorldModel
 
 log = logging.getLogger(__name__)
 
-
 # How long an idle worker sleeps before it looks at its state again (it is woken on work).
 IDLE_WAIT_S = 0.5
 # Idle this long after work, the worker returns freed memory to the system.
@@ -261,7 +260,8 @@ class Engine:
         validation, and only the queue's room is checked then.
         """
         name = self.resolve_model(model)
-        ints = [validation.int_or_none(fields.get(k), d) for k, d in (("samples", DEFAULT_SAMPLES), ("topk", DEFAULT_TOPK), ("iterations", DEFAULT_ITERATIONS), ("horizon", DEFAULT_HORIZON))]
+        defaults = (("samples", DEFAULT_SAMPLES), ("topk", DEFAULT_TOPK), ("iterations", DEFAULT_ITERATIONS), ("horizon", DEFAULT_HORIZON))
+        ints = [validation.int_or_none(fields.get(k), d) for k, d in defaults]
         units = None
         if None not in ints:
             samples, topk, iterations, horizon = ints
@@ -270,7 +270,7 @@ class Engine:
                 options = parse_options(planner, fields.get("planner_options"), samples)
                 units = plan_step_units(planner, samples, topk, iterations, horizon, options)
             except (KeyError, TypeError, ValueError):
-                units = None  # submit_plan names what is wrong
+                pass  # submit_plan names what is wrong
         deadline_s = fields.get("deadline_s")
         deadline = math.inf
         if isinstance(deadline_s, (int, float)) and not isinstance(deadline_s, bool) and 0 < deadline_s < math.inf:
