@@ -17,7 +17,9 @@ to the goal is compared with the start's. Read the result as one of three cases:
 - it costs more: the search is too weak;
 - the recorded actions do not score well either: the cost itself is the problem.
 
-Each row also gives the summed novelty (the model's ``--novelty-source``) of the recorded
+Each row also gives the plan's RMS distance to the recorded actions, in the held-out data's
+per-dimension action stds (``benchmarks/cost_alignment.py`` measures how near the recorded
+pushes a plan must come), and the summed novelty (the model's ``--novelty-source``) of the recorded
 actions and of each plan: whether a weight on it pulls the plans toward what the data did.
 """
 
@@ -72,9 +74,11 @@ def _option(text: str) -> tuple[str, float]:
     return key.strip(), number
 
 
-def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e: int, weights: list[float]) -> dict:
+def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e: int, weights: list[float],
+                action_std: np.ndarray) -> dict:
     """Held-out episode ``e``: the model's goal cost of the recorded actions, of no action and of
-    the planner's plan for every w, and the final Chamfer distance of each plan executed in ``scene``."""
+    the planner's plan for every w, the final Chamfer distance of each plan executed in ``scene``,
+    and the plan's RMS distance to the recorded actions in ``action_std`` (A,) units."""
     k = args.steps
     frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
     z0, zg = model.encode(frames)
@@ -93,6 +97,7 @@ def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e:
                               novelty_weight=w, seed=1000 + e, init_std=args.init_std, planner=args.planner,
                               options=dict(args.planner_option) or None)
         plan = planner.plan([problem])[0]
+        plan_actions = np.asarray(plan.actions, dtype=np.float64).reshape(k, -1)
         episode_start(scene, ds, e)
         for action in plan.actions.reshape(-1, 4):
             _, _, _, _, info = scene.step(action)
@@ -100,8 +105,10 @@ def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e:
             "cost_plan": plan.goal_cost,
             "novelty_plan": float(np.sum(plan.novelty)),
             "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
+            "distance_to_recorded": float(np.sqrt(np.mean(((plan_actions - recorded.numpy()) / action_std) ** 2))),
         }
-    cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm" for w in weights)
+    cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm, "
+                      f"{row[f'w{w:g}']['distance_to_recorded']:.2f} stds from the recorded" for w in weights)
     print(f"ep {e}: start CD {row['start_cd_mm']:.1f} mm; model cost recorded {cost_rec:.4f}, no action {cost_none:.4f}; {cells}", flush=True)
     return row
 
@@ -124,6 +131,7 @@ def summarize(rows: list[dict], weights: list[float]) -> dict:
             "median_novelty_plan": float(np.median([r[key]["novelty_plan"] for r in rows])),
             "mean_final_cd_mm": float(np.mean([r[key]["final_cd_mm"] for r in rows])),
             "mean_ratio": float(np.mean([r[key]["final_cd_mm"] / r["start_cd_mm"] for r in rows if r["start_cd_mm"] > 0])),
+            "median_distance_to_recorded": float(np.median([r[key]["distance_to_recorded"] for r in rows])),
         }
     return summary
 
@@ -149,9 +157,10 @@ def main() -> int:
             raise SystemExit(f"--steps {k} must be in [1, {ds.num_frames - 1}] for {args.data}")
         n = min(args.episodes, ds.num_episodes)
         scene_cfg = recorded_scene_config(ds)
+        action_std = np.asarray(ds.actions[:], dtype=np.float64).reshape(-1, ds.actions.shape[-1]).std(0)
         with make_scene(ds.scene, config=scene_cfg) as scene:
             for e in range(n):
-                rows.append(episode_row(args, model, planner, scene, ds, e, weights))
+                rows.append(episode_row(args, model, planner, scene, ds, e, weights, action_std))
     summary = summarize(rows, weights)
     print(json.dumps(summary, indent=2))
     if args.json:

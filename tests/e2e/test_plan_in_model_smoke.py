@@ -36,6 +36,7 @@ def test_plan_in_model_smoke(live_server, tmp_path: Path):
     assert all(r["novelty_recorded"] > 0 for r in rows)
     for key in ("w0", "w1"):
         assert summary[key]["median_novelty_plan"] > 0 and all(r[key]["final_cd_mm"] >= 0 for r in rows)
+        assert all(r[key]["distance_to_recorded"] >= 0 for r in rows) and summary[key]["median_distance_to_recorded"] >= 0
     bad = subprocess.run(cmd[:-2] + ["--dropout-samples", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--dropout-samples 1" in bad.stderr and ">= 2" in bad.stderr
 
