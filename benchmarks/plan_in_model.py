@@ -59,8 +59,14 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--precision", default="auto")
     p.add_argument("--novelty-source", default="vae", choices=NOVELTY_SOURCES, help="eq. 4's L_r (as wmvae serve's)")
     p.add_argument("--dropout-samples", type=int, default=4, help="rollouts per dropout disagreement score")
+    p.add_argument("--warm-start-noise", type=float, default=None, metavar="S",
+                   help="an oracle's start: warm-start every plan at the recorded actions plus Gaussian noise of S "
+                        "normalised action stds (does the model's cost lead the planner from there to the recorded actions?)")
     p.add_argument("--json", default="")
-    return p.parse_args()
+    args = p.parse_args()
+    if args.warm_start_noise is not None and not args.warm_start_noise >= 0:
+        p.error(f"--warm-start-noise must be >= 0, got {args.warm_start_noise}")
+    return args
 
 
 def _option(text: str) -> tuple[str, float]:
@@ -78,7 +84,8 @@ def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e:
                 action_std: np.ndarray) -> dict:
     """Held-out episode ``e``: the model's goal cost of the recorded actions, of no action and of
     the planner's plan for every w, the final Chamfer distance of each plan executed in ``scene``,
-    and the plan's RMS distance to the recorded actions in ``action_std`` (A,) units."""
+    and the plan's RMS distance to the recorded actions in ``action_std`` (A,) units; with
+    ``--warm-start-noise`` also the warm start's own distance, model cost and final CD."""
     k = args.steps
     frames = np.stack([ds.frame(e, 0), ds.frame(e, k)])
     z0, zg = model.encode(frames)
@@ -92,10 +99,27 @@ def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e:
     start_cd = chamfer_distance(np.asarray(ds.particles[e, 0]), goal_particles)
     row = {"episode": e, "start_cd_mm": 1000 * start_cd, "cost_recorded": cost_rec, "cost_no_action": cost_none,
            "novelty_recorded": float(nov_rec[0].sum())}
+    warm = None
+    if args.warm_start_noise is not None:
+        noise = np.random.default_rng([7, e]).standard_normal(tuple(rec_norm.shape[1:]))
+        warm = rec_norm[0] + args.warm_start_noise * torch.as_tensor(noise, dtype=torch.float32)
+        ws = scene.workspace
+        warm_actions = np.clip(model.denormalize_actions(warm).numpy().astype(np.float64), ws.low, ws.high)
+        warm = model.normalize_actions(torch.as_tensor(warm_actions, dtype=torch.float32))
+        with torch.no_grad():
+            z_warm = model.rollout(z0[None, None], warm[None])
+        episode_start(scene, ds, e)
+        for action in warm_actions:
+            _, _, _, _, info = scene.step(action)
+        row["warm_start"] = {
+            "distance_to_recorded": float(np.sqrt(np.mean(((warm_actions - recorded.numpy()) / action_std) ** 2))),
+            "cost": float((z_warm[0, -1].float() - zg).pow(2).mean()),
+            "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
+        }
     for w in weights:
         problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
                               novelty_weight=w, seed=1000 + e, init_std=args.init_std, planner=args.planner,
-                              options=dict(args.planner_option) or None)
+                              options=dict(args.planner_option) or None, warm_start=warm)
         plan = planner.plan([problem])[0]
         plan_actions = np.asarray(plan.actions, dtype=np.float64).reshape(k, -1)
         episode_start(scene, ds, e)
@@ -123,6 +147,12 @@ def summarize(rows: list[dict], weights: list[float]) -> dict:
         "median_novelty_recorded": float(np.median([r["novelty_recorded"] for r in rows])),
         "mean_start_cd_mm": float(np.mean([r["start_cd_mm"] for r in rows])),
     }
+    if "warm_start" in rows[0]:
+        summary["warm_start"] = {
+            "median_distance_to_recorded": float(np.median([r["warm_start"]["distance_to_recorded"] for r in rows])),
+            "median_cost": float(np.median([r["warm_start"]["cost"] for r in rows])),
+            "mean_ratio": float(np.mean([r["warm_start"]["final_cd_mm"] / r["start_cd_mm"] for r in rows if r["start_cd_mm"] > 0])),
+        }
     for w in weights:
         key = f"w{w:g}"
         summary[key] = {

@@ -43,11 +43,16 @@ def test_plan_in_model_smoke(live_server, tmp_path: Path):
     # Another planner, with its own options (gd descends the VAE's score, so the VAE is the novelty here).
     gd_json = tmp_path / "plan-gd.json"
     gd = _command(live_server["checkpoint"], data, "--planner", "gd", "--episodes", "1", "--samples", "2", "--topk", "1",
-                  "--planner-option", "seed_samples=4", "--json", str(gd_json))
+                  "--warm-start-noise", "0", "--planner-option", "seed_samples=4", "--json", str(gd_json))
     out = subprocess.run(gd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     report = json.loads(gd_json.read_text())
     assert report["args"]["planner"] == "gd" and report["summary"]["episodes"] == 1
     assert report["summary"]["w1"]["median_novelty_plan"] > 0
+    warm = report["rows"][0]["warm_start"]  # noise 0: the warm start is the recorded actions themselves
+    assert warm["distance_to_recorded"] < 1e-4 and warm["cost"] == pytest.approx(report["rows"][0]["cost_recorded"], rel=1e-3)
+    assert report["summary"]["warm_start"]["median_distance_to_recorded"] < 1e-4
     bad = subprocess.run(gd[:-4] + ["--planner-option", "seed_samples=1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--planner gd --planner-option" in bad.stderr and "seed_samples" in bad.stderr
+    bad = subprocess.run(gd[:-6] + ["--warm-start-noise", "-1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "--warm-start-noise must be >= 0, got -1" in bad.stderr
