@@ -206,6 +206,10 @@ def main() -> int:
     with open_dataset(args.data) as ds:
         if not 1 <= args.steps <= ds.num_frames - 1:
             raise SystemExit(f"--steps {args.steps} must be in [1, {ds.num_frames - 1}] for {args.data}")
+        try:
+            recorded_scene_config(ds)  # the workers rebuild the scene from it
+        except ValueError as exc:
+            raise SystemExit(f"error: --data {args.data}: {exc}") from None
         n = min(args.episodes, ds.num_episodes)
     jobs = [(args.data, e, args.steps, args.random, args.perturbed, args.noise, args.seed) for e in range(n)]
     rows = []

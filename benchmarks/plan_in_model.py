@@ -80,6 +80,19 @@ def _option(text: str) -> tuple[str, float]:
     return key.strip(), number
 
 
+def _execute(scene, ds, e: int, actions: np.ndarray, goal_particles: np.ndarray) -> float:
+    """Final Chamfer distance (mm) to ``goal_particles`` of ``actions`` (K, A) executed from episode ``e``'s start."""
+    episode_start(scene, ds, e)
+    for action in actions:
+        _, _, _, _, info = scene.step(action)
+    return 1000 * chamfer_distance(info["particles"], goal_particles)
+
+
+def _distance(actions: np.ndarray, recorded: np.ndarray, action_std: np.ndarray) -> float:
+    """RMS distance of (K, A) ``actions`` to the ``recorded`` ones, in ``action_std`` (A,) units."""
+    return float(np.sqrt(np.mean(((actions - recorded) / action_std) ** 2)))
+
+
 def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e: int, weights: list[float],
                 action_std: np.ndarray) -> dict:
     """Held-out episode ``e``: the model's goal cost of the recorded actions, of no action and of
@@ -108,28 +121,22 @@ def episode_row(args: argparse.Namespace, model, planner: Planner, scene, ds, e:
         warm = model.normalize_actions(torch.as_tensor(warm_actions, dtype=torch.float32))
         with torch.no_grad():
             z_warm = model.rollout(z0[None, None], warm[None])
-        episode_start(scene, ds, e)
-        for action in warm_actions:
-            _, _, _, _, info = scene.step(action)
         row["warm_start"] = {
-            "distance_to_recorded": float(np.sqrt(np.mean(((warm_actions - recorded.numpy()) / action_std) ** 2))),
+            "distance_to_recorded": _distance(warm_actions, recorded.numpy(), action_std),
             "cost": float((z_warm[0, -1].float() - zg).pow(2).mean()),
-            "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
+            "final_cd_mm": _execute(scene, ds, e, warm_actions, goal_particles),
         }
     for w in weights:
         problem = PlanProblem(z0[None], zg, horizon=k, samples=args.samples, topk=args.topk, iterations=args.iterations,
                               novelty_weight=w, seed=1000 + e, init_std=args.init_std, planner=args.planner,
                               options=dict(args.planner_option) or None, warm_start=warm)
         plan = planner.plan([problem])[0]
-        plan_actions = np.asarray(plan.actions, dtype=np.float64).reshape(k, -1)
-        episode_start(scene, ds, e)
-        for action in plan.actions.reshape(-1, 4):
-            _, _, _, _, info = scene.step(action)
+        plan_actions = np.asarray(plan.actions, dtype=np.float64).reshape(recorded.shape)
         row[f"w{w:g}"] = {
             "cost_plan": plan.goal_cost,
             "novelty_plan": float(np.sum(plan.novelty)),
-            "final_cd_mm": 1000 * chamfer_distance(info["particles"], goal_particles),
-            "distance_to_recorded": float(np.sqrt(np.mean(((plan_actions - recorded.numpy()) / action_std) ** 2))),
+            "final_cd_mm": _execute(scene, ds, e, plan_actions, goal_particles),
+            "distance_to_recorded": _distance(plan_actions, recorded.numpy(), action_std),
         }
     cells = ", ".join(f"w={w:g}: plan {row[f'w{w:g}']['cost_plan']:.4f} -> CD {row[f'w{w:g}']['final_cd_mm']:.1f} mm, "
                       f"{row[f'w{w:g}']['distance_to_recorded']:.2f} stds from the recorded" for w in weights)
