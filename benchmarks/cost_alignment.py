@@ -70,6 +70,8 @@ def parse_args() -> argparse.Namespace:
     args = p.parse_args()
     if args.steps < 1 or args.random < 0 or args.perturbed < 0 or args.random + args.perturbed < 2:
         p.error("--steps must be >= 1 and --random + --perturbed >= 2")
+    if args.episodes < 1 or args.workers < 1:
+        p.error(f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     try:
         args.noise = [float(s) for s in args.noise.split(",")]
     except ValueError:

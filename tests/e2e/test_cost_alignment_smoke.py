@@ -61,3 +61,5 @@ def test_cost_alignment_smoke(live_server, tmp_path: Path):
     assert all(math.isfinite(summary[k]["median_spearman_with_cd"]) for k in ("real_mse", "model_mse", "real_pixels"))
     bad = subprocess.run(cmd[:-2] + ["--noise", "0,x"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--noise" in bad.stderr and "'0,x'" in bad.stderr
+    bad = subprocess.run(cmd[:-2] + ["--workers", "0"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "--workers must be >= 1, got 2 and 0" in bad.stderr
