@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
-from sim_runner.goals import episode_start, recorded_scene_config
+from sim_runner.goals import episode_start, recorded_scene_config, unmoved_episodes
 from sim_runner.metrics import chamfer_distance
 from sim_runner.policy import RandomPolicy
 from sim_runner.scenes import make_scene
@@ -213,7 +213,16 @@ def main() -> int:
         except ValueError as exc:
             raise SystemExit(f"error: --data {args.data}: {exc}") from None
         n = min(args.episodes, ds.num_episodes)
-    jobs = [(args.data, e, args.steps, args.random, args.perturbed, args.noise, args.seed) for e in range(n)]
+        # goal = start: every candidate's final / start CD is undefined, so such episodes say nothing
+        unmoved = unmoved_episodes(ds, n, args.steps)
+    if unmoved:
+        print(f"skipping episode(s) {', '.join(map(str, unmoved))} of {args.data}: its first {args.steps} recorded "
+              "pushes barely moved the object (goal = start)", file=sys.stderr)
+    episodes = [e for e in range(n) if e not in unmoved]
+    if not episodes:
+        raise SystemExit(f"error: --data {args.data}: in none of its first {n} episodes do the first {args.steps} "
+                         "recorded pushes move the object: no goal to compare candidates against")
+    jobs = [(args.data, e, args.steps, args.random, args.perturbed, args.noise, args.seed) for e in episodes]
     rows = []
     t0 = time.perf_counter()
     # the simulator is single-threaded: episodes run in parallel workers, the model scores them here

@@ -5,10 +5,12 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import pytest
 import torch
 
@@ -63,3 +65,10 @@ def test_cost_alignment_smoke(live_server, tmp_path: Path):
     assert bad.returncode != 0 and "--noise" in bad.stderr and "'0,x'" in bad.stderr
     bad = subprocess.run(cmd[:-2] + ["--workers", "0"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--workers must be >= 1, got 2 and 0" in bad.stderr
+    # Goals the recorded pushes never moved the heap to (frame 2 = frame 0) are skipped by name, not divided by.
+    unmoved = tmp_path / "unmoved.h5"
+    shutil.copy(data, unmoved)
+    with h5py.File(unmoved, "r+") as f:
+        f["particles"][:, 2] = f["particles"][:, 0]
+    bad = subprocess.run([unmoved if a == str(data) else a for a in cmd], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "skipping episode(s) 0, 1" in bad.stderr and "in none of its first 2 episodes" in bad.stderr
