@@ -202,9 +202,6 @@ def summarize(rows: list[dict]) -> dict:
 
 def main() -> int:
     args = parse_args()
-    model = load_checkpoint(args.run_dir, parts=("transition",))
-    model.set_inference_dtype(args.precision)
-    torch.set_num_threads(1)  # the other core simulates
     with open_dataset(args.data) as ds:
         if not 1 <= args.steps <= ds.num_frames - 1:
             raise SystemExit(f"--steps {args.steps} must be in [1, {ds.num_frames - 1}] for {args.data}")
@@ -223,6 +220,10 @@ def main() -> int:
         raise SystemExit(f"error: --data {args.data}: in none of its first {n} episodes do the first {args.steps} "
                          "recorded pushes move the object: no goal to compare candidates against")
     jobs = [(args.data, e, args.steps, args.random, args.perturbed, args.noise, args.seed) for e in episodes]
+    # the data are checked first: a bad file is refused before the model loads
+    model = load_checkpoint(args.run_dir, parts=("transition",))
+    model.set_inference_dtype(args.precision)
+    torch.set_num_threads(1)  # the other core simulates
     rows = []
     t0 = time.perf_counter()
     # the simulator is single-threaded: episodes run in parallel workers, the model scores them here
