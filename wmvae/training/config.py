@@ -61,6 +61,12 @@ class TrainConfig:
     )
     warmup_steps: int = doc("optimiser steps of linear warm-up with lr_schedule=cosine", 100)
     grad_clip: float = doc("clip the gradient norm of every step to this (0: no clipping, as DINO-WM)", 0.0)
+    ema_decay: float = doc(
+        "decay of an exponential moving average of the transition model's weights, updated after every optimiser "
+        "step; validation, the checkpoint and the later stages use the average (0: off, the last weights; e.g. "
+        "0.995). The decay ramps up as (1 + n) / (10 + n) over the first n updates",
+        0.0,
+    )
     val_fraction: float = doc("fraction of episodes held out for validation (at least one episode)", 0.1)
     rollout_horizon: int = doc("model steps of the open-loop validation rollout (cut to what the episodes allow)", 5)
     rollout_loss_steps: int = doc(
@@ -129,6 +135,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("weight_decay and grad_clip must be non-negative")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         for name in ("precision", "encode_precision"):

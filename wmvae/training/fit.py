@@ -1,6 +1,7 @@
 """The epoch loop every training stage shares: shuffling, the learning-rate schedule, mixed
-precision, gradient clipping, validation, metrics, and the checkpoint and resumable state
-written after every epoch (so a killed run continues from its last finished epoch)."""
+precision, gradient clipping, a moving average of the weights, validation, metrics, and the
+checkpoint and resumable state written after every epoch (so a killed run continues from its
+last finished epoch)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import logging
 import math
 import time
 from collections import defaultdict
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
+from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
 from wmvae.checkpoint import save_part
@@ -35,6 +38,40 @@ def stage_seed(seed: int, stage: str) -> int:
     # Each stage starts from its own seed, so a stage's result does not depend on how many
     # random numbers an earlier stage (or an earlier, interrupted run) drew.
     return (int(seed) * 1_000_003 + 7919 * (STAGES.index(stage) + 1)) % (2**63 - 1)
+
+
+def moving_average(module: torch.nn.Module, decay: float) -> AveragedModel:
+    """An exponential moving average of ``module``'s parameters, updated in place by
+    ``update_parameters(module)``. After n updates the new weights count 1 - d with
+    d = min(decay, (1 + n) / (10 + n)), so the first updates do not stay tied to the
+    initialisation (the ramp of TensorFlow's ExponentialMovingAverage)."""
+
+    def update(averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor) -> None:
+        n = float(num_averaged)
+        torch._foreach_lerp_(averaged, current, 1.0 - min(decay, (1.0 + n) / (10.0 + n)))
+
+    return AveragedModel(module, multi_avg_fn=update)
+
+
+def _copy_parameters(source: torch.nn.Module, target: torch.nn.Module) -> None:
+    with torch.no_grad():
+        for p_target, p_source in zip(target.parameters(), source.parameters(), strict=True):
+            p_target.copy_(p_source)
+
+
+@contextmanager
+def holding_average(module: torch.nn.Module, averaged: AveragedModel | None) -> Iterator[dict[str, torch.Tensor] | None]:
+    """Inside, ``module`` holds the averaged weights (for validation and the checkpoint); it gets
+    its own back on exit. Yields a copy of its own state (None without an average)."""
+    if averaged is None:
+        yield None
+        return
+    own = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    _copy_parameters(averaged.module, module)
+    try:
+        yield own
+    finally:
+        module.load_state_dict(own)
 
 
 class TrainingRun:
@@ -62,20 +99,29 @@ class TrainingRun:
         step: Step,
         validate: Callable[[], dict[str, Any]],
         on_start: Callable[[], None] | None = None,
+        ema_decay: float = 0.0,
     ) -> None:
         """Train ``module`` for epochs ``(done, epochs]`` on ``num_items`` shuffled items.
 
         ``step(indices)`` returns a dict of losses with ``"loss"`` to minimise; ``validate()``
         returns the epoch's validation metrics (run in eval mode, without gradients).
-        ``on_start`` runs once when the stage starts from scratch (not on resume).
+        ``on_start`` runs once when the stage starts from scratch (not on resume). With
+        ``ema_decay`` > 0 a moving average of the weights (:func:`moving_average`) is what is
+        validated, checkpointed and left in ``module`` at the end; training goes on from the
+        module's own weights, which the resumable state keeps beside the average.
         """
         shuffle = torch.Generator().manual_seed(stage_seed(self.tc.seed, stage))
         for group in optimizer.param_groups:  # saved with the optimiser, so a resumed run keeps it
             group.setdefault("base_lr", group["lr"])
-        done = self._resume(stage, module, optimizer, shuffle, on_start)
+        done, saved_average = self._resume(stage, module, optimizer, shuffle, on_start)
+        averaged = moving_average(module, ema_decay) if ema_decay > 0 else None
+        if averaged is not None and saved_average is not None:
+            averaged.load_state_dict(saved_average)
         self.metrics.truncate(stage, done)
         if done >= epochs:
             log.info("%s: %d epochs already trained (asked for %d); nothing to do", stage, done, epochs)
+            if averaged is not None and saved_average is not None:
+                _copy_parameters(averaged.module, module)
             module.eval()
             return
         if done:
@@ -89,17 +135,18 @@ class TrainingRun:
         for epoch in range(done + 1, epochs + 1):
             bar.set_description(f"{stage} epoch {epoch}/{epochs}")
             t0 = time.perf_counter()
-            sums, step_index = self._train_epoch(module, optimizer, step, num_items, shuffle, (step_index, total_steps), bar)
+            sums, step_index = self._train_epoch(module, optimizer, step, num_items, shuffle, (step_index, total_steps), bar, averaged)
             train_seconds = time.perf_counter() - t0
             module.eval()
-            with torch.no_grad(), autocast_context(self.precision, self.device):
-                val = validate()
-            record = {
-                "stage": stage, "epoch": epoch, "steps": step_index, "lr": optimizer.param_groups[0]["lr"],
-                **{f"train_{k}" if k != "loss" else "train_loss": v / num_items for k, v in sums.items()},
-                **val, **self._timing_fields(num_items, train_seconds, time.perf_counter() - t0),
-            }
-            self._save_epoch(stage, epoch, module, optimizer, shuffle, record)
+            with holding_average(module, averaged) as own_state:
+                with torch.no_grad(), autocast_context(self.precision, self.device):
+                    val = validate()
+                record = {
+                    "stage": stage, "epoch": epoch, "steps": step_index, "lr": optimizer.param_groups[0]["lr"],
+                    **{f"train_{k}" if k != "loss" else "train_loss": v / num_items for k, v in sums.items()},
+                    **val, **self._timing_fields(num_items, train_seconds, time.perf_counter() - t0),
+                }
+                self._save_epoch(stage, epoch, module, optimizer, shuffle, record, own_state, averaged)
             if time.perf_counter() - last_plot > PLOT_EVERY_SECONDS:
                 # Drawing costs about a second: refresh the curves now and then during a long
                 # stage; train() draws the final ones.
@@ -108,6 +155,8 @@ class TrainingRun:
             bar.set_postfix(loss=f"{record['train_loss']:.4g}", val=_first_number(val))
         bar.close()
         self.stage_seconds[stage] = round(time.perf_counter() - t_stage, 2)
+        if averaged is not None:
+            _copy_parameters(averaged.module, module)
         module.eval()
 
     def _timing_fields(self, num_items: int, train_seconds: float, epoch_seconds: float) -> dict[str, Any]:
@@ -120,22 +169,23 @@ class TrainingRun:
 
     def _resume(
         self, stage: str, module: torch.nn.Module, optimizer: torch.optim.Optimizer, shuffle: torch.Generator, on_start: Callable[[], None] | None
-    ) -> int:
+    ) -> tuple[int, dict[str, torch.Tensor] | None]:
         """Restore the stage's last finished epoch (module, optimiser, RNGs) and return its
-        number, or seed a fresh stage and return 0."""
+        number with the saved moving average's state (None if it kept none), or seed a fresh
+        stage and return (0, None)."""
         state = load_stage(self.run_dir, stage)
         if state is None:
             torch.manual_seed(stage_seed(self.tc.seed, stage))
             if on_start is not None:
                 on_start()
-            return 0
+            return 0, None
         module.load_state_dict(state.module)
         optimizer.load_state_dict(state.optimizer)
         torch.set_rng_state(state.torch_rng)
         if state.cuda_rng is not None and self.device.type == "cuda":
             torch.cuda.set_rng_state(state.cuda_rng, self.device)
         shuffle.set_state(state.shuffle_rng)
-        return state.epoch
+        return state.epoch, state.averaged
 
     def _train_epoch(
         self,
@@ -146,10 +196,11 @@ class TrainingRun:
         shuffle: torch.Generator,
         schedule: tuple[int, int],
         bar: Any,
+        averaged: AveragedModel | None = None,
     ) -> tuple[dict[str, float], int]:
         """One pass over the items in a shuffled order; ``schedule`` is (optimiser steps so far,
-        steps in all) for the learning-rate factor. Returns the item-weighted loss sums and the
-        optimiser steps after the epoch."""
+        steps in all) for the learning-rate factor; ``averaged`` is updated after every step.
+        Returns the item-weighted loss sums and the optimiser steps after the epoch."""
         tc = self.tc
         step_index, total_steps = schedule
         module.train()
@@ -167,6 +218,8 @@ class TrainingRun:
             if tc.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(module.parameters(), tc.grad_clip)
             optimizer.step()
+            if averaged is not None:
+                averaged.update_parameters(module)
             for key, value in losses.items():
                 sums[key] += float(value.detach()) * len(idx)
             bar.set_postfix(loss=f"{float(losses['loss'].detach()):.4g}")
@@ -174,13 +227,26 @@ class TrainingRun:
         return sums, step_index
 
     def _save_epoch(
-        self, stage: str, epoch: int, module: torch.nn.Module, optimizer: torch.optim.Optimizer, shuffle: torch.Generator, record: dict[str, Any]
+        self,
+        stage: str,
+        epoch: int,
+        module: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        shuffle: torch.Generator,
+        record: dict[str, Any],
+        own_state: dict[str, torch.Tensor] | None = None,
+        averaged: AveragedModel | None = None,
     ) -> None:
-        """The epoch's metrics, the checkpoint part and the state to resume from."""
+        """The epoch's metrics, the checkpoint part (of the weights ``module`` holds now) and the
+        state to resume from (``own_state``, the weights training goes on from, where they differ,
+        and the moving average's state)."""
         self.metrics.append(record)
         save_part(self.model, self.run_dir, stage)
         cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
-        state = StageState(epoch, module.state_dict(), optimizer.state_dict(), torch.get_rng_state(), shuffle.get_state(), cuda_rng)
+        state = StageState(
+            epoch, own_state if own_state is not None else module.state_dict(), optimizer.state_dict(), torch.get_rng_state(),
+            shuffle.get_state(), cuda_rng, averaged.state_dict() if averaged is not None else None,
+        )
         save_stage(self.run_dir, stage, state)
         self.epochs_run[stage].append(epoch)
 

@@ -72,7 +72,7 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
 
     optimizer = torch.optim.AdamW(transition.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     epochs = tc.transition_epochs(math.ceil(len(train_idx) / tc.batch_size)) if tc.steps else epochs
-    run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate)
+    run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate, ema_decay=tc.ema_decay)
 
 
 @torch.no_grad()

@@ -4,7 +4,8 @@
                                        world-model architecture, training config
     RUN_DIR/training/<stage>.pt        after every finished epoch: epoch, module and optimizer
                                        state, RNG states (global torch, CUDA when training on a
-                                       GPU, and the shuffling generator)
+                                       GPU, and the shuffling generator), and the weights'
+                                       moving average where the stage keeps one
 
 Stage files hold tensors, numbers and strings only (``torch.save`` of plain containers) and
 are read back with ``torch.load(weights_only=True)``: no pickled code runs on resume. Both are
@@ -49,6 +50,7 @@ class StageState:
     torch_rng: torch.Tensor
     shuffle_rng: torch.Tensor
     cuda_rng: torch.Tensor | None = None  # the current CUDA device's generator (dropout on a GPU)
+    averaged: dict[str, torch.Tensor] | None = None  # the moving average's state (TrainConfig.ema_decay)
 
 
 def save_stage(run_dir: str | Path, stage: str, state: StageState) -> Path:
@@ -66,6 +68,8 @@ def save_stage(run_dir: str | Path, stage: str, state: StageState) -> Path:
     }
     if state.cuda_rng is not None:
         payload["cuda_rng"] = state.cuda_rng
+    if state.averaged is not None:
+        payload["averaged"] = {k: v.detach().cpu() for k, v in state.averaged.items()}
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -90,6 +94,7 @@ def load_stage(run_dir: str | Path, stage: str) -> StageState | None:
         torch_rng=payload["torch_rng"],
         shuffle_rng=payload["shuffle_rng"],
         cuda_rng=payload.get("cuda_rng"),
+        averaged=payload.get("averaged"),
     )
 
 
