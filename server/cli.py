@@ -79,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-alive-timeout", type=float, default=d_server.keep_alive_timeout_s,
                         help="seconds an idle HTTP keep-alive connection stays open (gRPC: 60x this)")
     parser.add_argument("--max-connections", type=int, default=None,
-                        help="connections per transport; more are closed at once (default: what the open-file limit allows)")
+                        help="connections per transport; more are closed at once (default: what the open-file limit allows, "
+                             "a quarter of it to HTTP, which evicts idle connections at its cap, the rest to gRPC, which cannot)")
     parser.add_argument("--allowed-hosts", default=None, metavar="NAMES",
                         help="comma-separated Host header names HTTP answers to ('*': any; '.example.org': a domain); "
                              "default: the loopback names when bound to loopback, any otherwise")

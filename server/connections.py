@@ -44,9 +44,20 @@ def raise_open_file_limit() -> int:
     return soft
 
 
-def default_max_connections(open_file_limit: int) -> int:
-    """Connections per transport the open-file limit allows, two transports sharing it."""
-    return max(64, min(MAX_CONNECTIONS_CAP, (open_file_limit - FD_RESERVE) // 2))
+HTTP_SHARE = 0.25
+"""HTTP's share of the descriptors left for connections; gRPC gets the rest."""
+
+
+def default_max_connections(open_file_limit: int) -> tuple[int, int]:
+    """Connections (HTTP, gRPC) that the open-file limit allows, the two transports sharing it.
+
+    The shares are uneven on purpose: at its cap HTTP makes room by evicting an idle or slow
+    connection, so a smaller cap only recycles sockets, while gRPC (whose core has no such
+    eviction) refuses every new connection there, health checks included."""
+    room = max(0, open_file_limit - FD_RESERVE)
+    http = max(64, min(MAX_CONNECTIONS_CAP, int(room * HTTP_SHARE)))
+    grpc = max(64, min(MAX_CONNECTIONS_CAP, room - http))
+    return http, grpc
 
 
 def guarded_protocol(request_timeout_s: float, max_connections: int, on_close: Any = None) -> type:

@@ -74,9 +74,12 @@ class PlannerServer:
         self._loop = asyncio.get_running_loop()
         self._loop.set_default_executor(self._executor)
         install_accept_error_filter(self._loop)
-        max_connections = self.settings.max_connections or default_max_connections(raise_open_file_limit())
+        if self.settings.max_connections:
+            http_connections = grpc_connections = self.settings.max_connections
+        else:
+            http_connections, grpc_connections = default_max_connections(raise_open_file_limit())
         self._stop = asyncio.Event()
-        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor, max_connections=max_connections)
+        self._grpc = create_grpc_server(self.engine, self.settings, executor=self._executor, max_connections=grpc_connections)
         self.grpc_port = self._grpc.port
         await self._grpc.server.start()
         await self._grpc.set_serving(self.engine.ready)
@@ -84,7 +87,7 @@ class PlannerServer:
             create_app(self.engine, self.settings, executor=self._executor), host=self.settings.host, port=self.settings.http_port,
             log_config=None, access_log=self.access_log, lifespan="off", timeout_graceful_shutdown=5,
             timeout_keep_alive=self.settings.keep_alive_timeout_s,
-            http=guarded_protocol(self.settings.request_timeout_s, max_connections, self._count_closed),
+            http=guarded_protocol(self.settings.request_timeout_s, http_connections, self._count_closed),
         )
         self._http = _Uvicorn(config)
         self._http_task = asyncio.create_task(self._http.serve(), name="wmvae-http")

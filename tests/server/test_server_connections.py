@@ -136,3 +136,12 @@ def test_a_kept_alive_connection_serves_several_requests_and_then_times_out(serv
                 data += chunk
             assert data.startswith(b"HTTP/1.1 200"), data[:100]
         assert _closed_by_server(s, 5.0)  # keep-alive timeout of 1 s
+
+
+def test_the_default_caps_give_grpc_which_cannot_evict_the_larger_share():
+    from server.connections import FD_RESERVE, MAX_CONNECTIONS_CAP, default_max_connections
+
+    http, grpc_cap = default_max_connections(1024)
+    assert (http, grpc_cap) == (192, 576) and http + grpc_cap == 1024 - FD_RESERVE
+    assert default_max_connections(200) == (64, 64)  # a floor, whatever the limit
+    assert default_max_connections(1_000_000) == (MAX_CONNECTIONS_CAP, MAX_CONNECTIONS_CAP)
