@@ -48,7 +48,9 @@ def moving_average(module: torch.nn.Module, decay: float) -> AveragedModel:
 
     def update(averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor) -> None:
         n = float(num_averaged)
-        torch._foreach_lerp_(averaged, current, 1.0 - min(decay, (1.0 + n) / (10.0 + n)))
+        weight = 1.0 - min(decay, (1.0 + n) / (10.0 + n))
+        for mean, value in zip(averaged, current, strict=True):
+            mean.lerp_(value, weight)
 
     return AveragedModel(module, multi_avg_fn=update)
 
