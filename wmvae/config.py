@@ -87,6 +87,13 @@ class PredictorConfig:
         "DINO-WM). The change starts at zero, so an untrained model copies the last latent",
         False,
     )
+    normalize_latents: bool = doc(
+        "feed the predictor each latent minus the training frames' mean latent (per patch and "
+        "channel), divided by their spread, and scale its output back (False: the raw latents, as "
+        "DINO-WM). Where frames differ little (a thin rope on a plain floor) the raw latents are "
+        "mostly the mean, and the predictor can lose the part that changes",
+        False,
+    )
 
     def __post_init__(self) -> None:
         if self.action_encoding not in ACTION_ENCODINGS:

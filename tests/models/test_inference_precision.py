@@ -152,3 +152,19 @@ def test_copies_are_rebuilt_after_new_weights(tiny_model):
         tiny_model.load_state_dict(state)
         after = tiny_model.rollout(z, a)
     assert not torch.allclose(before, after)
+
+
+@pytest.mark.parametrize("predict_delta", [True, False])
+@pytest.mark.parametrize("fused", [False, True])
+def test_copy_of_a_normalised_predictor_matches_the_module(predict_delta, fused):
+    torch.manual_seed(0)
+    cfg = PredictorConfig(depth=2, heads=2, dim_head=8, mlp_dim=32, action_emb_dim=4, predict_delta=predict_delta,
+                          normalize_latents=True)
+    model = TransitionModel((9, 12), step_action_dim=4, history=1, cfg=cfg).eval()
+    for p in model.norm.parameters():
+        torch.nn.init.normal_(p)
+    model.set_latent_stats(2.0 + 0.2 * torch.randn(40, 9, 12))
+    z, a = 2.0 + 0.2 * torch.randn(5, 1, 9, 12), torch.randn(5, 3, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(InferencePredictor(model, torch.float32, fused=fused).rollout(z, a), model.rollout(z, a),
+                                   rtol=1e-5, atol=1e-5)

@@ -220,3 +220,19 @@ def test_ood_families_are_what_they_say():
         assert np.all(acts >= low - 1e-9) and np.all(acts <= high + 1e-9)
     with pytest.raises(ValueError, match="unknown out-of-distribution family"):
         family_actions("teleport", heap, 1, low, high, rng)
+
+
+def test_residual_stream_probe_reads_every_block_and_the_true_change(trained, tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from residual_stream import stream_rows
+
+    run_dir, _, heldout, cache = trained
+    rows = stream_rows(str(run_dir), str(heldout), frames=1000, cache_dir=str(cache))
+    depth = tiny_config().predictor.depth
+    assert [name for name, *_ in rows] == ["input"] + [f"block {i}" for i in range(depth)] + [
+        "final norm", "predicted change", "true change"]
+    assert all(rms > 0 and 0 < varying for _, rms, varying in rows)
+    # Over every held-out transition the true change is what copying the last latent gets wrong.
+    report = evaluate(run_dir, heldout, tmp_path, EvalConfig(horizon=1, candidates=4, transitions=4, strips=0,
+                                                            novelty=False, cache_dir=str(cache)))
+    assert rows[-1][1] ** 2 == pytest.approx(report.mse_copy[0], rel=1e-4)

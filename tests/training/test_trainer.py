@@ -311,3 +311,45 @@ def test_init_from_a_run_that_does_not_fit_is_a_clear_error(first_run, tmp_path,
     cfg.init_from = str(tmp_path / "absent")
     with pytest.raises(ValueError, match=r"--init-from .*absent.*does not exist"):
         train(tiny_h5, tmp_path / "absent-run", tiny_config(), cfg)
+
+
+def test_normalised_latents_come_from_the_training_episodes_and_fine_tuning_keeps_them(tmp_path, tiny_h5, make_dataset):
+    from safetensors.torch import load_file
+
+    config = tiny_config()
+    config.predictor.normalize_latents = True
+    cfg = _quick(tmp_path)
+    cfg.epochs = cfg.vae_epochs = cfg.decoder_epochs = 1
+    result = train(tiny_h5, tmp_path / "run", config, cfg)
+    model = load_checkpoint(result.run_dir)
+    (entry,) = (tmp_path / "latents").glob("*.safetensors")
+    latents = load_file(entry)["latents"]  # (E, T, N, D), every episode of the data set
+    train_episodes = json.loads((result.run_dir / "training" / "run.json").read_text())["split"]["train"]
+    expected = latents[train_episodes].flatten(0, 1)
+    torch.testing.assert_close(model.transition.latent_center, expected.mean(0))
+    torch.testing.assert_close(model.transition.latent_scale, (expected - expected.mean(0)).pow(2).mean().sqrt())
+
+    # Fine-tuning on other data keeps the statistics the weights were trained with.
+    cfg.init_from = str(result.run_dir)
+    tuned = train(make_dataset(tmp_path / "more.h5", seed=5), tmp_path / "tuned", config, cfg)
+    torch.testing.assert_close(load_checkpoint(tuned.run_dir).transition.latent_center, model.transition.latent_center)
+
+
+def test_a_predictor_no_better_than_copying_is_reported(tmp_path, tiny_h5, caplog):
+    cfg = _quick(tmp_path)
+    cfg.epochs = cfg.vae_epochs = cfg.decoder_epochs = 1
+    cfg.lr = 1e-12  # the predictor stays at its initialisation
+    with caplog.at_level("WARNING", logger="wmvae.training.stages"):
+        train(tiny_h5, tmp_path / "run", tiny_config(), cfg)
+    assert "no better than copying the last latent" in caplog.text
+    record = _records(tmp_path / "run")[0]
+    assert record["val_one_step_mse"] >= 0.99 * record["val_copy_mse"] > 0
+
+
+def test_collapse_is_told_from_not_having_learnt_yet():
+    from wmvae.training.stages import collapsed_to_copying
+
+    assert collapsed_to_copying([0.87, 1.0])  # the preset's Rope run: 0.0122, then 0.0140 of copying's 0.0140
+    assert not collapsed_to_copying([1.0, 1.0])  # not yet learnt (the final check reports this)
+    assert not collapsed_to_copying([0.87, 0.9])
+    assert not collapsed_to_copying([1.0])

@@ -99,8 +99,9 @@ class InferencePredictor:
             w = torch.cat([w, w.mean(0, keepdim=True).expand(extra, -1)])
             return cast(w), cast(torch.cat([b, b.mean().expand(extra)]))
 
-        def norm(ln: nn.LayerNorm) -> tuple[torch.Tensor, torch.Tensor]:
-            return cast(F.pad(ln.weight.detach().float() * ln_scale, (0, extra))), cast(F.pad(ln.bias.detach().float(), (0, extra)))
+        def norm(ln: nn.LayerNorm, gain: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:  # LayerNorm(x) * gain
+            weight, bias = ln.weight.detach().float() * (ln_scale * gain), ln.bias.detach().float() * gain
+            return cast(F.pad(weight, (0, extra))), cast(F.pad(bias, (0, extra)))
 
         # The action encoder is small: a cast copy of the module runs it (linear or per patch).
         self.action_encoder = copy.deepcopy(model.action_encoder).to(dtype).eval()
@@ -125,7 +126,11 @@ class InferencePredictor:
             }
             for blk in model.blocks
         ]
-        self.final_ln = norm(model.norm)
+        # With normalised latents the output is scaled back to latent units: folded into the final
+        # LayerNorm's gain and bias. The input is centred in float32 (it is mostly the centre).
+        self.latent_scale = float(model.latent_scale) if model.normalize_latents else 1.0
+        self.latent_center = model.latent_center.detach().float() if model.normalize_latents else None
+        self.final_ln = norm(model.norm, self.latent_scale)
         mask = model.causal_mask
         self.causal_mask = mask if mask.numel() else None
 
@@ -150,7 +155,8 @@ class InferencePredictor:
         """z (B, t, N, D), actions (B, t, A) -> residual stream rows (B t N, P)."""
         b, t, n, d = z.shape
         emb = embed_actions(self.action_encoder, actions.to(self.dtype), n)  # (B, t, N, E)
-        x = torch.cat([z.to(self.dtype), emb], dim=-1).reshape(b, t * n, self.token_dim)
+        z_in = z if self.latent_center is None else (z.float() - self.latent_center) / self.latent_scale
+        x = torch.cat([z_in.to(self.dtype), emb], dim=-1).reshape(b, t * n, self.token_dim)
         x = x + self.pos[:, : t * n]
         if self.width > self.token_dim:  # the extra channels start as the token's mean
             mean = x.float().mean(-1, keepdim=True).to(self.dtype)
@@ -178,7 +184,9 @@ class InferencePredictor:
             x = self._linear_add(self._linear_gelu(h, *blk["fc1"]), x, *blk["fc2"])
         x = F.layer_norm(x, (self.width,), *self.final_ln, self.eps)
         out = x.view(b, t, n, self.width)[..., :d]
-        return z.to(self.dtype) + out if self.predict_delta else out
+        if self.predict_delta:
+            return z.to(self.dtype) + out
+        return out if self.latent_center is None else (self.latent_center + out.float()).to(self.dtype)
 
     __call__ = forward
 

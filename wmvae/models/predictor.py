@@ -152,10 +152,30 @@ class TransitionModel(nn.Module):
             # The output is the change of the latent: start it at zero, i.e. at copying z_t.
             nn.init.zeros_(self.norm.weight)
             nn.init.zeros_(self.norm.bias)
+        self.normalize_latents = bool(cfg.normalize_latents)
+        if self.normalize_latents:
+            # Set from the training latents by set_latent_stats; until then the identity.
+            self.register_buffer("latent_center", torch.zeros(self.num_patches, self.latent_dim))
+            self.register_buffer("latent_scale", torch.ones(()))
         self.register_buffer(
             "causal_mask", frame_causal_mask(history, self.num_patches) if history > 1 else torch.ones(0, dtype=torch.bool),
             persistent=False,
         )
+
+    @torch.no_grad()
+    def set_latent_stats(self, latents: torch.Tensor) -> None:
+        """Centre and scale of the predictor's input from training latents (..., N, D): the mean
+        latent of every patch and channel, and one scale, the root mean square about it (one
+        number, so that channels keep their relative size)."""
+        if not self.normalize_latents:
+            raise ValueError("this predictor was built with normalize_latents=False")
+        chunks = latents.reshape(-1, self.num_patches, self.latent_dim).split(4096)  # float64 sums, a chunk at a time
+        count = sum(len(c) for c in chunks)
+        center = sum(c.double().sum(0) for c in chunks) / count
+        square = sum(float((c.double() - center).pow(2).sum()) for c in chunks)
+        scale = (square / (count * self.num_patches * self.latent_dim)) ** 0.5
+        self.latent_center.copy_(center.float())
+        self.latent_scale.fill_(max(scale, 1e-6))
 
     def flops_per_forward(self, batch: int, frames: int = 1) -> int:
         """Multiply-add FLOPs (2 per MAC) of one forward over (batch, frames*N) tokens.
@@ -185,7 +205,8 @@ class TransitionModel(nn.Module):
             raise ValueError(f"predictor sees at most H={self.history} frames, got {t}")
         if (n, d) != (self.num_patches, self.latent_dim):
             raise ValueError(f"latent shape {(n, d)} does not match the predictor's {(self.num_patches, self.latent_dim)}")
-        parts = [z, embed_actions(self.action_encoder, actions, n)]
+        z_in = (z - self.latent_center) / self.latent_scale if self.normalize_latents else z
+        parts = [z_in, embed_actions(self.action_encoder, actions, n)]
         if self.proprio_encoder is not None:
             if proprio is None:
                 raise ValueError("this predictor was built with proprio_dim > 0: pass proprio")
@@ -196,6 +217,9 @@ class TransitionModel(nn.Module):
         for block in self.blocks:
             x = block(x, mask)
         out = self.norm(x).view(b, t, n, self.token_dim)[..., :d]
+        if self.normalize_latents:  # back to latent units: a change, or a latent about the centre
+            out = out * self.latent_scale
+            return z + out if self.predict_delta else self.latent_center + out
         return z + out if self.predict_delta else out
 
     def rollout(

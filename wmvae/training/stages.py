@@ -7,6 +7,7 @@ one normalised model-step action.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -29,6 +30,20 @@ from wmvae.training.windows import (
     window_starts,
 )
 from wmvae.world_model import WorldModel
+
+log = logging.getLogger(__name__)
+
+# A validation one-step MSE at or above this fraction of copying the last latent's means the
+# predictor has learnt nothing of the change (or lost it: the collapse of docs/world-model.md).
+COPY_WARNING = 0.99
+COPY_BEATEN = 0.95  # ... after an epoch below this fraction: it had learnt and lost it
+COLLAPSE_ADVICE = "docs/world-model.md section 29: try --predictor.normalize-latents true or a lower --lr"
+
+
+def collapsed_to_copying(ratios: list[float]) -> bool:
+    """Whether the latest of the epochs' validation MSEs over copying's (``ratios``) is no better
+    than copying although an earlier epoch was clearly better: the predictor learnt and lost it."""
+    return len(ratios) > 1 and ratios[-1] >= COPY_WARNING and min(ratios[:-1]) < COPY_BEATEN
 
 
 def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor, split: EpisodeSplit, epochs: int) -> None:
@@ -58,21 +73,46 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
             z, a, target = gather_windows(latents, acts, val_idx[s], h, f)
             return (transition(z, a).float() - target).pow(2).mean(dim=(1, 2, 3))
 
+        def copy_last(s: slice) -> torch.Tensor:
+            z, _, target = gather_windows(latents, acts, val_idx[s], h, f)
+            return (z.float() - target).pow(2).mean(dim=(1, 2, 3))
+
         def rollout(s: slice) -> torch.Tensor:
             zh, past, a, target = gather_rollouts(latents, acts, roll_idx[s], h, f, horizon)
             return (model.rollout(zh, a, past).float() - target).pow(2).mean(dim=(2, 3))  # (B, K)
 
         one = batched(one_step, len(val_idx)).mean()
         roll = batched(rollout, len(roll_idx)).mean(0)
+        copy_mse = float(batched(copy_last, len(val_idx)).mean())
+        ratios.append(float(one) / max(copy_mse, 1e-12))
+        if collapsed_to_copying(ratios):
+            log.warning(
+                "transition: the validation one-step MSE rose to %.5g, no better than copying the last latent "
+                "(%.5g), after %.3g of it: the predictor has collapsed to copying (%s)", float(one), copy_mse,
+                min(ratios), COLLAPSE_ADVICE,
+            )
         return {
             "val_one_step_mse": float(one),
+            "val_copy_mse": copy_mse,
             "val_rollout_mse": [round(float(v), 6) for v in roll],
             "val_rollout_mse_last": float(roll[-1]),
         }
 
     optimizer = torch.optim.AdamW(transition.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     epochs = tc.transition_epochs(math.ceil(len(train_idx) / tc.batch_size)) if tc.steps else epochs
-    run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate, ema_decay=tc.ema_decay)
+
+    def set_latent_stats() -> None:  # a fine-tuned model keeps the statistics its weights were trained with
+        if transition.normalize_latents and not tc.init_from:
+            transition.set_latent_stats(latents[torch.as_tensor(split.train, device=latents.device)])
+
+    ratios: list[float] = []  # validation MSE / copying's, per epoch of this invocation
+    run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate, on_start=set_latent_stats,
+            ema_decay=tc.ema_decay)
+    if ratios and ratios[-1] >= COPY_WARNING:
+        log.warning(
+            "transition: the trained predictor is no better than copying the last latent on the validation "
+            "episodes (MSE %.3g of copying's): it will not plan (%s)", ratios[-1], COLLAPSE_ADVICE,
+        )
 
 
 @torch.no_grad()
