@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 # predictor has learnt nothing of the change (or lost it: the collapse of docs/world-model.md).
 COPY_WARNING = 0.99
 COPY_BEATEN = 0.95  # ... after an epoch below this fraction: it had learnt and lost it
-COLLAPSE_ADVICE = "docs/world-model.md section 29: try --predictor.normalize-latents true or a lower --lr"
+COLLAPSE_ADVICE = "docs/world-model.md section 29: a lower --lr (1e-3 trained Rope) or --predictor.normalize-latents true"
 
 
 def collapsed_to_copying(ratios: list[float]) -> bool:
