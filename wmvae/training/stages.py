@@ -61,6 +61,13 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
     roll_idx = roll_idx[subsample(len(roll_idx), tc.val_rollouts)]
     transition = model.transition
 
+    def copy_last(s: slice) -> torch.Tensor:  # the baseline every epoch is held against
+        z, _, target = gather_windows(latents, acts, val_idx[s], h, f)
+        return (z.float() - target).pow(2).mean(dim=(1, 2, 3))
+
+    copy_mse = float(batched(copy_last, len(val_idx)).mean())
+    ratios: list[float] = []  # validation MSE / copying's, per epoch of this invocation
+
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
         if loss_steps == 1:
             z, a, target = gather_windows(latents, acts, train_idx[idx.numpy()], h, f)
@@ -73,22 +80,17 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
             z, a, target = gather_windows(latents, acts, val_idx[s], h, f)
             return (transition(z, a).float() - target).pow(2).mean(dim=(1, 2, 3))
 
-        def copy_last(s: slice) -> torch.Tensor:
-            z, _, target = gather_windows(latents, acts, val_idx[s], h, f)
-            return (z.float() - target).pow(2).mean(dim=(1, 2, 3))
-
         def rollout(s: slice) -> torch.Tensor:
             zh, past, a, target = gather_rollouts(latents, acts, roll_idx[s], h, f, horizon)
             return (model.rollout(zh, a, past).float() - target).pow(2).mean(dim=(2, 3))  # (B, K)
 
         one = batched(one_step, len(val_idx)).mean()
         roll = batched(rollout, len(roll_idx)).mean(0)
-        copy_mse = float(batched(copy_last, len(val_idx)).mean())
         ratios.append(float(one) / max(copy_mse, 1e-12))
         if collapsed_to_copying(ratios):
             log.warning(
                 "transition: the validation one-step MSE rose to %.5g, no better than copying the last latent "
-                "(%.5g), after %.3g of it: the predictor has collapsed to copying (%s)", float(one), copy_mse,
+                "(%.5g), after reaching %.3g of it: the predictor has collapsed to copying (%s)", float(one), copy_mse,
                 min(ratios), COLLAPSE_ADVICE,
             )
         return {
@@ -105,7 +107,6 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
         if transition.normalize_latents and not tc.init_from:
             transition.set_latent_stats(latents[torch.as_tensor(split.train, device=latents.device)])
 
-    ratios: list[float] = []  # validation MSE / copying's, per epoch of this invocation
     run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate, on_start=set_latent_stats,
             ema_decay=tc.ema_decay)
     if ratios and ratios[-1] >= COPY_WARNING:
