@@ -20,7 +20,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from wmvae.checkpoint import load_checkpoint  # noqa: E402
-from wmvae.models.predictor import embed_actions  # noqa: E402
 from wmvae.training.cache import cached_latents  # noqa: E402
 from wmvae.training.data import open_training_data  # noqa: E402
 from wmvae.training.windows import step_actions  # noqa: E402
@@ -47,9 +46,7 @@ def stream_rows(run_dir: str, data_path: str, frames: int, cache_dir: str | None
 
     rows = []
     with torch.no_grad():
-        n = z.shape[2]
-        z_in = (z - net.latent_center) / net.latent_scale if net.normalize_latents else z
-        x = torch.cat([z_in, embed_actions(net.action_encoder, a, n)], -1).reshape(len(z), n, -1) + net.pos_embedding[:, :n]
+        x = net.input_tokens(z, a)
         rows.append(row("input", x))
         for i, block in enumerate(net.blocks):
             x = block(x, None)

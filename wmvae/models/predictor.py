@@ -194,12 +194,9 @@ class TransitionModel(nn.Module):
         n = frames * self.num_patches
         return self.causal_mask[:n, :n]
 
-    def forward(self, z: torch.Tensor, actions: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
-        """Predict the next latent of every frame (teacher forcing).
-
-        z: (B, T, N, D) with T <= H; actions: (B, T, A) normalised, the action taken at each
-        frame; proprio: (B, T, P) or None. Returns (B, T, N, D): element t predicts z_{t+1}.
-        """
+    def input_tokens(self, z: torch.Tensor, actions: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """The residual stream the blocks start from, before dropout: (B, T, N, D) latents,
+        (B, T, A) actions [, (B, T, P) proprio] -> (B, T N, token_dim)."""
         b, t, n, d = z.shape
         if t > self.history:
             raise ValueError(f"predictor sees at most H={self.history} frames, got {t}")
@@ -212,7 +209,16 @@ class TransitionModel(nn.Module):
                 raise ValueError("this predictor was built with proprio_dim > 0: pass proprio")
             parts.append(self.proprio_encoder(proprio)[:, :, None, :].expand(b, t, n, -1))
         x = torch.cat(parts, dim=-1).reshape(b, t * n, self.token_dim)
-        x = self.emb_dropout(x + self.pos_embedding[:, : t * n])
+        return x + self.pos_embedding[:, : t * n]
+
+    def forward(self, z: torch.Tensor, actions: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict the next latent of every frame (teacher forcing).
+
+        z: (B, T, N, D) with T <= H; actions: (B, T, A) normalised, the action taken at each
+        frame; proprio: (B, T, P) or None. Returns (B, T, N, D): element t predicts z_{t+1}.
+        """
+        b, t, n, d = z.shape
+        x = self.emb_dropout(self.input_tokens(z, actions, proprio))
         mask = self._mask(t)
         for block in self.blocks:
             x = block(x, mask)
