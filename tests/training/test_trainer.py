@@ -243,6 +243,23 @@ def test_epochs_given_alone_override_the_presets_step_budget(tmp_path):
     assert tc.steps == 50
 
 
+def test_the_preset_schedule_follows_the_data_sets_scene(tmp_path, make_dataset):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    rope = str(make_dataset(tmp_path / "rope.h5", scene="rope"))
+    other = str(make_dataset(tmp_path / "other.h5", scene="granular"))
+    out = str(tmp_path / "new")
+    _, _, tc = configs_from_args(parser.parse_args(["--data", rope, "--out", out, "--preset", "cpu"]))
+    assert tc.lr == 1e-3 and tc.steps == 1080  # only what was measured for Rope changes
+    _, _, tc = configs_from_args(parser.parse_args(["--data", other, "--out", out, "--preset", "cpu"]))
+    assert tc.lr == 2e-3
+    _, _, tc = configs_from_args(parser.parse_args(["--data", rope, "--out", out, "--preset", "cpu", "--lr", "3e-3"]))
+    assert tc.lr == 3e-3  # an option given still wins
+    _, _, tc = configs_from_args(parser.parse_args(["--data", str(tmp_path / "missing.h5"), "--out", out, "--preset", "cpu"]))
+    assert tc.lr == 2e-3  # the trainer, not the preset lookup, reports the missing file
+    assert train_preset("cpu", scene="rope").lr == 1e-3 and train_preset("paper", scene="rope").lr == TrainConfig().lr
+
+
 def test_the_vae_can_also_learn_the_models_own_predictions(tmp_path, tiny_h5, monkeypatch):
     from wmvae.training import stages as stages_mod
 

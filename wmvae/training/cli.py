@@ -8,6 +8,8 @@ Every field of :class:`wmvae.training.config.TrainConfig` is an option (``--epoc
 ``--batch-size``, ``--lr``, ``--cache-dir``, ...), and so is every architecture field of the
 world-model config (``--history``, ``--frameskip``, ``--encoder.weights``,
 ``--predictor.depth``, ...). Options given override the preset; the rest keep its values.
+A preset's schedule may differ per scene where that was measured (the data set's scene picks
+it: ``SCENE_TRAIN_PRESETS``, e.g. the cpu preset's lower rate on Rope).
 Re-running into an existing RUN_DIR resumes each stage after its last finished epoch; without
 ``--preset`` a resumed run keeps the settings it was started with.
 """
@@ -23,7 +25,7 @@ from pathlib import Path
 from wmvae.cliargs import add_dataclass_arguments, apply_overrides
 from wmvae.config import WorldModelConfig
 from wmvae.presets import PRESETS, world_model_preset
-from wmvae.training.config import TrainConfig, train_preset
+from wmvae.training.config import SCENE_TRAIN_PRESETS, TrainConfig, train_preset
 from wmvae.training.state import read_run_info
 from wmvae.training.resume import DERIVED_FIELDS
 
@@ -60,13 +62,29 @@ def configs_from_args(args: argparse.Namespace) -> tuple[str, WorldModelConfig, 
     else:
         preset = args.preset or DEFAULT_PRESET
         config = world_model_preset(preset, scene="granular")
-        train_cfg = train_preset(preset)
+        scene = _data_scene(args.data)
+        train_cfg = train_preset(preset, scene=scene)
+        changed = SCENE_TRAIN_PRESETS.get(preset, {}).get(scene or "", {})
+        if changed:
+            log.info("preset %s on %s: %s (measured for this scene)", preset, scene, ", ".join(f"{k}={v}" for k, v in changed.items()))
     config = apply_overrides(config, args)
     train_cfg = apply_overrides(train_cfg, args)
     if hasattr(args, "epochs") and not hasattr(args, "steps") and train_cfg.steps:
         # --epochs given alone means epochs: the preset's step count would otherwise decide.
         train_cfg = dataclasses.replace(train_cfg, steps=0)
     return preset, config, train_cfg
+
+
+def _data_scene(path: str) -> str | None:
+    """The scene ``path`` was collected in, for the preset's per-scene schedule; None where the
+    file cannot be read (the trainer then says why, naming it)."""
+    from wmvae.data import open_dataset
+
+    try:
+        with open_dataset(path) as dataset:
+            return dataset.scene
+    except (OSError, ValueError):
+        return None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -176,6 +176,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # The transition model: 1,080 optimiser steps (20 epochs at Granular 100 x 20), a cosine
     # schedule from 4x DINO-WM's rate. On the paper's Granular data the held-out loss flattens
     # by then at 5e-4, and 2e-3 ends lower; five times the steps overfit (docs/world-model.md).
+    # Rope trains at half that rate (SCENE_TRAIN_PRESETS below).
     # Counted in steps, not epochs, so that Cloth's 100 x 5 (12 steps an epoch) is not
     # undertrained and Rope's 1,000 x 20 (594 an epoch) fits the 2 cores' half hour.
     "cpu": dict(
@@ -190,11 +191,21 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 # The ResNet-18 ablation trains like the cpu preset.
 TRAIN_PRESETS["cpu-resnet"] = dict(TRAIN_PRESETS["cpu"])
 
+# Where one scene needs another schedule than its preset's, measured on that scene: on Rope,
+# whose latents change least from frame to frame, the cpu preset's 2e-3 left the predictor at
+# copying the last latent for 4-11 epochs on 3 of 3 seeds, and 1e-3 trained on all 3
+# (docs/world-model.md section 29); Cloth and Granular keep 2e-3, which suits them better.
+SCENE_TRAIN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "cpu": {"rope": dict(lr=1e-3)},
+}
 
-def train_preset(name: str) -> TrainConfig:
-    """The training schedule of preset ``name`` (tiny, cpu or paper)."""
+
+def train_preset(name: str, scene: str | None = None) -> TrainConfig:
+    """The training schedule of preset ``name`` (tiny, cpu or paper), with the changes measured
+    for ``scene`` (:data:`SCENE_TRAIN_PRESETS`) where it is given."""
     try:
-        overrides = TRAIN_PRESETS[name]
+        overrides = dict(TRAIN_PRESETS[name])
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(TRAIN_PRESETS)}") from None
+    overrides.update(SCENE_TRAIN_PRESETS.get(name, {}).get(scene or "", {}))
     return TrainConfig(**overrides)
