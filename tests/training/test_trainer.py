@@ -359,8 +359,22 @@ def test_a_predictor_no_better_than_copying_is_reported(tmp_path, tiny_h5, caplo
     with caplog.at_level("WARNING", logger="wmvae.training.stages"):
         train(tiny_h5, tmp_path / "run", tiny_config(), cfg)
     assert "no better than copying the last latent" in caplog.text
+    assert "not learning the change" not in caplog.text  # one epoch of a few steps: inside the warm-up
     record = _records(tmp_path / "run")[0]
     assert record["val_one_step_mse"] >= 0.99 * record["val_copy_mse"] > 0
+
+
+def test_a_stalled_predictor_is_told_while_it_trains(tmp_path, tiny_h5, caplog, monkeypatch):
+    from wmvae.training import stages as stages_mod
+
+    monkeypatch.setattr(stages_mod, "STALL_STEPS", 1)  # the tiny data's epochs are a step or two
+    cfg = _quick(tmp_path)
+    cfg.epochs, cfg.vae_epochs, cfg.decoder_epochs = 2, 1, 1
+    cfg.lr = 1e-12
+    assert cfg.lr_schedule == "constant"
+    with caplog.at_level("WARNING", logger="wmvae.training.stages"):
+        train(tiny_h5, tmp_path / "run", tiny_config(), cfg)
+    assert caplog.text.count("not learning the change") == 1  # told once, not every epoch
 
 
 def test_collapse_is_told_from_not_having_learnt_yet():
@@ -370,3 +384,15 @@ def test_collapse_is_told_from_not_having_learnt_yet():
     assert not collapsed_to_copying([1.0, 1.0])  # not yet learnt (the final check reports this)
     assert not collapsed_to_copying([0.87, 0.9])
     assert not collapsed_to_copying([1.0])
+
+
+def test_a_predictor_stuck_at_copying_after_warm_up_is_told():
+    from wmvae.training.stages import stalled_at_copying
+
+    # Rope at 2e-3, seed 2: 0.986, 1.000, 0.999 of copying's after 107, 214, 321 steps (warm-up 100).
+    assert stalled_at_copying([(107, 0.986), (214, 1.0), (321, 0.999)], warmup_steps=100)
+    assert not stalled_at_copying([(107, 0.986), (214, 1.0)], warmup_steps=100)  # 114 steps: too soon to say
+    # Rope at 1e-3: 0.906, 0.831 ...; Cloth (12 steps an epoch) is at 0.98-1.0 only inside its warm-up.
+    assert not stalled_at_copying([(107, 0.906), (214, 0.831), (321, 0.809)], warmup_steps=100)
+    cloth = [(12 * e, r) for e, r in enumerate([0.998, 0.992, 0.980, 0.966, 0.950, 0.935, 0.914, 0.907, 0.882, 0.863], 1)]
+    assert not stalled_at_copying(cloth + [(12 * e, 0.85) for e in range(11, 30)], warmup_steps=100)

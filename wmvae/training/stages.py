@@ -40,6 +40,22 @@ COPY_BEATEN = 0.95  # ... after an epoch below this fraction: it had learnt and 
 COLLAPSE_ADVICE = "docs/world-model.md section 29: a lower --lr (1e-3 trained Rope) or --predictor.normalize-latents true"
 
 
+# Within this fraction of copying's MSE at every epoch for this many optimiser steps after the
+# warm-up: the predictor is stuck at copying, even if it learns later (2e-3 on Rope's seeds 1
+# and 2 sat at 0.99-1.01 of it for 4 epochs, ~430 steps, then ended at a skill of 0.14-0.19
+# where 1e-3 reaches 0.25; the runs that trained were 11-23 % below copying's 200 steps after it).
+STALL_RATIO = 0.98
+STALL_STEPS = 200
+
+
+def stalled_at_copying(history: list[tuple[int, float]], warmup_steps: int) -> bool:
+    """Whether every epoch that ended after the warm-up (``history``: (optimiser steps,
+    validation MSE over copying's) per epoch) stayed within 2 % of copying, for at least
+    ``STALL_STEPS`` steps after it."""
+    after = [(steps, ratio) for steps, ratio in history if steps > warmup_steps]
+    return bool(after) and after[-1][0] - warmup_steps >= STALL_STEPS and all(r >= STALL_RATIO for _, r in after)
+
+
 def collapsed_to_copying(ratios: list[float]) -> bool:
     """Whether the latest of the epochs' validation MSEs over copying's (``ratios``) is no better
     than copying although an earlier epoch was clearly better: the predictor learnt and lost it."""
@@ -67,6 +83,8 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
 
     copy_mse = float(batched(copy_last, len(val_idx)).mean())
     ratios: list[float] = []  # validation MSE / copying's, per epoch of this invocation
+    history: list[tuple[int, float]] = []  # (optimiser steps, that ratio), for the stall check
+    stall_told = False
 
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
         if loss_steps == 1:
@@ -87,6 +105,16 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
         one = batched(one_step, len(val_idx)).mean()
         roll = batched(rollout, len(roll_idx)).mean(0)
         ratios.append(float(one) / max(copy_mse, 1e-12))
+        history.append((optimizer_steps(), ratios[-1]))
+        nonlocal stall_told
+        warmup = tc.warmup_steps if tc.lr_schedule == "cosine" else 0  # a constant rate has no warm-up
+        if not stall_told and stalled_at_copying(history, warmup):
+            stall_told = True
+            log.warning(
+                "transition: the validation one-step MSE has stayed within 2 %% of copying the last latent for "
+                "%d optimiser steps after the warm-up (%.3g of it now): the predictor is not learning the change, "
+                "and one that starts late ends weaker (%s)", history[-1][0] - warmup, ratios[-1], COLLAPSE_ADVICE,
+            )
         if collapsed_to_copying(ratios):
             log.warning(
                 "transition: the validation one-step MSE rose to %.5g, no better than copying the last latent "
@@ -101,6 +129,11 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
         }
 
     optimizer = torch.optim.AdamW(transition.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+
+    def optimizer_steps() -> int:  # AdamW's own count, restored with its state when a run resumes
+        states = [optimizer.state[p] for p in transition.parameters() if "step" in optimizer.state[p]]
+        return int(states[0]["step"]) if states else 0
+
     epochs = tc.transition_epochs(math.ceil(len(train_idx) / tc.batch_size)) if tc.steps else epochs
 
     def set_latent_stats() -> None:  # a fine-tuned model keeps the statistics its weights were trained with
