@@ -241,6 +241,10 @@ def test_epochs_given_alone_override_the_presets_step_budget(tmp_path):
     assert tc.steps == 0 and tc.epochs == 5
     _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--epochs", "5", "--steps", "50"]))
     assert tc.steps == 50
+    _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--preset", "cpu"]))
+    assert (tc.vae_max_steps, tc.decoder_max_steps) == (4500, 3400)
+    _, _, tc = configs_from_args(parser.parse_args(["--data", "d.h5", "--out", out, "--preset", "cpu", "--vae-epochs", "40"]))
+    assert tc.vae_epochs == 40 and tc.vae_max_steps == 0 and tc.decoder_max_steps == 3400
 
 
 def test_the_preset_schedule_follows_the_data_sets_scene(tmp_path, make_dataset):
@@ -396,3 +400,21 @@ def test_a_predictor_stuck_at_copying_after_warm_up_is_told():
     assert not stalled_at_copying([(107, 0.906), (214, 0.831), (321, 0.809)], warmup_steps=100)
     cloth = [(12 * e, r) for e, r in enumerate([0.998, 0.992, 0.980, 0.966, 0.950, 0.935, 0.914, 0.907, 0.882, 0.863], 1)]
     assert not stalled_at_copying(cloth + [(12 * e, 0.85) for e in range(11, 30)], warmup_steps=100)
+
+
+def test_the_vae_and_decoder_step_caps_shorten_large_data_sets_only(tmp_path, tiny_h5):
+    cfg = TrainConfig(vae_epochs=40, decoder_epochs=30, vae_max_steps=4500, decoder_max_steps=3400, batch_size=32)
+    assert cfg.capped_epochs("vae", 40, 3600) == 40  # Rope 200 x 20: 113 steps an epoch, the caps' own size
+    assert cfg.capped_epochs("decoder", 30, 3600) == 30
+    assert cfg.capped_epochs("vae", 40, 18000) == 8  # Rope 1,000 x 20: 563 steps an epoch
+    assert cfg.capped_epochs("decoder", 30, 18000) == 7
+    assert TrainConfig(vae_max_steps=0).capped_epochs("vae", 40, 10**6) == 40  # no cap
+    with pytest.raises(ValueError, match="vae_max_steps"):
+        TrainConfig(vae_max_steps=-1)
+
+    quick = _quick(tmp_path)
+    quick.epochs, quick.vae_epochs, quick.decoder_epochs = 1, 3, 3
+    quick.vae_max_steps = quick.decoder_max_steps = 1  # the tiny data's epoch is more than a step
+    train(tiny_h5, tmp_path / "run", tiny_config(), quick)
+    stages = [r["stage"] for r in _records(tmp_path / "run")]
+    assert stages.count("vae") == 1 and stages.count("decoder") == 1

@@ -72,6 +72,9 @@ def configs_from_args(args: argparse.Namespace) -> tuple[str, WorldModelConfig, 
     if hasattr(args, "epochs") and not hasattr(args, "steps") and train_cfg.steps:
         # --epochs given alone means epochs: the preset's step count would otherwise decide.
         train_cfg = dataclasses.replace(train_cfg, steps=0)
+    for stage in ("vae", "decoder"):  # the same for the VAE's and the decoder's step caps
+        if hasattr(args, f"{stage}_epochs") and not hasattr(args, f"{stage}_max_steps"):
+            train_cfg = dataclasses.replace(train_cfg, **{f"{stage}_max_steps": 0})
     return preset, config, train_cfg
 
 

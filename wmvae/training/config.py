@@ -43,6 +43,12 @@ class TrainConfig:
     )
     vae_epochs: int = doc("epochs of the novelty VAE (0: same as --epochs)", 0)
     decoder_epochs: int = doc("epochs of the visualisation decoder (0: same as --epochs)", 0)
+    vae_max_steps: int = doc(
+        "at most this many optimiser steps of the novelty VAE: fewer epochs where the data set is large "
+        "(0: the epochs alone decide)",
+        0,
+    )
+    decoder_max_steps: int = doc("at most this many optimiser steps of the decoder (0: the epochs alone decide)", 0)
     batch_size: int = doc("samples per optimisation step, in every stage", 32)
     lr: float = doc("AdamW learning rate of the predictor and action encoder (DINO-WM: 5e-4)", 5e-4)
     weight_decay: float = doc("AdamW weight decay of the predictor (PyTorch's default, as DINO-WM)", 0.01)
@@ -127,7 +133,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        for name in ("vae_epochs", "decoder_epochs", "threads", "warmup_steps", "steps"):
+        for name in ("vae_epochs", "decoder_epochs", "threads", "warmup_steps", "steps", "vae_max_steps", "decoder_max_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "vae_lr", "decoder_lr"):
@@ -150,6 +156,14 @@ class TrainConfig:
     def transition_epochs(self, steps_per_epoch: int) -> int:
         """Epochs of the transition model: ``epochs``, or those that make ``steps`` when it is set."""
         return math.ceil(self.steps / steps_per_epoch) if self.steps else self.epochs
+
+    def capped_epochs(self, stage: str, epochs: int, items: int) -> int:
+        """``epochs`` of the ``vae`` or ``decoder`` stage on ``items`` samples an epoch, or fewer
+        where its ``*_max_steps`` comes first (the epoch that crosses it is run whole)."""
+        cap = {"vae": self.vae_max_steps, "decoder": self.decoder_max_steps}[stage]
+        if not cap:
+            return epochs
+        return max(1, min(epochs, math.ceil(cap / math.ceil(items / self.batch_size))))
 
     @property
     def stage_epochs(self) -> dict[str, int]:
@@ -179,8 +193,12 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # Rope trains at half that rate (SCENE_TRAIN_PRESETS below).
     # Counted in steps, not epochs, so that Cloth's 100 x 5 (12 steps an epoch) is not
     # undertrained and Rope's 1,000 x 20 (594 an epoch) fits the 2 cores' half hour.
+    # The VAE and the decoder count epochs up to a step cap: the caps are what 40 and 30 epochs
+    # are on Rope 200 x 20 (113 steps an epoch), so no smaller data set trains them less, and
+    # Rope's 1,000 x 20 trains them 8 and 7 epochs rather than 40 and 30 (~50 min more).
     "cpu": dict(
-        epochs=20, steps=1080, vae_epochs=40, decoder_epochs=30, batch_size=32, precision="auto", val_rollouts=64,
+        epochs=20, steps=1080, vae_epochs=40, decoder_epochs=30, vae_max_steps=4500, decoder_max_steps=3400,
+        batch_size=32, precision="auto", val_rollouts=64,
         lr_schedule="cosine", warmup_steps=100, lr=2e-3,
     ),
     # The cpu sizes with DINO-WM's architecture and schedule (constant rate), for comparison.

@@ -227,6 +227,7 @@ def train_vae(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor, split
         return {"val_recon": float(recon), "val_score": float(score)}
 
     optimizer = torch.optim.Adam(vae.parameters(), lr=tc.vae_lr)
+    epochs = tc.capped_epochs("vae", epochs, len(train_z))
     run.fit("vae", vae, optimizer, epochs, len(train_z), step, validate, on_start=lambda: vae.set_input_stats(train_z))
     with torch.no_grad():  # on the encoded frames, whatever the targets: the scale of a real state
         train_score = batched(lambda s: vae.score(encoded_z[s]).float(), len(encoded_z)).mean()
@@ -267,6 +268,7 @@ def train_decoder(run: TrainingRun, latents: torch.Tensor, targets: Targets, spl
     """The visualisation decoder from detached latents to the frames the encoder saw."""
     model, tc, device = run.model, run.tc, run.device
     n, d = model.latent_shape
+    epochs = tc.capped_epochs("decoder", epochs, len(split.train) * latents.shape[1])
     state = load_stage(run.run_dir, "decoder")
     if state is not None and state.epoch >= epochs:
         # Done already: skip reading and resizing the images.
