@@ -196,7 +196,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # The VAE and the decoder count epochs up to a step cap: the caps are what 40 and 30 epochs
     # are on Rope 200 x 20 (113 steps an epoch), so no smaller data set trains them less, and
     # Rope's 1,000 x 20 trains them 8 and 7 epochs rather than 40 and 30 (on 200 x 20 the two took
-    # 11 min on 2 cores, so uncapped they would take five times that).
+    # 10 min on 2 cores, so uncapped they would take five times that).
     "cpu": dict(
         epochs=20, steps=1080, vae_epochs=40, decoder_epochs=30, vae_max_steps=4500, decoder_max_steps=3400,
         batch_size=32, precision="auto", val_rollouts=64,
