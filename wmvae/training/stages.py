@@ -82,8 +82,8 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
         return (z.float() - target).pow(2).mean(dim=(1, 2, 3))
 
     copy_mse = float(batched(copy_last, len(val_idx)).mean())
-    ratios: list[float] = []  # validation MSE / copying's, per epoch of this invocation
-    history: list[tuple[int, float]] = []  # (optimiser steps, that ratio), for the stall check
+    # (optimiser steps, validation MSE / copying's) per epoch of this invocation
+    history: list[tuple[int, float]] = []
     stall_told = False
 
     def step(idx: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -104,8 +104,8 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
 
         one = batched(one_step, len(val_idx)).mean()
         roll = batched(rollout, len(roll_idx)).mean(0)
-        ratios.append(float(one) / max(copy_mse, 1e-12))
-        history.append((optimizer_steps(), ratios[-1]))
+        history.append((optimizer_steps(), float(one) / max(copy_mse, 1e-12)))
+        ratios = [ratio for _, ratio in history]
         nonlocal stall_told
         warmup = tc.warmup_steps if tc.lr_schedule == "cosine" else 0  # a constant rate has no warm-up
         if not stall_told and stalled_at_copying(history, warmup):
@@ -142,10 +142,10 @@ def train_transition(run: TrainingRun, latents: torch.Tensor, acts: torch.Tensor
 
     run.fit("transition", transition, optimizer, epochs, len(train_idx), step, validate, on_start=set_latent_stats,
             ema_decay=tc.ema_decay)
-    if ratios and ratios[-1] >= COPY_WARNING:
+    if history and history[-1][1] >= COPY_WARNING:
         log.warning(
             "transition: the trained predictor is no better than copying the last latent on the validation "
-            "episodes (MSE %.3g of copying's): it will not plan (%s)", ratios[-1], COLLAPSE_ADVICE,
+            "episodes (MSE %.3g of copying's): it will not plan (%s)", history[-1][1], COLLAPSE_ADVICE,
         )
 
 
