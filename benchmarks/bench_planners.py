@@ -78,13 +78,16 @@ def rows_per_plan(planner, plans) -> float:
 
 def predictor_flops_per_row(model, problem) -> float:
     """FLOPs of one trajectory's rollout through the predictor (torch's FLOP counter, matmuls and
-    convolutions): rows x this is a plan's predictor compute."""
+    convolutions): rows x this is a plan's predictor compute.
+
+    Counted on the float32 modules: the reduced-precision copy runs the same multiply-adds, but
+    through oneDNN's fused linear kernels, which the counter does not see (it would read 0)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     z0, _, actions = problem
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), counter:
-        model.rollout(z0[None], actions[None])
+        model.transition.rollout(z0[None], actions[None])
     return float(counter.get_total_flops())
 
 

@@ -57,3 +57,23 @@ def test_bench_planners_smoke(tmp_path: Path):
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0 and "rows per plan," not in again.stdout
     assert json.loads(out_json.read_text())["results"] == results
+
+
+def test_flops_per_row_do_not_depend_on_the_inference_precision(tmp_path: Path):
+    """The bf16 copy runs through fused kernels the FLOP counter cannot see; the count must not read 0."""
+    import importlib.util
+
+    import torch
+
+    from wmvae.checkpoint import load_checkpoint
+
+    spec = importlib.util.spec_from_file_location("bench_planners", ROOT / "benchmarks" / "bench_planners.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    model = load_checkpoint(make_tiny_checkpoint(tmp_path / "tiny"), parts=("transition", "vae"))
+    n, d = model.transition.num_patches, model.transition.latent_dim
+    problem = (torch.randn(1, n, d), torch.randn(n, d), torch.zeros(2, model.config.action_dim))
+    model.set_inference_dtype("float32")
+    reference = bench.predictor_flops_per_row(model, problem)
+    model.set_inference_dtype("bfloat16")
+    assert reference > 0 and bench.predictor_flops_per_row(model, problem) == reference
