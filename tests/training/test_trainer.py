@@ -262,6 +262,7 @@ def test_the_preset_schedule_follows_the_data_sets_scene(tmp_path, make_dataset)
     _, _, tc = configs_from_args(parser.parse_args(["--data", str(tmp_path / "missing.h5"), "--out", out, "--preset", "cpu"]))
     assert tc.lr == 2e-3  # the trainer, not the preset lookup, reports the missing file
     assert train_preset("cpu", scene="rope").lr == 1e-3 and train_preset("paper", scene="rope").lr == TrainConfig().lr
+    assert train_preset("cpu-resnet", scene="rope").lr == 1e-3 and train_preset("cpu-resnet", scene="cloth").lr == 2e-3
 
 
 def test_the_vae_can_also_learn_the_models_own_predictions(tmp_path, tiny_h5, monkeypatch):

@@ -66,7 +66,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[str, WorldModelConfig, 
         train_cfg = train_preset(preset, scene=scene)
         changed = SCENE_TRAIN_PRESETS.get(preset, {}).get(scene or "", {})
         if changed:
-            log.info("preset %s on %s: %s (measured for this scene)", preset, scene, ", ".join(f"{k}={v}" for k, v in changed.items()))
+            log.info("preset %s on %s: %s (its per-scene schedule, SCENE_TRAIN_PRESETS)", preset, scene, ", ".join(f"{k}={v}" for k, v in changed.items()))
     config = apply_overrides(config, args)
     train_cfg = apply_overrides(train_cfg, args)
     if hasattr(args, "epochs") and not hasattr(args, "steps") and train_cfg.steps:

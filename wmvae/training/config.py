@@ -217,6 +217,9 @@ TRAIN_PRESETS["cpu-resnet"] = dict(TRAIN_PRESETS["cpu"])
 SCENE_TRAIN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {"rope": dict(lr=1e-3)},
 }
+# The ResNet-18 ablation takes the cpu preset's schedule whole, its per-scene rates included:
+# the comparison is of backbones, not of schedules (not measured on ResNet latents themselves).
+SCENE_TRAIN_PRESETS["cpu-resnet"] = SCENE_TRAIN_PRESETS["cpu"]
 
 
 def train_preset(name: str, scene: str | None = None) -> TrainConfig:
