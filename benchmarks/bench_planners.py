@@ -207,9 +207,14 @@ def main() -> int:
     p.add_argument("--novelty-scale", default="raw", choices=NOVELTY_SCALES, help="how --weight is read (wmvae.planning.NOVELTY_SCALES)")
     p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
     p.add_argument("--precision", default="auto")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); the seconds it prints depend on it, the costs and FLOPs do not")
     p.add_argument("--json", default="", help="results file; configurations already in it are not rerun (resumable)")
     p.add_argument("--plot", default="", help="PNG of median cost against predictor FLOPs per plan")
     args = p.parse_args()
+    if args.threads < 0:
+        p.error(f"--threads must be >= 0, got {args.threads}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
     model.set_inference_dtype(args.precision)
     starts = [int(v) for v in args.starts.split(",") if v.strip()]

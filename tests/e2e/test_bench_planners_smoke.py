@@ -41,7 +41,7 @@ def test_bench_planners_smoke(tmp_path: Path):
     out_json, out_png = tmp_path / "planners.json", tmp_path / "planners.png"
     configs = "cem 32x4,gd 64 seeds -> 4 x 20 cosine,icem 32x4"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_planners.py"), str(checkpoint), "--data", str(data),
-           "--episodes", "10", "--steps", "2", "--starts", "0,1", "--configs", configs, "--precision", "float32",
+           "--episodes", "10", "--steps", "2", "--starts", "0,1", "--configs", configs, "--precision", "float32", "--threads", "1",
            "--json", str(out_json), "--plot", str(out_png)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
