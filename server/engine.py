@@ -73,7 +73,7 @@ from server.requests import (
     Timings,
     model_info,
 )
-from server.settings import EngineSettings
+from server.settings import EngineSettings, Limits
 from server.tickets import Job, PlanJob, Ticket, settle
 from wmvae.planning import PLANNERS, parse_options, plan_rows, widest_step
 from wmvae.planning.protocol import Planner
@@ -97,6 +97,13 @@ def plan_step_units(planner: str, samples: int, topk: int, iterations: int, hori
     (:func:`wmvae.planning.plan_rows`) spread over its iterations (the engine's time model)."""
     rows = plan_rows(planner, samples, topk, iterations, options)
     return admission.plan_units(math.ceil(rows / iterations), horizon)
+
+
+def _within_limits(samples: int, topk: int, iterations: int, horizon: int, limits: Limits) -> bool:
+    """Whether a plan's sizes are inside the limits: only then is its cost worked out before
+    validation (outside, a huge ``iterations`` would keep the event loop counting)."""
+    return (1 <= samples <= limits.max_samples and 1 <= topk <= samples and 1 <= iterations <= limits.max_iterations
+            and 1 <= horizon <= limits.max_horizon)
 
 
 # --- the engine ------------------------------------------------------------------------------
@@ -263,7 +270,8 @@ class Engine:
         defaults = (("samples", DEFAULT_SAMPLES), ("topk", DEFAULT_TOPK), ("iterations", DEFAULT_ITERATIONS), ("horizon", DEFAULT_HORIZON))
         ints = [validation.int_or_none(fields.get(k), d) for k, d in defaults]
         units = None
-        if None not in ints:
+        limits = self.settings.limits
+        if None not in ints and _within_limits(*ints, limits):
             samples, topk, iterations, horizon = ints
             planner = fields.get("planner") or DEFAULT_PLANNER
             try:

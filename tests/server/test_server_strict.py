@@ -167,3 +167,36 @@ def test_deadline_expiries_are_counted_as_deadlines_on_both_transports(world_mod
         gate.set()
         server.stop_background()
         engine.close(drain=False)
+
+
+@pytest.mark.parametrize("field, value", [("iterations", 2**63), ("iterations", 2**31 - 1), ("samples", 10**30), ("horizon", 2**40)])
+def test_sizes_far_beyond_the_limits_are_refused_at_once(running_server, latents, field, value):
+    """The server works out a plan's cost before decoding it: out of range sizes must not make
+    that count run for ever on the event loop (a single such request used to hang the server)."""
+    import threading
+
+    import httpx
+
+    answers: dict = {}
+
+    def ask() -> None:
+        answers["http"] = httpx.post(f"http://127.0.0.1:{running_server.http_port}/v1/plan",
+                                     json={**latents, **SMALL_PLAN, field: value, "deadline_s": 5}, headers=AUTH, timeout=60)
+        if value < 2**31:  # the proto's fields are int32
+            z = np.zeros((int(latents["start_latent"]["shape"][0]), int(latents["start_latent"]["shape"][1])), np.float32)
+            tensor = pb.Tensor(shape=list(z.shape), data=z.tobytes(), dtype="float32")
+            with grpc.insecure_channel(f"127.0.0.1:{running_server.grpc_port}") as ch:
+                request = pb.PlanRequest(start_latent=tensor, goal_latent=tensor, deadline_s=5, **{**SMALL_PLAN, field: value})
+                try:
+                    pb_grpc.PlannerStub(ch).Plan(request, metadata=GRPC_AUTH, timeout=60)
+                except grpc.RpcError as exc:
+                    answers["grpc"] = exc
+
+    thread = threading.Thread(target=ask, daemon=True)
+    thread.start()
+    thread.join(30)
+    assert not thread.is_alive(), "the server did not answer"
+    assert answers["http"].status_code == 422 and answers["http"].json()["error"]["field"] == field, answers["http"].text
+    if value < 2**31:
+        assert answers["grpc"].code() == grpc.StatusCode.INVALID_ARGUMENT and field in answers["grpc"].details()
+    assert httpx.get(f"http://127.0.0.1:{running_server.http_port}/healthz", timeout=10).status_code == 200
