@@ -8,13 +8,14 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 
 from server.affinity import parse_cpu_list, pin_current_thread
 from server.auth import LOOPBACK_HOSTS
 from server.budget import parse_bytes
+from server.connections import HTTP_PARSERS
 from server.settings import MiB, EngineSettings, Limits, ServerSettings
 from wmvae.cluster import LOCAL
 from wmvae.config import NOVELTY_SOURCES, PRECISIONS
@@ -81,6 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-connections", type=int, default=None,
                         help="connections per transport; more are closed at once (default: what the open-file limit allows, "
                              "a quarter of it to HTTP, which evicts idle connections at its cap, the rest to gRPC, which cannot)")
+    parser.add_argument("--event-loop", default=None, choices=EVENT_LOOPS,
+                        help="the event loop of both transports: uvloop (C; the default where installed) or asyncio's own")
+    parser.add_argument("--http-parser", default=None, choices=HTTP_PARSERS,
+                        help="uvicorn's HTTP protocol: httptools (C; the default where installed) or h11 (pure Python)")
     parser.add_argument("--allowed-hosts", default=None, metavar="NAMES",
                         help="comma-separated Host header names HTTP answers to ('*': any; '.example.org': a domain); "
                              "default: the loopback names when bound to loopback, any otherwise")
@@ -188,7 +193,7 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
         max_body_bytes=int(args.max_body_mib * MiB), drain_timeout_s=args.drain_timeout,
         request_timeout_s=getattr(args, "request_timeout", d_server_settings.request_timeout_s),
         keep_alive_timeout_s=getattr(args, "keep_alive_timeout", d_server_settings.keep_alive_timeout_s),
-        max_connections=getattr(args, "max_connections", None),
+        max_connections=getattr(args, "max_connections", None), http_parser=getattr(args, "http_parser", None),
         allowed_hosts=_host_list(getattr(args, "allowed_hosts", None)),
     )
     if settings.host not in LOOPBACK_HOSTS and settings.token is None:
@@ -215,6 +220,41 @@ def build_engine(args: argparse.Namespace) -> tuple["Engine", ServerSettings]:
     return engine, settings
 
 
+EVENT_LOOPS = ("uvloop", "asyncio")
+"""The event loop both transports run on: uvloop (libuv, C; the default where installed) or
+asyncio's own (pure Python selector loop)."""
+
+
+def event_loop_factory(name: str | None) -> Callable[[], asyncio.AbstractEventLoop]:
+    """The loop factory of ``--event-loop`` (None: uvloop where installed, else asyncio's)."""
+    if name not in (None, *EVENT_LOOPS):
+        raise ValueError(f"--event-loop: {name!r} is not one of {', '.join(EVENT_LOOPS)}")
+    if name != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            if name == "uvloop":
+                raise ValueError("--event-loop uvloop: the uvloop package is not installed (pip install uvloop)") from None
+        else:
+            return uvloop.new_event_loop
+    return asyncio.new_event_loop
+
+
+def run_on_loop(coroutine: Any, event_loop: str | None) -> Any:
+    """``asyncio.run(coroutine)`` on the loop of ``--event-loop``."""
+    factory = event_loop_factory(event_loop)
+    if hasattr(asyncio, "Runner"):  # Python >= 3.11
+        with asyncio.Runner(loop_factory=factory) as runner:
+            return runner.run(coroutine)
+    loop = factory()
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(coroutine)
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGTERM / Ctrl-C; 0 after a clean drain."""
     from server.runtime import PlannerServer
@@ -237,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
         await server.serve_signals()
 
     try:
-        asyncio.run(main())
+        run_on_loop(main(), getattr(args, "event_loop", None))
     finally:
         engine.close(drain=False, timeout_s=1.0)
     return 0

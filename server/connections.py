@@ -2,8 +2,8 @@
 
 uvicorn times out idle keep-alive connections but nothing else: a client that opens a
 connection and sends nothing, or trickles its headers or body a byte at a time
-(slowloris), holds a socket and a file descriptor for ever. :class:`GuardedH11Protocol`
-gives every request a deadline for arriving in full (headers and body) and closes the
+(slowloris), holds a socket and a file descriptor for ever. :class:`ConnectionGuard`
+(on uvicorn's h11 or httptools protocol) gives every request a deadline for arriving in full (headers and body) and closes the
 connection when it passes; beyond a cap of connections, a new one evicts the oldest that
 is not being served, so that the process keeps file descriptors, and its health checks
 keep answering, whatever idle or slow clients do.
@@ -22,6 +22,11 @@ import time
 from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
+
+try:  # the C parser (uvicorn[standard]); h11, pure Python, is the fallback
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+except ImportError:  # pragma: no cover - httptools not installed
+    HttpToolsProtocol = None
 
 log = logging.getLogger(__name__)
 
@@ -60,11 +65,26 @@ def default_max_connections(open_file_limit: int) -> tuple[int, int]:
     return http, grpc
 
 
-def guarded_protocol(request_timeout_s: float, max_connections: int, on_close: Any = None) -> type:
-    """An H11Protocol class whose requests must arrive within ``request_timeout_s`` and whose
-    server holds at most ``max_connections`` connections. ``on_close(reason)`` counts closures."""
+HTTP_PARSERS = ("httptools", "h11")
+"""uvicorn's HTTP protocols: httptools (C, the default where installed) and h11 (pure Python)."""
 
-    class Guarded(GuardedH11Protocol):
+
+def default_http_parser() -> str:
+    return "httptools" if HttpToolsProtocol is not None else "h11"
+
+
+def guarded_protocol(request_timeout_s: float, max_connections: int, on_close: Any = None, parser: str | None = None) -> type:
+    """A uvicorn HTTP protocol class (``parser``: :data:`HTTP_PARSERS`, default the fastest
+    installed) whose requests must arrive within ``request_timeout_s`` and whose server holds
+    at most ``max_connections`` connections. ``on_close(reason)`` counts closures."""
+    parser = parser or default_http_parser()
+    if parser not in HTTP_PARSERS:
+        raise ValueError(f"--http-parser: {parser!r} is not one of {', '.join(HTTP_PARSERS)}")
+    if parser == "httptools" and HttpToolsProtocol is None:
+        raise ValueError("--http-parser httptools: the httptools package is not installed (pip install httptools)")
+    base = HttpToolsProtocol if parser == "httptools" else H11Protocol
+
+    class Guarded(ConnectionGuard, base):
         pass
 
     Guarded.request_timeout_s = request_timeout_s
@@ -73,8 +93,9 @@ def guarded_protocol(request_timeout_s: float, max_connections: int, on_close: A
     return Guarded
 
 
-class GuardedH11Protocol(H11Protocol):
-    """uvicorn's h11 protocol with a per-request read deadline and a connection cap."""
+class ConnectionGuard:
+    """A per-request read deadline and a connection cap, mixed into one of uvicorn's HTTP
+    protocols (both keep ``connections``, ``cycle``, ``transport`` and ``loop`` alike)."""
 
     request_timeout_s: float = 10.0
     max_connections: int = 1024

@@ -87,7 +87,7 @@ class PlannerServer:
             create_app(self.engine, self.settings, executor=self._executor), host=self.settings.host, port=self.settings.http_port,
             log_config=None, access_log=self.access_log, lifespan="off", timeout_graceful_shutdown=5,
             timeout_keep_alive=self.settings.keep_alive_timeout_s,
-            http=guarded_protocol(self.settings.request_timeout_s, http_connections, self._count_closed),
+            http=guarded_protocol(self.settings.request_timeout_s, http_connections, self._count_closed, self.settings.http_parser),
         )
         self._http = _Uvicorn(config)
         self._http_task = asyncio.create_task(self._http.serve(), name="wmvae-http")

@@ -99,6 +99,9 @@ class ServerSettings:
     """Idle keep-alive HTTP connections are closed after this; idle gRPC ones after 60x it."""
     max_connections: int | None = None
     """Connections per transport; more are closed at once. None: what the open-file limit allows."""
+    http_parser: str | None = None
+    """uvicorn's HTTP protocol, ``httptools`` (C) or ``h11`` (pure Python); None: httptools
+    where installed (:data:`server.connections.HTTP_PARSERS`)."""
     max_concurrent_rpcs: int = 1024
     """gRPC calls in progress beyond which new ones get RESOURCE_EXHAUSTED."""
     allowed_hosts: tuple[str, ...] | None = None

@@ -12,6 +12,7 @@ import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from server.connections import HTTP_PARSERS, guarded_protocol
 from server.runtime import PlannerServer
 from server.settings import ServerSettings
 from server_testkit import make_engine
@@ -44,10 +45,11 @@ def _closed_by_server(s: socket.socket, timeout_s: float) -> bool:
     return False
 
 
-@pytest.fixture
-def server(world_model):
+@pytest.fixture(params=HTTP_PARSERS)
+def server(world_model, request):
     engine = make_engine(world_model)
-    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=1.5, keep_alive_timeout_s=1.0, max_connections=1024)
+    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=1.5, keep_alive_timeout_s=1.0, max_connections=1024,
+                              http_parser=request.param)
     srv = PlannerServer(engine, settings).start_background()
     yield srv
     srv.stop_background()
@@ -99,9 +101,10 @@ def test_idle_and_slowloris_connections_are_closed_while_health_checks_answer(se
             s.close()
 
 
-def test_over_the_cap_a_new_connection_evicts_the_oldest_idle_one(world_model):
+@pytest.mark.parametrize("parser", HTTP_PARSERS)
+def test_over_the_cap_a_new_connection_evicts_the_oldest_idle_one(world_model, parser):
     engine = make_engine(world_model)
-    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=30.0, max_connections=20)
+    settings = ServerSettings(http_port=0, grpc_port=0, request_timeout_s=30.0, max_connections=20, http_parser=parser)
     server = PlannerServer(engine, settings).start_background()
     try:
         held = _open(server.http_port, 20)
@@ -145,3 +148,14 @@ def test_the_default_caps_give_grpc_which_cannot_evict_the_larger_share():
     assert (http, grpc_cap) == (192, 576) and http + grpc_cap == 1024 - FD_RESERVE
     assert default_max_connections(200) == (64, 64)  # a floor, whatever the limit
     assert default_max_connections(1_000_000) == (MAX_CONNECTIONS_CAP, MAX_CONNECTIONS_CAP)
+
+
+def test_an_unknown_or_missing_http_parser_is_a_clear_error(monkeypatch):
+    import server.connections as connections
+
+    with pytest.raises(ValueError, match="--http-parser: 'picohttp' is not one of httptools, h11"):
+        guarded_protocol(1.0, 8, parser="picohttp")
+    monkeypatch.setattr(connections, "HttpToolsProtocol", None)
+    assert connections.default_http_parser() == "h11"
+    with pytest.raises(ValueError, match="httptools package is not installed"):
+        guarded_protocol(1.0, 8, parser="httptools")

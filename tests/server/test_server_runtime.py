@@ -153,3 +153,20 @@ def test_serve_parses_sizes_and_host_lists():
     assert _host_list("Planner.internal, .example.org") == ("planner.internal", ".example.org") and _host_list(None) is None
     with pytest.raises(ValueError):
         _host_list(" , ")
+
+
+def test_serve_runs_on_the_event_loop_it_is_asked_for():
+    import asyncio
+
+    from server.cli import EVENT_LOOPS, event_loop_factory, run_on_loop
+
+    async def loop_module() -> str:
+        return type(asyncio.get_running_loop()).__module__
+
+    assert run_on_loop(loop_module(), "asyncio").startswith("asyncio")
+    uvloop = pytest.importorskip("uvloop")
+    assert event_loop_factory(None) is uvloop.new_event_loop  # the default where installed
+    assert run_on_loop(loop_module(), "uvloop").startswith("uvloop")
+    assert EVENT_LOOPS == ("uvloop", "asyncio")
+    with pytest.raises(ValueError, match="--event-loop: 'trio' is not one of uvloop, asyncio"):
+        event_loop_factory("trio")
