@@ -2,6 +2,7 @@
 
     python benchmarks/bench_reliability.py fuzz [--requests 50000] [--grpc-messages 2000]
     python benchmarks/bench_reliability.py overload [--seconds 60] [--clients 16,64] [--deadline 2]
+    python benchmarks/bench_reliability.py refusal-cost [--requests 1000]
     python benchmarks/bench_reliability.py memory [--images 64] [--image-side 4096]
     python benchmarks/bench_reliability.py connections [--idle 1000] [--slow 200] [--seconds 30] [--nofile 1024]
     python benchmarks/bench_reliability.py soak [--minutes 30] [--clients 16]
@@ -130,7 +131,7 @@ def run_fuzz(args: argparse.Namespace) -> None:
         documented = {(p, m.upper()): {int(s) for s in op["responses"]} for p, ops in doc["paths"].items() for m, op in ops.items()}
         counts: dict[int, int] = {}
         problems: list[str] = []
-        valid_ok = [0]
+        valid_ok, timed_out = [0], [0]
         lock = threading.Lock()
 
         def worker(index: int) -> None:
@@ -145,7 +146,9 @@ def run_fuzz(args: argparse.Namespace) -> None:
                         counts[r.status_code] = counts.get(r.status_code, 0) + 1
                         if r.status_code == 200 and path == "/v1/plan":
                             valid_ok[0] += 1
-                        if r.status_code >= 500 or (r.status_code not in allowed and r.status_code not in (404, 405)):
+                        if r.status_code in (503, 504) and r.status_code in allowed:
+                            timed_out[0] += 1  # a documented deadline or drain answer, not a failure
+                        elif r.status_code >= 500 or (r.status_code not in allowed and r.status_code not in (404, 405)):
                             problems.append(f"{method} {path} -> {r.status_code}: {r.text[:200]}")
 
         t0 = time.perf_counter()
@@ -162,7 +165,8 @@ def run_fuzz(args: argparse.Namespace) -> None:
                 except grpc.RpcError as exc:
                     invalid += exc.code() == grpc.StatusCode.INVALID_ARGUMENT
         print(f"fuzz: {sum(counts.values())} HTTP requests in {wall:.0f} s; statuses {dict(sorted(counts.items()))}")
-        print(f"  valid plans answered 200: {valid_ok[0]}; >= 500 or undocumented: {len(problems)}")
+        print(f"  valid plans answered 200: {valid_ok[0]}; documented 503 / 504 (deadline, drain): {timed_out[0]}; "
+              f">= 500 otherwise, or undocumented: {len(problems)}")
         for line in problems[:10]:
             print("   ", line)
         print(f"  malformed gRPC messages: {invalid} / {args.grpc_messages} INVALID_ARGUMENT "
@@ -174,12 +178,16 @@ CLIENTS_PER_PROCESS = 8
 """Load-generator threads per process: with 64 threads in one process, a refused client waits
 for that process's GIL behind the others, and the clock would count it as the server's time."""
 
+FIRST_BURST_S = 1.0
+"""The first second of a run, when every client's first plan arrives together."""
+
 
 def overload_clients(base: str, info: dict, indices: list[int], deadline_s: float, start_at: float,
-                     seconds: float) -> tuple[list[float], list[float], list[float], int]:
+                     seconds: float) -> tuple[list[float], list[tuple[float, float]], list[float], int]:
     """Clients ``indices`` (threads of this process) post small plans from ``start_at`` (epoch s)
     for ``seconds``; 429s back off as the client library would. Returns the latencies (s) of the
-    completed plans, the 429s and the other errors, and the count of client timeouts."""
+    completed plans, (sent at s after ``start_at``, latency s) of the 429s, the latencies of the
+    other errors, and the count of client timeouts."""
     import httpx
 
     from client.retry import RetryPolicy, parse_retry_after
@@ -196,7 +204,7 @@ def overload_clients(base: str, info: dict, indices: list[int], deadline_s: floa
             for body in itertools.cycle(bodies):
                 if time.perf_counter() >= end:
                     break
-                t0 = time.perf_counter()
+                t0, sent_at = time.perf_counter(), time.time() - start_at
                 try:
                     r = c.post("/v1/plan", content=body, headers={"content-type": "application/json"})
                 except httpx.TimeoutException:
@@ -206,7 +214,7 @@ def overload_clients(base: str, info: dict, indices: list[int], deadline_s: floa
                 if r.status_code == 200:
                     ok.append(dt)
                 elif r.status_code == 429:
-                    refused.append(dt)
+                    refused.append((sent_at, dt))
                     time.sleep(policy.backoff(1, parse_retry_after(r.headers.get("retry-after"))))
                 else:
                     late.append(dt)
@@ -230,11 +238,19 @@ def run_overload(args: argparse.Namespace) -> None:
                 for part in parts:
                     o, r, la, t = part.result()
                     ok, refused, late, timeouts = ok + o, refused + r, late + la, timeouts + t
+            refused_at, refused = [at for at, _ in refused], [dt for _, dt in refused]
             print(f"overload {clients} clients ({len(groups)} processes), {args.seconds:.0f} s, deadline {args.deadline} s: "
                   f"{len(ok) / args.seconds:.2f} plans/s completed (p50 {percentile(ok, 50) * 1e3:.0f} ms, "
                   f"p99 {percentile(ok, 99) * 1e3:.0f} ms); {len(refused)} x 429 (p50 {percentile(refused, 50) * 1e3:.1f} ms, "
                   f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {len(late)} other errors "
                   f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts} client timeouts")
+            # Every client sends its first plan at the same instant: the loop answers that burst
+            # one request after another, so its refusals wait behind each other.
+            slow = [at for at, dt in zip(refused_at, refused) if dt > 0.05]
+            steady = [dt for at, dt in zip(refused_at, refused) if at >= FIRST_BURST_S]
+            print(f"  429s over 50 ms: {len(slow)}, {sum(at < FIRST_BURST_S for at in slow)} of them sent in the first "
+                  f"{FIRST_BURST_S:.0f} s (the clients' simultaneous first plans); 429 p99 of those sent later "
+                  f"{percentile(steady, 99) * 1e3:.1f} ms ({len(steady)})")
             metrics = httpx.get(f"{base}/metrics", timeout=30).text
             reasons = [line for line in metrics.splitlines() if line.startswith("wmvae_engine_rejected_total")]
             print("  server, so far: " + "; ".join(reasons))
@@ -248,6 +264,43 @@ def run_overload(args: argparse.Namespace) -> None:
             if total:
                 print(f"  server-side, this run: {total:.0f} x 429 over HTTP, {total - fresh.get(0.05, 0):.0f} of them over 50 ms "
                       f"and {total - fresh.get(0.1, 0):.0f} over 100 ms from reaching the app to the answer")
+
+
+def run_refusal_cost(args: argparse.Namespace) -> None:
+    """The event loop's CPU per refused plan: two clients keep the engine busy with long plans,
+    a third sends small plans with 2 s deadlines, one at a time, each refused (429) as late."""
+    import httpx
+
+    with serving(args) as (server, info, base):
+        small = json.dumps(latent_body(info, np.random.default_rng(0), deadline_s=2.0)).encode()
+        long_plan = {**latent_body(info, np.random.default_rng(1)), "samples": 1024, "topk": 64, "horizon": 5, "iterations": 30}
+        stop = threading.Event()
+
+        def keep_busy() -> None:
+            with httpx.Client(base_url=base, timeout=600) as c:
+                while not stop.is_set():
+                    c.post("/v1/plan", json=long_plan)
+
+        busy = [threading.Thread(target=keep_busy, daemon=True) for _ in range(2)]
+        for thread in busy:
+            thread.start()
+        time.sleep(5)  # the long plans are admitted and the engine's rate is measured
+        codes: dict[int, int] = {}
+        latencies = []
+        with httpx.Client(base_url=base, timeout=30) as c:
+            for _ in range(50):  # warm-up: connection, code paths
+                c.post("/v1/plan", content=small, headers={"content-type": "application/json"})
+            loop_cpu = server.thread_cpu_seconds()  # the main thread runs both transports' event loop
+            for _ in range(args.requests):
+                t0 = time.perf_counter()
+                r = c.post("/v1/plan", content=small, headers={"content-type": "application/json"})
+                latencies.append(time.perf_counter() - t0)
+                codes[r.status_code] = codes.get(r.status_code, 0) + 1
+            loop_cpu = server.thread_cpu_seconds() - loop_cpu
+        stop.set()
+        print(f"refusal cost, {args.requests} sequential small plans behind long ones: statuses {codes}; client p50 "
+              f"{percentile(latencies, 50) * 1e3:.2f} ms, p99 {percentile(latencies, 99) * 1e3:.2f} ms; event-loop thread CPU "
+              f"{loop_cpu / args.requests * 1e3:.2f} ms per request")
 
 
 def refusal_latency_counts(metrics_text: str) -> dict[float, float]:
@@ -316,6 +369,7 @@ COMMANDS = {
     "fuzz": (run_fuzz, {"requests": (int, 50_000), "grpc-messages": (int, 2_000), "workers": (int, 8)}),
     "overload": (run_overload, {"seconds": (float, 60.0), "clients": (_ints, [16, 64]), "deadline": (float, 2.0)}),
     "memory": (run_memory, {"images": (int, 64), "image-side": (int, 4096)}),
+    "refusal-cost": (run_refusal_cost, {"requests": (int, 1000)}),
 }
 """Subcommand -> (runner, {option: (type, default)})."""
 

@@ -103,6 +103,15 @@ class ServerProcess:
         except (OSError, IndexError, ValueError):
             return float("nan")
 
+    def thread_cpu_seconds(self, tid: int | None = None) -> float:
+        """User + system CPU seconds of one of the server's threads (default its main thread; Linux; NaN elsewhere)."""
+        pid = self.process.pid
+        try:
+            fields = Path(f"/proc/{pid}/task/{tid or pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return float("nan")
+
     def batch_stats(self) -> tuple[float, float]:
         """(sum, count) of the server's plans-per-world-model-batch histogram."""
         import httpx
