@@ -2,11 +2,11 @@
 
 uvicorn times out idle keep-alive connections but nothing else: a client that opens a
 connection and sends nothing, or trickles its headers or body a byte at a time
-(slowloris), holds a socket and a file descriptor for ever. :class:`ConnectionGuard`
-(on uvicorn's h11 or httptools protocol) gives every request a deadline for arriving in full (headers and body) and closes the
-connection when it passes; beyond a cap of connections, a new one evicts the oldest that
-is not being served, so that the process keeps file descriptors, and its health checks
-keep answering, whatever idle or slow clients do.
+(slowloris), holds a socket and a file descriptor for ever. :class:`ConnectionGuard`, on
+uvicorn's httptools or h11 protocol, gives every request a deadline for arriving in full
+(headers and body) and closes the connection when it passes; beyond a cap of connections, a
+new one evicts the oldest that is not being served, so that the process keeps file
+descriptors, and its health checks keep answering, whatever idle or slow clients do.
 
 When descriptors run out all the same, asyncio reports every failed ``accept()`` with a
 traceback; :func:`install_accept_error_filter` logs one line per interval instead.
@@ -23,7 +23,7 @@ from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-try:  # the C parser (uvicorn[standard]); h11, pure Python, is the fallback
+try:  # the C parser (a dependency); h11, pure Python, is the fallback
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 except ImportError:  # pragma: no cover - httptools not installed
     HttpToolsProtocol = None
