@@ -244,8 +244,8 @@ def run_overload(args: argparse.Namespace) -> None:
                   f"p99 {percentile(ok, 99) * 1e3:.0f} ms); {len(refused)} x 429 (p50 {percentile(refused, 50) * 1e3:.1f} ms, "
                   f"p99 {percentile(refused, 99) * 1e3:.1f} ms); {len(late)} other errors "
                   f"(504 for deadlines, p50 {percentile(late, 50) * 1e3:.0f} ms); {timeouts} client timeouts")
-            # Every client sends its first plan at the same instant: the loop answers that burst
-            # one request after another, so its refusals wait behind each other.
+            # Bursts of plans sent at the same instant (every client's first; a batch answered
+            # together) are answered one after another by the loop: their refusals queue.
             slow = [at for at, dt in zip(refused_at, refused) if dt > 0.05]
             steady = [dt for at, dt in zip(refused_at, refused) if at >= FIRST_BURST_S]
             print(f"  429s over 50 ms: {len(slow)}, {sum(at < FIRST_BURST_S for at in slow)} of them sent in the first "
@@ -279,7 +279,10 @@ def run_refusal_cost(args: argparse.Namespace) -> None:
         def keep_busy() -> None:
             with httpx.Client(base_url=base, timeout=600) as c:
                 while not stop.is_set():
-                    c.post("/v1/plan", json=long_plan)
+                    try:
+                        c.post("/v1/plan", json=long_plan)
+                    except httpx.HTTPError:  # the server stops at the end of the run
+                        return
 
         busy = [threading.Thread(target=keep_busy, daemon=True) for _ in range(2)]
         for thread in busy:

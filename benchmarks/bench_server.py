@@ -62,6 +62,15 @@ class Cell:
     errors: int
 
 
+def _proc_cpu_seconds(stat: Path) -> float:
+    """User + system CPU seconds from a /proc ``stat`` file (NaN where there is none)."""
+    try:
+        fields = stat.read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 class ServerProcess:
     """``wmvae serve`` in a subprocess on free loopback ports."""
 
@@ -97,20 +106,11 @@ class ServerProcess:
 
     def cpu_seconds(self) -> float:
         """User + system CPU seconds of the server process so far (Linux; NaN elsewhere)."""
-        try:
-            fields = Path(f"/proc/{self.process.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, IndexError, ValueError):
-            return float("nan")
+        return _proc_cpu_seconds(Path(f"/proc/{self.process.pid}/stat"))
 
     def thread_cpu_seconds(self, tid: int | None = None) -> float:
         """User + system CPU seconds of one of the server's threads (default its main thread; Linux; NaN elsewhere)."""
-        pid = self.process.pid
-        try:
-            fields = Path(f"/proc/{pid}/task/{tid or pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, IndexError, ValueError):
-            return float("nan")
+        return _proc_cpu_seconds(Path(f"/proc/{self.process.pid}/task/{tid or self.process.pid}/stat"))
 
     def batch_stats(self) -> tuple[float, float]:
         """(sum, count) of the server's plans-per-world-model-batch histogram."""
