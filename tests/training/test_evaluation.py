@@ -50,6 +50,9 @@ def test_cli_writes_the_report_and_prints_the_summary(trained, tmp_path, capsys)
         assert lo <= hi
     assert 1 <= report["rank_median"] <= 8 and report["rank_transitions"] == 6
     assert report["top10_chance"] == pytest.approx(1 / 8)
+    # The share splits into the transitions that moved the scene most and the others: a weighted mean of the two.
+    halves = report["top10_share_moving_half"], report["top10_share_still_half"]
+    assert min(halves) <= report["top10_share"] <= max(halves) and "changed most:" in printed
     assert not report["same_data_as_training"]
     assert report["targets"]["skill_5"]["measured"] is None and "n/a" in printed  # 3 steps cannot judge a 5-step target
     for name in ("eval.md", "skill.png", "strip_ep000.png"):

@@ -112,6 +112,12 @@ class EvalReport:
     """:func:`wmvae.evaluation.novelty.rollout_novelty`'s report; None without a VAE."""
     dropout_novelty: dict[str, Any] | None = None
     """The same report for the predictor's dropout disagreement; None unless asked for."""
+    top10_share_moving_half: float | None = None
+    """``top10_share`` over the ranked transitions whose recorded action changed the latent most
+    (at or above the median MSE of copying); ``top10_share_still_half`` over the others. Where an
+    action barely moves the scene, other candidates that also miss it are as right, so a low
+    share there says the candidates are alike, not that the model is wrong."""
+    top10_share_still_half: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -301,6 +307,8 @@ def _action_ranks(model: "WorldModel", latents: torch.Tensor, acts: torch.Tensor
     rng = np.random.default_rng(cfg.seed)
     m, c = len(pick), min(cfg.candidates, len(one))
     ranks = np.empty(m, dtype=np.int64)
+    change = (nxt[:, 0].float() - zt[:, -1].float()).pow(2).mean(dim=(1, 2)).numpy()  # (M,) MSE of copying
+    moving = change >= np.median(change)
     for i in range(m):
         others = rng.choice(np.delete(np.arange(len(one)), pick[i]), size=c - 1, replace=len(one) - 1 < c - 1)
         cand = torch.cat([at[i, :1], pool[torch.as_tensor(others)]])[:, None]  # (C, 1, A); 0 is the recorded one
@@ -312,6 +320,8 @@ def _action_ranks(model: "WorldModel", latents: torch.Tensor, acts: torch.Tensor
     return {
         "rank_candidates": int(c), "rank_transitions": int(m), "rank_median": float(np.median(ranks)),
         "rank_mean": float(ranks.mean()), "top10_share": float((ranks <= top).mean()), "top10_chance": top / c,
+        "top10_share_moving_half": float((ranks[moving] <= top).mean()),
+        "top10_share_still_half": float((ranks[~moving] <= top).mean()) if (~moving).any() else None,
     }
 
 
@@ -365,6 +375,10 @@ def summary_lines(r: EvalReport) -> list[str]:
         f"  recorded action among {r.rank_candidates} candidates ({r.rank_transitions} transitions): median rank "
         f"{r.rank_median:g}, top 10 % in {100 * r.top10_share:.0f} % (chance {100 * r.top10_chance:.0f} %)"
     )
+    if r.top10_share_moving_half is not None:
+        still = "n/a" if r.top10_share_still_half is None else f"{100 * r.top10_share_still_half:.0f} %"
+        lines.append(f"    top 10 % on the half of those transitions that changed most: {100 * r.top10_share_moving_half:.0f} %, "
+                     f"on the other half: {still}")
     for nov in (r.novelty, r.dropout_novelty):
         if nov is None:
             continue
