@@ -9,7 +9,9 @@ episodes the model never saw (collected with another seed), this measures:
   bootstrap interval over episodes;
 - **action identifiability**: for one-step transitions, the rank of the recorded action among
   ``candidates`` actions (the recorded one and actions of other held-out transitions) by the
-  model's cost ``MSE(pred(z_t, a), z_{t+1})``, and the share ranked in the top 10 %;
+  model's cost ``MSE(pred(z_t, a), z_{t+1})``, and the share ranked in the top 10 %, also on the
+  half of the transitions that changed the scene most and on the other half (where an action
+  barely moves the scene, other candidates that miss it too are as right);
 - **novelty of predictions** (:mod:`wmvae.evaluation.novelty`): the AUROC, per step, between
   the VAE's scores of rollouts under the recorded actions and under out-of-distribution
   actions of four families (pushes that miss, pushes from inside the object, long sweeps,
