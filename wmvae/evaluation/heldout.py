@@ -116,7 +116,7 @@ class EvalReport:
     """``top10_share`` over the ranked transitions whose recorded action changed the latent most
     (at or above the median MSE of copying); ``top10_share_still_half`` over the others. Where an
     action barely moves the scene, other candidates that also miss it are as right, so a low
-    share there says the candidates are alike, not that the model is wrong."""
+    share there may say the candidates are alike rather than that the model is wrong."""
     top10_share_still_half: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -241,7 +241,7 @@ def _skill(
     mse_model, mse_copy = err_model.mean(0), err_copy.mean(0)
     skill = 1.0 - mse_model / np.maximum(mse_copy, 1e-30)
     ci = _bootstrap_skill(err_model, err_copy, episode_of, cfg.bootstrap, cfg.seed)
-    moving = err_copy[:, 0] >= np.median(err_copy[:, 0])  # the half of the transitions that changed most
+    moving = _moving_half(err_copy[:, 0])
     skill_moving = 1.0 - err_model[moving, 0].mean() / max(err_copy[moving, 0].mean(), 1e-30)
     ids, counts, sum_m, sum_c = _episode_sums(err_model, err_copy, episode_of)
     return {
@@ -253,6 +253,12 @@ def _skill(
             "sum_mse_model": sum_m.tolist(), "sum_mse_copy": sum_c.tolist(),
         },
     }
+
+
+def _moving_half(copy_mse: np.ndarray) -> np.ndarray:
+    """(W,) bool: the half of the transitions that changed the scene most, by their (W,) one-step
+    MSE of copying the last latent (at or above its median)."""
+    return copy_mse >= np.median(copy_mse)
 
 
 def paired_skill_difference(a: dict[str, Any], b: dict[str, Any], draws: int = 10000, seed: int = 0) -> dict[str, Any]:
@@ -307,8 +313,7 @@ def _action_ranks(model: "WorldModel", latents: torch.Tensor, acts: torch.Tensor
     rng = np.random.default_rng(cfg.seed)
     m, c = len(pick), min(cfg.candidates, len(one))
     ranks = np.empty(m, dtype=np.int64)
-    change = (nxt[:, 0].float() - zt[:, -1].float()).pow(2).mean(dim=(1, 2)).numpy()  # (M,) MSE of copying
-    moving = change >= np.median(change)
+    moving = _moving_half((nxt[:, 0].float() - zt[:, -1].float()).pow(2).mean(dim=(1, 2)).numpy())
     for i in range(m):
         others = rng.choice(np.delete(np.arange(len(one)), pick[i]), size=c - 1, replace=len(one) - 1 < c - 1)
         cand = torch.cat([at[i, :1], pool[torch.as_tensor(others)]])[:, None]  # (C, 1, A); 0 is the recorded one
