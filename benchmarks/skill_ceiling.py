@@ -45,7 +45,7 @@ from wmvae.data import open_dataset
 def restorable_scene(scene_name: str, config: dict) -> Iterator:
     """A scene whose bodies are built, for ``place_particles`` of recorded states; SystemExit where it cannot."""
     with make_scene(scene_name, config=config) as scene:
-        if not scene.renders_from_particles:
+        if not callable(getattr(scene, "place_particles", None)):
             raise SystemExit(f"{scene_name}: a state cannot be restored from its particles alone")
         scene.reset(0)  # builds the bodies; every window's state is then placed
         yield scene

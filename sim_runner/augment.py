@@ -2,11 +2,12 @@
 
     wmvae augment --mirror data/granular-200x20.h5 --out data/granular-200x20-mirror.h5      # 2 x
     wmvae augment --axes data/granular-100x20.h5 --out data/granular-100x20-axes.h5          # 4 x
+    wmvae augment --diagonals data/cloth-100x5.h5 --out data/cloth-100x5-diagonals.h5        # 4 x
     wmvae augment --dihedral data/granular-100x20.h5 --out data/granular-100x20-d4.h5        # 8 x
 
 The scene's physics is symmetric under the reflection x -> 2 * x0 - x about the vertical plane
 through the workspace's centre x0 (the table, gravity and the workspace are; the pusher is a
-cylinder). On a square workspace it is symmetric under the whole dihedral group of the square
+cylinder, the gripper a point). On a square workspace it is symmetric under the whole dihedral group of the square
 too: the rotations by 90, 180 and 270 degrees about the centre and the four reflections
 (``--dihedral``; the reset heap, a jittered grid on the axes, is drawn from a distribution that
 is invariant under them as well). So every recorded episode transformed is an episode the
@@ -21,13 +22,24 @@ the recorded camera and light (transforming the image would not do: the camera l
 degrees, and even a mirror-flipped frame differs from the reflected scene's view by ~8 grey
 levels on average, the light and the renderer's optical centre not being symmetric). Only
 scenes whose view is a function of the particles alone can be re-rendered so
-(``Scene.renders_from_particles``: Granular); before writing, the recorded frames of a few
-episodes are re-rendered from their own particles and compared with the recording, and the
-command refuses a data set it cannot reproduce.
+(``Scene.renders_from_particles``: Granular, whose spheres all look alike, and Cloth, whose
+mesh is drawn again at its nodes); before writing, the recorded frames of a few episodes are
+re-rendered from their own particles and compared with the recording, and the command refuses
+a data set it cannot reproduce.
+
+A cloth's nodes are the labelled vertices of one textured mesh, so a transformed cloth is also
+relabelled (``Scene.relabel``): node (i, j) takes the label that reset gives the node at its
+place on a cloth laid out at the transformed centre and heading. Otherwise a reflected cloth
+would be drawn from the back of its triangles with its checker mirrored, a cloth that no
+reset lays out. The cloth's physics is symmetric under a transform up to its mesh: each grid
+square is split along the diagonal from node (i, j) to (i + 1, j + 1), which the rotation by
+180 degrees and the diagonal reflections keep, while the x and y mirrors and the quarter turns
+map it onto the other diagonal (``benchmarks/mirror_symmetry.py --scene cloth`` measures what
+that and the solver change).
 
 The output holds episodes 0..E-1 as recorded and g * E + i as the g-th transform of episode i
-(g = 1 for the mirror, 1..3 for ``--axes``, 1..7 for the dihedral group, in the order of
-``SYMMETRIES``); its params name the source and the transforms (``augment``), so that training
+(g = 1 for the mirror, 1..3 for ``--axes`` and ``--diagonals``, 1..7 for the dihedral group,
+in the order of ``SYMMETRIES``); its params name the source and the transforms (``augment``), so that training
 keeps an episode and its transforms on the same side of the validation split and reachable
 goals refuse the transformed episodes. Re-running the same command after an interruption
 resumes, as ``collect`` does.
@@ -59,6 +71,9 @@ SYMMETRIES: dict[str, tuple[tuple[tuple[int, int], tuple[int, int]], ...]] = {
     "mirror_x": (((1, 0), (0, 1)), ((-1, 0), (0, 1))),
     # The reflections that keep each axis an axis: x -> -x, y -> -y and both (rotation by 180).
     "axes": (((1, 0), (0, 1)), ((-1, 0), (0, 1)), ((1, 0), (0, -1)), ((-1, 0), (0, -1))),
+    # The transforms that keep the diagonal y = x an axis: the rotation by 180 degrees and the
+    # reflections about both diagonals. They map a Cloth's mesh onto itself (module docstring).
+    "diagonals": (((1, 0), (0, 1)), ((-1, 0), (0, -1)), ((0, 1), (1, 0)), ((0, -1), (-1, 0))),
     "dihedral": (
         ((1, 0), (0, 1)),
         ((0, -1), (1, 0)),  # rotation by 90 degrees
@@ -129,6 +144,7 @@ def augment_data_set(src_path: str | Path, out: str | Path, kind: str = "mirror_
                 if g == 0:
                     return src.episode_images(source), actions, particles, int(src.seeds[source])
                 actions, particles = transform_episode(actions, particles, transforms[g], centre)
+                particles = scene.relabel(particles, transforms[g])
                 return rerender(scene, particles), actions, particles, int(src.seeds[source])
 
             return write_data_set(out, spec, episode, progress=progress)
@@ -150,16 +166,16 @@ def _check_augmentable(src: Dataset, scene: Scene, kind: str) -> tuple[tuple[flo
     if not scene.renders_from_particles:
         raise ValueError(
             f"{src.path}: the {src.scene} scene's view is not a function of its particles, so its transformed "
-            "episodes cannot be rendered; only scenes with renders_from_particles (granular) can be augmented"
+            "episodes cannot be rendered; only scenes with renders_from_particles (granular, cloth) can be augmented"
         )
     low, high = np.asarray(src.action_low, dtype=np.float64), np.asarray(src.action_high, dtype=np.float64)
     centre = (float((low[0] + high[0]) / 2.0), float((low[1] + high[1]) / 2.0))
     if not np.allclose(low[[0, 1]], low[[2, 3]]) or not np.allclose(high[[0, 1]], high[[2, 3]]):
         raise ValueError(f"{src.path}: a push's start and end have different bounds ({low}, {high}); cannot augment")
-    if kind == "dihedral" and not np.isclose(high[0] - low[0], high[1] - low[1]):
+    if kind in ("dihedral", "diagonals") and not np.isclose(high[0] - low[0], high[1] - low[1]):
         raise ValueError(
             f"{src.path}: the workspace is not square (x in [{low[0]}, {high[0]}], y in [{low[1]}, {high[1]}]): "
-            "its rotations leave it; use --mirror or --axes"
+            "its quarter turns and diagonal reflections leave it; use --mirror or --axes"
         )
     scene.reset(int(src.seeds[0]))
     check = min(CHECK_EPISODES, src.num_episodes)
@@ -214,6 +230,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="4 x: each episode, its mirror images in x and in y, and its rotation by 180 degrees",
     )
     which.add_argument(
+        "--diagonals", metavar="DATA",
+        help="4 x: each episode, its reflections about the square workspace's two diagonals and its rotation by 180 degrees "
+        "(the transforms that keep a cloth's mesh)",
+    )
+    which.add_argument(
         "--dihedral", metavar="DATA",
         help="8 x: each episode under the rotations and reflections of the square workspace",
     )
@@ -223,7 +244,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``augment``; returns the exit status."""
-    option, kind = next((o, k) for o, k in (("mirror", "mirror_x"), ("axes", "axes"), ("dihedral", "dihedral")) if getattr(args, o))
+    kinds = (("mirror", "mirror_x"), ("axes", "axes"), ("diagonals", "diagonals"), ("dihedral", "dihedral"))
+    option, kind = next((o, k) for o, k in kinds if getattr(args, o))
     option, source = f"--{option}", getattr(args, option)
     if not Path(source).expanduser().exists():
         print(f"error: {option} {source}: no such file", file=sys.stderr)

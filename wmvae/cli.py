@@ -17,7 +17,7 @@ import sys
 # name -> (module, one-line help). The order is the order of the main job.
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("sim_runner.collect", "collect a data set of random pushes in a PyBullet scene (HDF5)"),
-    "augment": ("sim_runner.augment", "more episodes from the scene's symmetries (mirror 2 x, dihedral 8 x), re-rendered (granular)"),
+    "augment": ("sim_runner.augment", "more episodes from the scene's symmetries (mirror 2 x, dihedral 8 x), re-rendered (granular, cloth)"),
     "data": ("wmvae.data.cli", "inspect and validate a collected data set"),
     "train": ("wmvae.training.cli", "train the world model, the novelty VAE and the decoder"),
     "eval": ("wmvae.evaluation.cli", "the world model's health check on held-out episodes: skill per horizon, action ranks"),

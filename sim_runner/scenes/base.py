@@ -129,6 +129,10 @@ class Scene:
 
     def render(self) -> np.ndarray:
         """The current view, (H, W, 3) uint8, from the configured camera (ER_TINY_RENDERER)."""
+        return self._render_client(self._cid)
+
+    def _render_client(self, client: int) -> np.ndarray:
+        """The view of physics client ``client`` from this scene's camera, (H, W, 3) uint8."""
         size = self.config.image_size
         _, _, rgba, _, _ = pybullet.getCameraImage(
             size,
@@ -139,7 +143,7 @@ class Scene:
             lightDirection=list(self.config.camera.light_direction),
             shadow=0,
             flags=pybullet.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self._cid,
+            physicsClientId=client,
         )
         return np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[:, :, :3].copy()
 
@@ -194,6 +198,15 @@ class Scene:
         """
         raise NotImplementedError(f"{self.name}: an observation is not a function of the particles alone")
 
+    def relabel(self, particles: np.ndarray, matrix: Any) -> np.ndarray:
+        """``particles`` (..., P, 3) of a state moved by the 2 x 2 orthogonal ``matrix``, in the
+        order in which this scene labels such a state (for ``render_particles`` and the data).
+
+        The identity here: where every particle looks alike (Granular), labels carry no look.
+        A scene whose particles are the nodes of one textured body (Cloth) permutes them.
+        """
+        return particles
+
     def _require_reset(self) -> None:
         if self._cid < 0:
             raise RuntimeError(f"{type(self).__name__} is closed")
@@ -215,15 +228,15 @@ class Scene:
         self._make_table()
         self._make_pusher()
 
-    def _make_table(self) -> int:
+    def _make_table(self, client: int | None = None) -> int:
+        """The table in this scene's physics client, or in ``client`` (a view-only twin)."""
         # A static box rather than a GEOM_PLANE: a plane makes the cloth hover and run slower.
+        on = {"physicsClientId": self._cid if client is None else client}
         h = self.config.table_half_extent
-        col = self._call(pybullet.createCollisionShape, pybullet.GEOM_BOX, halfExtents=[h, h, 0.02])
-        vis = self._call(pybullet.createVisualShape, pybullet.GEOM_BOX, halfExtents=[h, h, 0.02], rgbaColor=[0.78, 0.74, 0.68, 1])
-        table = self._call(
-            pybullet.createMultiBody, baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis, basePosition=[0, 0, -0.02]
-        )
-        self._call(pybullet.changeDynamics, table, -1, lateralFriction=0.5)
+        col = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[h, h, 0.02], **on)
+        vis = pybullet.createVisualShape(pybullet.GEOM_BOX, halfExtents=[h, h, 0.02], rgbaColor=[0.78, 0.74, 0.68, 1], **on)
+        table = pybullet.createMultiBody(baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis, basePosition=[0, 0, -0.02], **on)
+        pybullet.changeDynamics(table, -1, lateralFriction=0.5, **on)
         return table
 
     def _pusher_collides(self) -> bool:

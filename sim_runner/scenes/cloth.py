@@ -74,13 +74,19 @@ class ClothConfig(SceneConfig):
             raise ValueError("a cloth needs grid >= 2 and a positive size")
 
 
-def write_grid_obj(path: str, grid: int, size: float) -> None:
-    """Write a flat square ``grid`` x ``grid`` triangle mesh of side ``size`` centred at 0."""
+def write_grid_obj(path: str, grid: int, size: float, vertices: np.ndarray | None = None) -> None:
+    """Write a square ``grid`` x ``grid`` triangle mesh: flat, of side ``size`` and centred at 0,
+    or with its nodes at ``vertices`` (grid * grid, 3) metres. Node (i, j) is vertex j * grid + i,
+    with texture coordinates (i, j) / (grid - 1); each grid square is split along its diagonal
+    from (i, j) to (i + 1, j + 1)."""
     lines = []
-    coords = np.linspace(-size / 2, size / 2, grid)
-    for j in range(grid):
-        for i in range(grid):
-            lines.append(f"v {coords[i]:.6f} {coords[j]:.6f} 0.000000")
+    if vertices is None:
+        coords = np.linspace(-size / 2, size / 2, grid)
+        for j in range(grid):
+            for i in range(grid):
+                lines.append(f"v {coords[i]:.6f} {coords[j]:.6f} 0.000000")
+    else:
+        lines.extend(f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in np.asarray(vertices, dtype=np.float64))
     for j in range(grid):
         for i in range(grid):
             lines.append(f"vt {i / (grid - 1):.6f} {j / (grid - 1):.6f}")
@@ -103,6 +109,25 @@ def write_checker_png(path: str, squares: int, pixels: int = 16) -> None:
     Image.fromarray(np.where(ij[..., None] == 0, light, dark)).save(path)
 
 
+def grid_relabeling(grid: int, matrix: Any) -> np.ndarray:
+    """(grid * grid,) int ``order``: ``nodes[..., order, :]`` labels a cloth moved by the 2 x 2
+    orthogonal integer ``matrix`` m as reset labels a cloth laid out that way.
+
+    At reset, node (i, j) lies at R(yaw) (c_i, c_j) + shift, with c_i linear in i and symmetric
+    about the grid's centre. m R(yaw) is R(yaw) m for a rotation and R(-yaw) m for a
+    reflection, so the moved node (i, j) lies where reset puts node m (i, j) (about the centre)
+    of a cloth with heading +-yaw: that node takes its label. Without it a mirrored cloth would
+    be drawn with its checker texture mirrored, a cloth no reset lays out.
+    """
+    m = np.rint(np.asarray(matrix, dtype=np.float64)).astype(int)
+    h = (grid - 1) / 2.0
+    j, i = np.divmod(np.arange(grid * grid), grid)
+    new_labels = np.stack([i - h, j - h], axis=1)
+    source = new_labels @ m + h  # m^T (i', j'): the node whose image is (i', j')
+    si, sj = np.rint(source).astype(int).T
+    return sj * grid + si
+
+
 class ClothScene(Scene):
     """A soft cloth moved by pick-and-place; see the module docstring."""
 
@@ -111,6 +136,9 @@ class ClothScene(Scene):
     workspace = Workspace(-0.25, 0.25, -0.25, 0.25)
     fresh_process_per_episode = True
     action_kind = "pick_and_place"
+    # The view is the mesh drawn at its nodes with the texture on their labels (a freshly loaded
+    # mesh renders within ~0.5 grey levels of the simulated one; see render_particles).
+    renders_from_particles = True
 
     def __init__(self, config: Any = None, **overrides: Any) -> None:
         super().__init__(config, **overrides)
@@ -121,6 +149,11 @@ class ClothScene(Scene):
         write_checker_png(self._texture, self.config.checker)
         self._history: list[np.ndarray] = []
         self._cloth = -1
+        # render_particles draws in a physics client of its own (the table and one cloth).
+        self._viewer = -1
+        self._viewer_texture = -1
+        self._viewer_cloth = -1
+        self._drawings = 0
 
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
         self._history = []
@@ -128,6 +161,12 @@ class ClothScene(Scene):
 
     def close(self) -> None:
         super().close()
+        if getattr(self, "_viewer", -1) >= 0:
+            try:
+                pybullet.disconnect(physicsClientId=self._viewer)
+            except pybullet.error:
+                pass
+            self._viewer = -1
         tmp = getattr(self, "_tmpdir", None)
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -143,15 +182,53 @@ class ClothScene(Scene):
     def num_particles(self) -> int:
         return self.config.grid**2
 
-    def _build(self, rng: np.random.Generator) -> None:
+    def render_particles(self, particles: np.ndarray) -> np.ndarray:
+        """The view (H, W, 3) uint8 of the cloth with its nodes at ``particles`` (P, 3) metres.
+
+        The mesh is loaded again with its nodes there, in a second physics client that holds
+        only the table, and drawn from the scene's camera: this scene's simulation is not
+        touched (nothing steps there). The recorded frames of collected episodes re-render
+        within 0.5 grey levels (of 255) on average; the residue is the shading of the
+        simulated mesh's normals.
+        """
+        nodes = np.asarray(particles, dtype=np.float64)
+        if nodes.shape != (self.num_particles, 3) or not np.isfinite(nodes).all():
+            raise ValueError(f"particles must be finite with shape ({self.num_particles}, 3), got {nodes.shape}")
+        viewer = self._viewer_client()
+        if self._viewer_cloth >= 0:
+            pybullet.removeBody(self._viewer_cloth, physicsClientId=viewer)
+            self._viewer_cloth = -1
+        # PyBullet caches a loaded mesh under its file name: every drawing needs a name of its own.
+        self._drawings += 1
+        mesh = os.path.join(self._tmpdir, f"drawn-{self._drawings}.obj")
+        write_grid_obj(mesh, self.config.grid, self.config.size, vertices=nodes)
+        try:
+            self._viewer_cloth = self._load_cloth(viewer, mesh, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+        finally:
+            os.remove(mesh)
+        self._texture_cloth(viewer, self._viewer_cloth, self._viewer_texture)
+        return self._render_client(viewer)
+
+    def relabel(self, particles: np.ndarray, matrix: Any) -> np.ndarray:
+        """The nodes (..., P, 3) of a moved cloth in reset's labelling (:func:`grid_relabeling`)."""
+        return np.asarray(particles)[..., grid_relabeling(self.config.grid, matrix), :]
+
+    def _viewer_client(self) -> int:
+        """The physics client that ``render_particles`` draws in (created on first use)."""
+        if self._viewer < 0:
+            self._viewer = pybullet.connect(pybullet.DIRECT)
+            pybullet.resetSimulation(flags=pybullet.RESET_USE_DEFORMABLE_WORLD, physicsClientId=self._viewer)
+            self._make_table(self._viewer)
+            self._viewer_texture = pybullet.loadTexture(self._texture, physicsClientId=self._viewer)
+        return self._viewer
+
+    def _load_cloth(self, client: int, mesh: str, position: list, orientation: list) -> int:
+        """Load the mesh file ``mesh`` as the cloth soft body into ``client``; returns its id."""
         c = self.config
-        shift = rng.uniform(-c.layout_shift, c.layout_shift, size=2)
-        yaw = math.radians(rng.uniform(-c.layout_rotation, c.layout_rotation))
-        self._cloth = self._call(
-            pybullet.loadSoftBody,
-            self._mesh,
-            basePosition=[float(shift[0]), float(shift[1]), c.spawn_height],
-            baseOrientation=pybullet.getQuaternionFromEuler([0, 0, yaw]),
+        return pybullet.loadSoftBody(
+            mesh,
+            basePosition=position,
+            baseOrientation=orientation,
             mass=c.mass,
             useMassSpring=1,
             useBendingSprings=1,
@@ -162,10 +239,26 @@ class ClothScene(Scene):
             useFaceContact=1,
             collisionMargin=c.collision_margin,
             useSelfCollision=int(c.self_collision),
+            physicsClientId=client,
         )
+
+    @staticmethod
+    def _texture_cloth(client: int, cloth: int, texture: int) -> None:
         # A checker texture makes folds and the cloth's orientation visible in the image.
-        texture = self._call(pybullet.loadTexture, self._texture)
-        self._call(pybullet.changeVisualShape, self._cloth, -1, rgbaColor=[1, 1, 1, 1], textureUniqueId=texture, flags=0)
+        pybullet.changeVisualShape(cloth, -1, rgbaColor=[1, 1, 1, 1], textureUniqueId=texture, flags=0, physicsClientId=client)
+
+    def _layout(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """The reset cloth's centre (2,) metres and heading in radians, drawn from ``rng``."""
+        c = self.config
+        shift = rng.uniform(-c.layout_shift, c.layout_shift, size=2)
+        return shift, math.radians(rng.uniform(-c.layout_rotation, c.layout_rotation))
+
+    def _build(self, rng: np.random.Generator) -> None:
+        c = self.config
+        shift, yaw = self._layout(rng)
+        position = [float(shift[0]), float(shift[1]), c.spawn_height]
+        self._cloth = self._load_cloth(self._cid, self._mesh, position, list(pybullet.getQuaternionFromEuler([0, 0, yaw])))
+        self._texture_cloth(self._cid, self._cloth, self._call(pybullet.loadTexture, self._texture))
 
     def _particles(self) -> np.ndarray:
         _, nodes = self._call(pybullet.getMeshData, self._cloth, -1, flags=pybullet.MESH_DATA_SIMULATION_MESH)

@@ -99,6 +99,8 @@ def test_cli_resumes_and_refuses_bad_input(source, mirrored, tmp_path):
     assert missing.returncode == 2 and "nope.h5" in missing.stderr
     missing = cli("--dihedral", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
     assert missing.returncode == 2 and "--dihedral" in missing.stderr and "nope.h5" in missing.stderr
+    missing = cli("--diagonals", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
+    assert missing.returncode == 2 and "--diagonals" in missing.stderr and "nope.h5" in missing.stderr
     missing = cli("--axes", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "y.h5"))
     assert missing.returncode == 2 and "--axes nope" in missing.stderr.replace(str(tmp_path) + "/", "")
     both = cli("--mirror", str(source), "--dihedral", str(source), "--out", str(tmp_path / "z.h5"))
