@@ -137,7 +137,7 @@ class ClothScene(Scene):
     fresh_process_per_episode = True
     action_kind = "pick_and_place"
     # The view is the mesh drawn at its nodes with the texture on their labels (a freshly loaded
-    # mesh renders within ~0.5 grey levels of the simulated one; see render_particles).
+    # mesh renders within ~0.4 grey levels of the simulated one; see render_particles).
     renders_from_particles = True
 
     def __init__(self, config: Any = None, **overrides: Any) -> None:
@@ -188,7 +188,7 @@ class ClothScene(Scene):
         The mesh is loaded again with its nodes there, in a second physics client that holds
         only the table, and drawn from the scene's camera: this scene's simulation is not
         touched (nothing steps there). The recorded frames of collected episodes re-render
-        within 0.5 grey levels (of 255) on average; the residue is the shading of the
+        within ~0.4 grey levels (of 255) on average; the residue is the shading of the
         simulated mesh's normals.
         """
         nodes = np.asarray(particles, dtype=np.float64)
