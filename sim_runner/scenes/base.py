@@ -59,7 +59,8 @@ class Scene:
     # "push" (the end-effector sweeps the table from start to end) or "pick_and_place".
     action_kind: ClassVar[str] = "push"
     # True where an observation is a function of the particles alone (identical bodies whose
-    # look does not depend on their orientation), so ``render_particles`` draws any state.
+    # look does not depend on their orientation, or the nodes of one mesh drawn at them), so
+    # ``render_particles`` draws any state.
     renders_from_particles: ClassVar[bool] = False
 
     def __init__(self, config: Any = None, **overrides: Any) -> None:
