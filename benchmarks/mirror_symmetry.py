@@ -49,6 +49,14 @@ def _apply(points: np.ndarray, m: np.ndarray) -> np.ndarray:
     return q
 
 
+def _transform_action(action: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """A (4,) action with both of its (x, y) points transformed by the 2 x 2 matrix ``m``."""
+    a = np.array(action, dtype=np.float64)
+    for dims in ACTION_POINTS:
+        a[list(dims)] = m @ a[list(dims)]
+    return a
+
+
 def _replay(scene, seed: int, start: np.ndarray, actions: list, m: np.ndarray | None) -> list:
     """Replay ``actions`` from ``start``; with ``m``, both transformed by it and the particles
     transformed back after every push (``start`` is then the transformed heap)."""
@@ -56,11 +64,7 @@ def _replay(scene, seed: int, start: np.ndarray, actions: list, m: np.ndarray | 
     scene.place_particles(start)
     out = []
     for a in actions:
-        a = a.copy()
-        if m is not None:
-            for dims in ACTION_POINTS:
-                a[list(dims)] = m @ a[list(dims)]
-        _, _, _, _, info = scene.step(a)
+        _, _, _, _, info = scene.step(a if m is None else _transform_action(a, m))
         q = info["particles"].astype(np.float64)
         out.append(q if m is None else _apply(q, m.T))  # m is orthogonal: its inverse is m.T
     return out
@@ -106,10 +110,7 @@ def _cloth_run(job: tuple) -> tuple[tuple, list, list]:
         particles, executed = [info["particles"].astype(np.float64)], []
         for k in range(PUSHES):
             a = policy() if actions is None else np.array(actions[k], dtype=np.float64)
-            if m is not None:
-                for dims in ACTION_POINTS:
-                    a[list(dims)] = m @ a[list(dims)]
-            _, _, _, _, step = scene.step(a)
+            _, _, _, _, step = scene.step(a if m is None else _transform_action(a, m))
             executed.append(step["action"].astype(np.float64))
             particles.append(step["particles"].astype(np.float64))
         layout = scene.layout
