@@ -191,6 +191,8 @@ class ClothScene(Scene):
         within ~0.4 grey levels (of 255) on average; the residue is the shading of the
         simulated mesh's normals.
         """
+        if self._cid < 0:
+            raise RuntimeError(f"{type(self).__name__} is closed")
         nodes = np.asarray(particles, dtype=np.float64)
         if nodes.shape != (self.num_particles, 3) or not np.isfinite(nodes).all():
             raise ValueError(f"particles must be finite with shape ({self.num_particles}, 3), got {nodes.shape}")

@@ -84,6 +84,8 @@ def test_cloth_render_particles_draws_the_view_and_leaves_the_scene_alone():
             cloth.render_particles(nodes[:10])
         with pytest.raises(ValueError, match="finite"):
             cloth.render_particles(np.full_like(nodes, np.nan))
+    with pytest.raises(RuntimeError, match="closed"):
+        cloth.render_particles(nodes)
 
 
 @pytest.mark.integration
