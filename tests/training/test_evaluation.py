@@ -166,10 +166,26 @@ def test_the_report_measures_novelty_per_family_and_step(trained, tmp_path):
         assert len(fam["auroc"]) == 3 and all(0.0 <= v <= 1.0 for v in fam["auroc"])
         assert all(lo <= hi for lo, hi in fam["auroc_ci"])
     assert nov["min_auroc"] == min(min(f["auroc"]) for f in nov["families"].values())
+    assert nov["in_distribution"] == []  # every family is out of distribution for pushes
     assert report.targets["novelty_min_auroc"]["target"] == 0.9
     assert "Novelty AUROC" in (tmp_path / "eval.md").read_text()
     # Without a VAE the section is skipped, not an error.
     assert evaluate(run_dir, heldout, tmp_path / "off", EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache), novelty=False)).novelty is None
+
+
+def test_a_family_the_data_policy_draws_is_measured_but_not_in_the_target(trained, tmp_path, monkeypatch):
+    # Cloth's policy grasps a node and carries it 5-20 cm: `inside` there is the data itself.
+    from wmvae.evaluation import heldout
+
+    run_dir, _, heldout_data, cache = trained
+    monkeypatch.setitem(heldout.POLICY_FAMILIES, "test", ("inside",))  # the tiny run's scene
+    report = evaluate(run_dir, heldout_data, tmp_path, EvalConfig(horizon=2, candidates=4, transitions=4, strips=0, cache_dir=str(cache), bootstrap=50))
+    nov = report.novelty
+    assert nov["in_distribution"] == ["inside"] and "inside" in nov["families"]
+    assert nov["min_auroc"] == min(min(f["auroc"]) for name, f in nov["families"].items() if name != "inside")
+    assert report.targets["novelty_min_auroc"]["measured"] == nov["min_auroc"]
+    assert "not in the target" in "\n".join(heldout.summary_lines(report))
+    assert "inside (in distribution here)" in (tmp_path / "eval.md").read_text()
 
 
 def test_dropout_disagreement_is_a_seeded_variance_that_needs_dropout(trained, tmp_path):

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from wmvae.checkpoint import load_checkpoint
-from wmvae.evaluation.novelty import rollout_novelty
+from wmvae.evaluation.novelty import POLICY_FAMILIES, rollout_novelty
 from wmvae.training.cache import cached_latents
 from wmvae.training.data import open_training_data
 from wmvae.training.report import _pyplot, _savefig, finite_or_none, save_strip
@@ -185,7 +185,7 @@ def evaluate(run_dir: str | Path, data_path: str | Path, out: str | Path | None 
             start_particles = particles[index[:, 0], index[:, 1] + (h - 1) * f]  # (W, P, 3) at the last history frame
             probe = functools.partial(
                 rollout_novelty, model, zh, past, a, start_particles, index[:, 0], seed=cfg.seed, bootstrap=cfg.bootstrap,
-                chunked=_chunked,
+                chunked=_chunked, in_distribution=POLICY_FAMILIES.get(mcfg.scene, ()),
             )
             novelty = probe() if vae_ok else None
             dropout_novelty = probe(dropout_samples=cfg.dropout_samples) if cfg.dropout_samples else None
@@ -393,7 +393,8 @@ def summary_lines(r: EvalReport) -> list[str]:
         )
         for family, v in nov["families"].items():
             steps = " ".join(f"{x:.2f}" for x in v["auroc"])
-            lines.append(f"    {family:<7} {steps}   sum {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}]")
+            own = "   (the data policy's own actions on this scene: not in the target)" if family in nov.get("in_distribution", ()) else ""
+            lines.append(f"    {family:<7} {steps}   sum {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}]{own}")
     met = ", ".join(
         f"{k} {v['measured']:.3f} {'>=' if v['met'] else '<'} {v['target']}" if v["measured"] is not None
         else f"{k} n/a (episodes allow {r.horizon} steps)"
@@ -431,7 +432,8 @@ def _write(r: EvalReport, out: Path) -> None:
         ]
         for family, v in nov["families"].items():
             cells = [f"{x:.2f} [{lo:.2f}, {hi:.2f}]" for x, (lo, hi) in zip(v["auroc"], v["auroc_ci"])]
-            body.append(f"| {family} | " + " | ".join(cells) + f" | {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}] |")
+            name = f"{family} (in distribution here)" if family in nov.get("in_distribution", ()) else family
+            body.append(f"| {name} | " + " | ".join(cells) + f" | {v['auroc_sum']:.2f} [{v['auroc_sum_ci'][0]:.2f}, {v['auroc_sum_ci'][1]:.2f}] |")
         body.append("")
     body += [f"![skill per horizon]({SKILL_PNG})", ""] + [f"![{k}]({v})" for k, v in r.files.items() if k.startswith("strip_")]
     atomic(out / EVAL_MD, "\n".join(body) + "\n")

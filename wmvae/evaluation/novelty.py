@@ -19,6 +19,11 @@ family):
 - ``beyond``: normalised actions of magnitude 5 to 10 per dimension, outside the action range
   (the probe of the training report; a planner clamped to the bounds never sends them).
 
+A family can be the data's own kind of action on a scene (:data:`POLICY_FAMILIES`): Cloth's
+collection policy grasps a random node and carries it 5 to 20 cm, which is what ``inside``
+draws. It is still measured, as a check that the score calls it in distribution (AUROC ~0.5),
+and left out of ``min_auroc``, the figure the target reads.
+
 Beside the VAE's score, the same AUROCs can be measured for a score that needs no VAE: the
 disagreement of the predictor with itself under dropout (``--dropout-samples S``). The
 rollout is repeated S times with the predictor's dropout on (Monte Carlo dropout, Gal &
@@ -45,6 +50,10 @@ MISS_CLEARANCE_M = 0.04
 PUSH_LENGTH_M = (0.06, 0.2)
 """The lengths of the data's random pushes (``sim_runner.policy``), for ``miss`` and ``inside``."""
 MISS_TRIES = 64
+POLICY_FAMILIES = {"cloth": ("inside",)}
+"""Per scene, the families that the collection policy itself draws (``sim_runner.policy``: a
+pick-and-place grasps a random node and carries it ``place_distance`` = 5-20 cm away; a push
+starts outside the object), so in distribution there."""
 
 
 def _segment_distance(start: np.ndarray, end: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -142,6 +151,7 @@ def rollout_novelty(
     episode_of: np.ndarray,
     *,
     families: tuple[str, ...] = FAMILIES,
+    in_distribution: tuple[str, ...] = (),
     seed: int = 0,
     bootstrap: int = 1000,
     chunked: Chunked,
@@ -153,7 +163,9 @@ def rollout_novelty(
     (W, K, A) normalised recorded actions of W windows; start_particles (W, P, 3) metres;
     episode_of (W,) the episode of each window, for the intervals. The VAE's score by default;
     with ``dropout_samples`` S >= 2, the predictor's dropout disagreement over S rollouts instead
-    (:func:`dropout_scores`). The report's ``score`` names which.
+    (:func:`dropout_scores`). The report's ``score`` names which. Families in
+    ``in_distribution`` (the data policy's own actions, :data:`POLICY_FAMILIES`) are measured
+    and marked so, and left out of ``min_auroc``.
     """
     cfg = model.config
     w, k, a = recorded.shape
@@ -169,7 +181,10 @@ def rollout_novelty(
 
     reference = scores(recorded)
     score = f"dropout disagreement over {dropout_samples} samples" if dropout_samples else "VAE reconstruction error"
-    report: dict[str, Any] = {"score": score, "windows": int(w), "steps": int(k), "families": {}}
+    report: dict[str, Any] = {
+        "score": score, "windows": int(w), "steps": int(k), "families": {},
+        "in_distribution": [f for f in families if f in in_distribution],
+    }
     for family in families:
         if family == "beyond":
             actions = torch.as_tensor(ood_actions((w, k, a), 5.0, 10.0, rng), dtype=torch.float32)
@@ -188,5 +203,6 @@ def rollout_novelty(
             "mean_score": [float(v) for v in ood.mean(0)],
         }
     report["recorded_mean_score"] = [float(v) for v in reference.mean(0)]
-    report["min_auroc"] = float(min(min(v["auroc"]) for v in report["families"].values())) if families else float("nan")
+    ood = [v for f, v in report["families"].items() if f not in in_distribution]
+    report["min_auroc"] = float(min(min(v["auroc"]) for v in ood)) if ood else float("nan")
     return report
