@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import pytest
 
@@ -33,6 +33,21 @@ def make_tiny_checkpoint(run_dir: Path, scene: str = "granular") -> Path:
     model.set_action_stats(torch.zeros(4), torch.as_tensor((ws.high - ws.low) / 4.0))
     model.config.data_sha256 = TINY_TRAINING_DATA_SHA256
     return save_checkpoint(model, run_dir)
+
+
+@pytest.fixture
+def tiny_heldout(tmp_path) -> Callable[..., Path]:
+    """A maker of held-out Granular data sets (episodes x frames, seed 13, the tests' fast physics) for the benchmark smoke tests."""
+    from sim_runner.collect import CollectConfig, collect
+
+    def make(episodes: int = 2, frames: int = 3) -> Path:
+        path = tmp_path / "heldout.h5"
+        fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
+        collect(CollectConfig(scene="granular", episodes=episodes, frames=frames, out=str(path), seed=13, image_size=56, scene_params=fast),
+                progress=False)
+        return path
+
+    return make
 
 
 @pytest.fixture(scope="session")

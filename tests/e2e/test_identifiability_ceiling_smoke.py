@@ -33,12 +33,8 @@ def test_tie_probability_and_candidates():
     assert sorted(picked.tolist()) == [0, 1, 2, 3, 5, 6, 7, 8, 9]  # every other window once, never its own
 
 
-def test_identifiability_ceiling_smoke(live_server, tmp_path: Path):
-    from sim_runner.collect import CollectConfig, collect
-
-    data = tmp_path / "heldout.h5"
-    fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
-    collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
+def test_identifiability_ceiling_smoke(live_server, tiny_heldout, tmp_path: Path):
+    data = tiny_heldout()
     out_json = tmp_path / "ceiling.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "identifiability_ceiling.py"), live_server["checkpoint"], "--data", str(data),
            "--starts", "0,1", "--candidates", "3", "--workers", "1", "--cache", str(tmp_path / "sims"), "--out", str(out_json)]

@@ -14,12 +14,8 @@ pytestmark = [pytest.mark.benchmark, pytest.mark.e2e]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_skill_ceiling_smoke(live_server, tmp_path: Path):
-    from sim_runner.collect import CollectConfig, collect
-
-    data = tmp_path / "heldout.h5"
-    fast = {"lift_speed": 1.0, "push_speed": 1.0, "settle_steps": 40}
-    collect(CollectConfig(scene="granular", episodes=2, frames=3, out=str(data), seed=13, image_size=56, scene_params=fast), progress=False)
+def test_skill_ceiling_smoke(live_server, tiny_heldout, tmp_path: Path):
+    data = tiny_heldout()
     out_json = tmp_path / "ceiling.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "skill_ceiling.py"), live_server["checkpoint"], "--data", str(data),
            "--starts", "0", "--horizon", "2", "--samples", "2", "--workers", "1", "--out", str(out_json)]
