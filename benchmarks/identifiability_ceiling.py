@@ -116,8 +116,21 @@ def main() -> None:
     args = ap.parse_args()
     if args.candidates < 2 or args.workers < 1 or args.episodes < 1 or args.tie_mm < 0:
         raise SystemExit("--candidates must be >= 2, --workers and --episodes >= 1, --tie-mm >= 0")
-    starts = [int(s) for s in args.starts.split(",")]
+    try:
+        starts = [int(s) for s in args.starts.split(",")]
+    except ValueError:
+        raise SystemExit(f"--starts {args.starts!r}: comma-separated frame numbers, e.g. 1,3") from None
+    # The run is checked before the simulations, from its config alone: they fork from this
+    # process, which loads torch only after them.
+    config_path = Path(args.run_dir) / "config.json"
+    if not config_path.is_file():
+        raise SystemExit(f"{args.run_dir}: not a checkpoint directory (no config.json)")
+    run_config = json.loads(config_path.read_text())
+    if run_config.get("history") != 1 or run_config.get("frameskip") != 1:
+        raise SystemExit("this check handles history 1, frameskip 1 models only")
     data = open_dataset(args.data)
+    if data.scene != run_config.get("scene"):
+        raise SystemExit(f"{args.data} is {data.scene}, the model {run_config.get('scene')}")
     if max(starts) + 1 >= data.num_frames or min(starts) < 0:
         raise SystemExit(f"--starts {args.starts}: a transition needs frames t and t + 1 of the {data.num_frames} per episode")
     episodes = range(min(args.episodes, data.num_episodes))
@@ -160,10 +173,6 @@ def main() -> None:
     from wmvae.checkpoint import load_checkpoint
 
     model = load_checkpoint(args.run_dir, parts=("transition",))
-    if model.config.history != 1 or model.config.frameskip != 1:
-        raise SystemExit("this check handles history 1, frameskip 1 models only")
-    if data.scene != model.config.scene:
-        raise SystemExit(f"{args.data} is {data.scene}, the model {model.config.scene}")
     c = args.candidates
     top = max(1, int(math.floor(0.1 * c)))
     rows = []

@@ -55,3 +55,8 @@ def test_identifiability_ceiling_smoke(live_server, tiny_heldout, tmp_path: Path
     # A start past the episodes' frames is refused by name.
     bad = subprocess.run(cmd[:-2] + ["--starts", "2"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode != 0 and "--starts 2" in bad.stderr
+    # So are a malformed --starts and a folder that is no checkpoint, before anything is simulated.
+    bad = subprocess.run(cmd[:-2] + ["--starts", "one"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "comma-separated frame numbers" in bad.stderr
+    bad = subprocess.run([cmd[0], cmd[1], str(tmp_path), *cmd[3:]], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "not a checkpoint directory" in bad.stderr
