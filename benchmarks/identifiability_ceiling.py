@@ -6,12 +6,12 @@ in >= 95 % of transitions. A pick that misses the cloth, or a push that misses t
 the scene as any other miss does: there no model, however good, can put the recorded action
 ahead of the candidates that also miss. This measures how often that happens.
 
-For held-out transitions (episode e, frame t in ``--starts``) it draws C - 1 candidates of
-the kind ``wmvae eval`` draws (other transitions' actions of the same file; its own seeded draws,
-not eval's) and simulates every candidate,
-the recorded action included, from the recorded state: a process forked for the transition (the
-only place a cloth replay is exact) resets the episode from its recorded seed and replays its
-first t actions, and each candidate runs in a child forked from that state. Each outcome is rendered and encoded with the run's encoder. Per
+For held-out transitions (episode e, frame t in ``--starts``) it draws C - 1 candidates of the
+kind ``wmvae eval`` draws (other transitions' actions of the same file; its own seeded draws, not
+eval's) and simulates every candidate, the recorded action included, from the recorded state: a
+process forked for the transition (the only place a cloth replay is exact) resets the episode
+from its recorded seed and replays its first t actions, and each candidate runs in a child
+forked from that state. Each outcome is rendered and encoded with the run's encoder. Per
 transition:
 
 - ``ties``: candidates whose simulated outcome is the recorded action's (Chamfer distance to the
