@@ -81,9 +81,9 @@ def _simulate_transition(job: tuple) -> list[dict]:
     return out
 
 
-def draw_candidates(pool_index: np.ndarray, own: int, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` indices into the pool of one-step windows other than ``own``, without replacement where it allows."""
-    others = np.delete(np.arange(len(pool_index)), own)
+def draw_candidates(windows: int, own: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` indices of one-step windows in ``range(windows)`` other than ``own``, without replacement where it allows."""
+    others = np.delete(np.arange(windows), own)
     return rng.choice(others, size=count, replace=len(others) < count)
 
 
@@ -143,7 +143,7 @@ def main() -> None:
     for e in episodes:
         for t in starts:
             own = int(np.flatnonzero((pool[:, 0] == e) & (pool[:, 1] == t))[0])
-            cand = pool[draw_candidates(pool, own, args.candidates - 1, np.random.default_rng([args.seed, e, t]))]
+            cand = pool[draw_candidates(len(pool), own, args.candidates - 1, np.random.default_rng([args.seed, e, t]))]
             cand_actions = np.concatenate([actions[e, t][None], actions[cand[:, 0], cand[:, 1]]])  # (C, A); 0 is the recorded one
             transitions.append({"episode": e, "start": t, "actions": cand_actions})
             jobs.append((data.scene, config, int(data.seeds[e]), actions[e, :t], cand_actions))

@@ -29,7 +29,7 @@ def test_tie_probability_and_candidates():
     assert m.tie_probability(better=6, ties=0, top=6) == 0.0
     assert m.tie_probability(better=3, ties=5, top=6) == pytest.approx(0.5)
     rng = np.random.default_rng(0)
-    picked = m.draw_candidates(np.zeros((10, 2)), own=4, count=9, rng=rng)
+    picked = m.draw_candidates(10, own=4, count=9, rng=rng)
     assert sorted(picked.tolist()) == [0, 1, 2, 3, 5, 6, 7, 8, 9]  # every other window once, never its own
 
 

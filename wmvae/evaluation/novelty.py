@@ -203,6 +203,6 @@ def rollout_novelty(
             "mean_score": [float(v) for v in ood.mean(0)],
         }
     report["recorded_mean_score"] = [float(v) for v in reference.mean(0)]
-    ood = [v for f, v in report["families"].items() if f not in in_distribution]
-    report["min_auroc"] = float(min(min(v["auroc"]) for v in ood)) if ood else float("nan")
+    targeted = [v for f, v in report["families"].items() if f not in in_distribution]
+    report["min_auroc"] = float(min(min(v["auroc"]) for v in targeted)) if targeted else float("nan")
     return report
