@@ -1,4 +1,4 @@
-"""Plan quality against compute: CEM, iCEM, MPPI and gradient descent on reachable goals, in the model.
+"""Plan quality against compute: CEM, iCEM, MPPI, gradient descent and Levenberg-Marquardt on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
         [--episodes 24] [--weight 0] [--novelty-scale raw] [--json OUT.json] [--plot OUT.png]
@@ -10,7 +10,8 @@ Every planner configuration plans every problem (all problems batched in one pla
 counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
 FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
 gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3,
-and its ``seed_samples`` candidates, scored forward only, 1 each).
+and its ``seed_samples`` candidates, scored forward only, 1 each; an ``lm`` iteration rolls out
+T * A perturbed sequences and its damping trials per restart, forward only, 1 each).
 
 The reference is DINO-WM's CEM (300 samples, top-30, 30 iterations). A configuration "reaches"
 it when its median cost is at most the reference's median cost. Printed and written: per
@@ -61,6 +62,10 @@ CONFIGS = [
     ("gd 64 seeds -> 4 x 20 cosine", "gd", 4, 1, 20, {"seed_samples": 64, "lr_final": 0.1}),
     ("gd 512 seeds -> 4 x 30 cosine", "gd", 4, 1, 30, {"seed_samples": 512, "lr_final": 0.1}),
     ("gd 256 seeds -> 8 x 25 cosine", "gd", 8, 1, 25, {"seed_samples": 256, "lr_final": 0.1}),
+    ("lm 256 seeds -> 4 x 8", "lm", 4, 1, 8, {"seed_samples": 256}),
+    ("lm 128 seeds -> 8 x 5", "lm", 8, 1, 5, {"seed_samples": 128}),
+    ("lm 512 seeds -> 2 x 8", "lm", 2, 1, 8, {"seed_samples": 512}),
+    ("lm 64 seeds -> 2 x 6", "lm", 2, 1, 6, {"seed_samples": 64}),
 ]
 # Labels hold no comma: --configs is a comma-separated list of them.
 
@@ -170,7 +175,7 @@ def plot(results: dict, flops_per_row: float, header: str, out: str) -> None:
 
     rng = np.random.default_rng(0)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    colours = {"cem": "tab:blue", "icem": "tab:orange", "mppi": "tab:green", "gd": "tab:red"}
+    colours = {"cem": "tab:blue", "icem": "tab:orange", "mppi": "tab:green", "gd": "tab:red", "lm": "tab:purple"}
     seen = set()
     for label, r in results.items():
         costs = np.asarray(r["costs"])

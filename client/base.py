@@ -116,7 +116,7 @@ class PlanSettings:
     warm_elites: np.ndarray | None = None
     """(E, T', A) scene units, checked by :func:`check_elites`."""
     planner: str | None = None
-    """'cem', 'icem', 'mppi' or 'gd' (None: the server's default, cem)."""
+    """'cem', 'icem', 'mppi', 'gd' or 'lm' (None: the server's default, cem)."""
     planner_options: Mapping[str, float] | None = None
     """The planner's own settings by name, e.g. ``{"noise_beta": 2.0}`` for icem."""
     novelty_scale: str | None = None
@@ -180,7 +180,7 @@ class PlannerClient(abc.ABC):
         (E, T', A) scene units join the first iteration's candidates (at most samples - 1): send
         back the previous answer's ``elites`` past the executed actions for iCEM's elite memory
         across MPC steps (:func:`wmvae.planning.mpc.shifted_elites`). ``planner``
-        ('cem', 'icem', 'mppi', 'gd') and its ``planner_options`` are checked by the server.
+        ('cem', 'icem', 'mppi', 'gd', 'lm') and its ``planner_options`` are checked by the server.
         ``novelty_scale`` says how ``novelty_weight`` is read: 'raw' (the paper's eq. 4),
         'train_mean' or 'calibrated' (one w for every scene; see ``wmvae.planning.NOVELTY_SCALES``).
         Settings left None take the server's defaults.

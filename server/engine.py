@@ -92,10 +92,10 @@ TRIM_AFTER_IDLE_S = 1.0
 PRECHECKED_PLAN_FIELDS: tuple[str, ...] = ("samples", "topk", "iterations", "horizon", "planner", "planner_options", "deadline_s")
 
 
-def plan_step_units(planner: str, samples: int, topk: int, iterations: int, horizon: int, options: Any) -> int:
+def plan_step_units(planner: str, samples: int, topk: int, iterations: int, horizon: int, options: Any, step_action_dim: int = 1) -> int:
     """Cost units of one step of a plan, on average: what it costs in all
     (:func:`wmvae.planning.plan_rows`) spread over its iterations (the engine's time model)."""
-    rows = plan_rows(planner, samples, topk, iterations, options)
+    rows = plan_rows(planner, samples, topk, iterations, options, parameters=horizon * step_action_dim)
     return admission.plan_units(math.ceil(rows / iterations), horizon)
 
 
@@ -276,7 +276,7 @@ class Engine:
             planner = fields.get("planner") or DEFAULT_PLANNER
             try:
                 options = parse_options(planner, fields.get("planner_options"), samples)
-                units = plan_step_units(planner, samples, topk, iterations, horizon, options)
+                units = plan_step_units(planner, samples, topk, iterations, horizon, options, self.models[name].step_action_dim)
             except (KeyError, TypeError, ValueError):
                 pass  # submit_plan names what is wrong
         deadline_s = fields.get("deadline_s")
@@ -372,8 +372,10 @@ class Engine:
     def _validate_plan(self, name: str, inp: PlanInput) -> PlanJob:
         checked, estimate = check_plan(name, self.models[name], self.estimators[name], self.plan_memory_budget, inp, self.settings)
         return PlanJob(
-            ticket=Ticket(self, "plan"), model=name, inp=checked, samples=widest_step(checked.samples, checked.planner_options),
-            units=plan_step_units(checked.planner, checked.samples, checked.topk, checked.iterations, checked.horizon, checked.planner_options),
+            ticket=Ticket(self, "plan"), model=name, inp=checked,
+            samples=widest_step(checked.samples, checked.planner_options, checked.horizon * self.models[name].step_action_dim),
+            units=plan_step_units(checked.planner, checked.samples, checked.topk, checked.iterations, checked.horizon, checked.planner_options,
+                                  self.models[name].step_action_dim),
             deadline=self._deadline(inp.received_at, inp.deadline_s), queued_at=time.perf_counter(), estimate=estimate,
         )
 

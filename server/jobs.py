@@ -77,7 +77,8 @@ def check_plan(
     """A plan request with its defaults filled in and checked (:mod:`server.validation`), and the
     memory it needs, which must fit ``budget``."""
     checked = validation.checked_plan(name, model, inp, settings)
-    samples, horizon = widest_step(checked.samples, checked.planner_options), checked.horizon
+    horizon = checked.horizon
+    samples = widest_step(checked.samples, checked.planner_options, horizon * model.step_action_dim)
     estimate = estimator.plan(samples, horizon)
     estimator.check(estimate, budget, "samples, horizon", f"a plan of {samples} samples x {horizon} steps")
     return checked, estimate

@@ -72,8 +72,15 @@ def checked_plan(name: str, model: WorldModel, inp: PlanInput, settings: EngineS
         raise InvalidArgument(f"planner_options.{exc.option}", f"planner_{exc}") from None
     except ValueError as exc:
         raise InvalidArgument("planner_options", f"planner_{exc}") from None
-    if widest_step(samples, options) > max_samples:
-        raise InvalidArgument("planner_options.seed_samples", f"must be at most {max_samples} (the samples limit), got {options.seed_samples}")
+    parameters = horizon * model.step_action_dim
+    if widest_step(samples, options, parameters) > max_samples:
+        seeds = int(getattr(options, "seed_samples", 0) or 0)
+        if seeds > max_samples:
+            raise InvalidArgument("planner_options.seed_samples", f"must be at most {max_samples} (the samples limit), got {seeds}")
+        # An lm plan's first iteration rolls out every restart with its T * A perturbed copies.
+        raise InvalidArgument("samples", f"must be at most {max_samples // (1 + parameters)} for planner {planner!r} at horizon {horizon} "
+                                         f"(each restart rolls out 1 + horizon x {model.step_action_dim} sequences a step, within the "
+                                         f"samples limit {max_samples}), got {samples}")
     start = check_start(model, inp.start, lim)
     goal = check_goal(model, inp.goal, lim)
     warm = None

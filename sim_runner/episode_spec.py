@@ -39,7 +39,7 @@ class PlannerSettings:
     """Actions (model steps) executed per episode in all; with frameskip F each is F
     environment actions."""
     planner: str = "cem"
-    """The server's planner: 'cem', 'icem', 'mppi' or 'gd' (wmvae.planning.PLANNERS)."""
+    """The server's planner: 'cem', 'icem', 'mppi', 'gd' or 'lm' (wmvae.planning.PLANNERS)."""
     planner_options: tuple[tuple[str, float], ...] = ()
     """That planner's own settings, as sorted (name, value) pairs so that the settings hash."""
     shrink_horizon: bool = False

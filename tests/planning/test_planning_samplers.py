@@ -217,6 +217,8 @@ def test_icem_with_warm_elites_batched_equals_solo():
         ("mppi", 32, 32, 3, None, 32 * 3),
         ("gd", 4, 1, 5, None, 4 * 5 * 3),  # forward and back: 1 + BACKWARD_COST rollouts a restart
         ("gd", 4, 1, 5, {"seed_samples": 40}, 40 + 4 * 5 * 3),
+        ("lm", 2, 1, 3, None, 2 * (1 + 3 * (6 + 3))),  # each restart, then P = T * A = 6 perturbed rollouts and 3 trials
+        ("lm", 2, 1, 3, {"seed_samples": 40, "trials": 1}, 40 + 2 * (1 + 3 * (6 + 1))),
     ],
 )
 def test_plan_rows_are_what_the_planner_counts_step_by_step(planner, samples, topk, iterations, options, expected):
@@ -226,7 +228,7 @@ def test_plan_rows_are_what_the_planner_counts_step_by_step(planner, samples, to
     model = _slot_toy()
     problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=samples, topk=topk, iterations=iterations,
                           planner=planner, options=options)
-    assert plan_rows(planner, samples, topk, iterations, problem.options) == expected
+    assert plan_rows(planner, samples, topk, iterations, problem.options, parameters=3 * 2) == expected
     solver = PLANNERS[planner].planner_class(model)
     state = solver.start(problem)
     announced = 0

@@ -86,6 +86,14 @@ def test_gradient_plans_run_beside_cem_plans_on_their_own_planner(world_model, g
     assert type(engine.planners["test"][PLANNERS["gd"].planner_class]).__name__ == "GradientPlanner"
 
 
+def test_levenberg_marquardt_plans_run_beside_cem_plans_and_match_their_solo_runs(world_model, gate):
+    seeded = {"planner": "lm", "samples": 2, "topk": 1, "planner_options": {"seed_samples": 16}}
+    requests = [_plan(0), _plan(1, planner="lm", samples=2, topk=1), _plan(2, **seeded)]
+    solo, _, engine = _solo_then_batched(world_model, gate, requests, exact=False)
+    assert [p.iterations for p in solo] == [SMALL_PLAN["iterations"]] * 3
+    assert type(engine.planners["test"][PLANNERS["lm"].planner_class]).__name__ == "LMPlanner"
+
+
 def test_sample_budget_bounds_each_batch(world_model, gate):
     engine = make_engine(world_model, gate=gate, max_batch_samples=32)  # two plans of 16 samples
     try:
@@ -203,6 +211,8 @@ def test_rollout_and_novelty_outputs(world_model, engine):
         ({"planner_options": {"noise_beta": 2.0}}, "planner_options.noise_beta"),  # cem takes no options
         ({"planner": "gd", "planner_options": {"seed_samples": 8}}, "planner_options.seed_samples"),  # < samples = 16
         ({"planner": "gd", "planner_options": {"seed_samples": 100_000}}, "planner_options.seed_samples"),  # > the samples limit
+        ({"planner": "lm", "planner_options": {"fd_step": 0.0}}, "planner_options.fd_step"),
+        ({"planner": "lm", "samples": 4096, "topk": 1}, "samples"),  # x (1 + T * A) perturbed rollouts > the samples limit
         ({"novelty_scale": "per_scene"}, "novelty_scale"),
         ({"novelty_weight": 0.5, "novelty_scale": "calibrated"}, "novelty_scale"),  # an untrained VAE has no training mean
     ],
@@ -215,12 +225,13 @@ def test_invalid_plans_name_the_field(engine, overrides, field):
 
 def test_a_plans_time_units_count_its_rollouts_in_all(engine):
     """samples x horizon a step for CEM; iCEM's shrinking population and gd's seeding and
-    backward passes spread over the iterations (the time model's units)."""
+    backward passes and lm's Jacobians spread over the iterations (the time model's units)."""
     units = {
         planner: engine._validate_plan("test", _plan(0, planner=planner, planner_options=options)).units
-        for planner, options in (("cem", None), ("icem", {"population_decay": 2.0}), ("gd", {"seed_samples": 32}))
+        for planner, options in (("cem", None), ("icem", {"population_decay": 2.0}), ("gd", {"seed_samples": 32}), ("lm", {"trials": 2}))
     }
     h, s, it = SMALL_PLAN["horizon"], SMALL_PLAN["samples"], SMALL_PLAN["iterations"]
+    assert units["lm"] == -(-(s * (1 + it * (h * 4 + 2))) // it) * h  # the Jacobian's T * A = h x 4 rollouts, 2 trials
     assert units["cem"] == s * h
     assert units["icem"] == -(-(16 + 8 + 8) // it) * h  # max(16 / 2^i, 2 x top-4)
     assert units["gd"] == -(-(32 + it * s * 3) // it) * h

@@ -99,7 +99,7 @@ def test_each_planner_is_selectable_per_request_and_deterministic(stub):
     cem = _array(stub.Plan(pb.PlanRequest(**fields), metadata=AUTH, timeout=TIMEOUT_S).actions)
     np.testing.assert_array_equal(a, b)
     assert a.shape == cem.shape == (3, 4) and not np.array_equal(a, cem)
-    for name in ("mppi", "gd"):
+    for name in ("mppi", "gd", "lm"):
         plan = stub.Plan(pb.PlanRequest(planner=name, **fields), metadata=AUTH, timeout=TIMEOUT_S)
         assert _array(plan.actions).shape == (3, 4) and plan.iterations == SMALL_PLAN["iterations"]
         assert not plan.HasField("elites")  # they keep no elites
@@ -153,6 +153,7 @@ def test_missing_or_wrong_token_is_unauthenticated(stub):
         ({"planner": "bfgs"}, "planner"),
         ({"planner": "icem", "planner_options": {"noise_beta": 5.0}}, "planner_options.noise_beta"),
         ({"planner": "gd", "planner_options": {"seed_samples": 1.0}}, "planner_options.seed_samples"),  # < samples
+        ({"planner": "lm", "planner_options": {"trials": 0.0}}, "planner_options.trials"),
         ({"novelty_scale": "per_scene"}, "novelty_scale"),
     ],
 )

@@ -156,6 +156,8 @@ NAN_LATENT = {"data": b64(np.full((16, 32), np.nan, "<f4").tobytes()), "shape": 
         ({"planner": "icem", "planner_options": {"keep_elites": "half"}}, "planner_options.keep_elites"),
         ({"planner": "icem", "planner_options": {"beta": 1}}, "planner_options.beta"),
         ({"planner": "gd", "planner_options": {"lr_final": 2}}, "planner_options.lr_final"),
+        ({"planner": "lm", "planner_options": {"damping": -1}}, "planner_options.damping"),
+        ({"planner": "lm", "samples": 4096, "topk": 1}, "samples"),  # x (1 + T * A) perturbed rollouts a step
         ({"novelty_scale": "per_scene"}, "novelty_scale"),
         ({"novelty_scale": 2}, "novelty_scale"),
     ],

@@ -1,5 +1,5 @@
 """Planning with the per-step novelty cost (paper eq. 4, Algorithm 1), batched over
-problems: CEM, iCEM, MPPI and gradient descent (:data:`PLANNERS`), and model-predictive
+problems: CEM, iCEM, MPPI, gradient descent and Levenberg-Marquardt (:data:`PLANNERS`), and model-predictive
 control (:class:`RecedingHorizon`, :class:`MPCController`).
 
 The planner talks to the world model only through :class:`PlanningModel`; it knows nothing
@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 _EXPORTS = {
     "wmvae.planning.cem": ("CEMPlanner", "PlannerStats", "PlanState"),
+    "wmvae.planning.gauss_newton": ("LMOptions", "LMPlanner", "LMState"),
     "wmvae.planning.gradient": ("GDOptions", "GDState", "GradientPlanner"),
     "wmvae.planning.mpc": ("MPCController", "MPCStep", "RecedingHorizon", "Turn", "split_plan"),
     "wmvae.planning.problem": ("NOVELTY_SCALES", "Plan", "PlanProblem"),
@@ -34,6 +35,9 @@ __all__ = [
     "GDState",
     "GradientPlanner",
     "ICEMOptions",
+    "LMOptions",
+    "LMPlanner",
+    "LMState",
     "MPCController",
     "MPCStep",
     "MPPIOptions",
@@ -72,6 +76,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
     from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
+    from wmvae.planning.gauss_newton import LMOptions, LMPlanner, LMState
     from wmvae.planning.gradient import GDOptions, GDState, GradientPlanner
     from wmvae.planning.mpc import MPCController, MPCStep, RecedingHorizon, Turn, split_plan
     from wmvae.planning.problem import NOVELTY_SCALES, Plan, PlanProblem

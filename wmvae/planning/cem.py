@@ -235,8 +235,8 @@ class CEMPlanner:
 
     # --- public API --------------------------------------------------------------------------
     @staticmethod
-    def plan_rows(samples: int, topk: int, iterations: int, options: CEMOptions) -> int:
-        """Trajectories a plan of these settings rolls out in all (iCEM's shrink included)."""
+    def plan_rows(samples: int, topk: int, iterations: int, options: CEMOptions, parameters: int = 1) -> int:
+        """Trajectories a plan of these settings rolls out in all (iCEM's shrink included; ``parameters``, T * A, does not matter)."""
         return sum(options.population(samples, topk, i) for i in range(iterations))
 
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:

@@ -173,9 +173,9 @@ class GradientPlanner:
         return [s.result() for s in states]
 
     @staticmethod
-    def plan_rows(samples: int, topk: int, iterations: int, options: GDOptions) -> int:
+    def plan_rows(samples: int, topk: int, iterations: int, options: GDOptions, parameters: int = 1) -> int:
         """Rollouts of one trajectory that a plan of these settings costs in all: its seed
-        candidates, then every restart forward and back in each iteration."""
+        candidates, then every restart forward and back in each iteration (``parameters`` does not matter)."""
         return options.seed_samples + iterations * samples * (1 + BACKWARD_COST)
 
     def start(self, problem: PlanProblem) -> GDState:

@@ -148,7 +148,7 @@ class PlanProblem:
     min_improvement: float = 0.0
     """Absolute cost decrease that counts as an improvement for ``patience``."""
     planner: str = "cem"
-    """Which planner of :data:`wmvae.planning.PLANNERS` solves it ('cem', 'icem', 'mppi', 'gd')."""
+    """Which planner of :data:`wmvae.planning.PLANNERS` solves it ('cem', 'icem', 'mppi', 'gd', 'lm')."""
     options: Any = None
     """That planner's own settings: a map of names to numbers, or its options dataclass (None:
     its defaults). Stored as the planner's options dataclass."""

@@ -100,8 +100,9 @@ class Planner(Protocol):
     """
 
     @staticmethod
-    def plan_rows(samples: int, topk: int, iterations: int, options: Any) -> int:
-        """Rollouts of one trajectory that a plan of these settings costs in all (as :attr:`PlannerState.next_step_rows`)."""
+    def plan_rows(samples: int, topk: int, iterations: int, options: Any, parameters: int = 1) -> int:
+        """Rollouts of one trajectory that a plan of these settings costs in all (as :attr:`PlannerState.next_step_rows`);
+        ``parameters`` is T * A, the numbers of one action sequence (a finite-difference Jacobian costs that many)."""
         ...
 
     def start(self, problem: "PlanProblem") -> PlannerState:

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from wmvae.planning.cem import CEMPlanner
+from wmvae.planning.gauss_newton import LMOptions, LMPlanner
 from wmvae.planning.gradient import GDOptions, GradientPlanner
 from wmvae.planning.sampling import CEMOptions, ICEMOptions, MPPIOptions, OptionError
 
@@ -42,6 +43,7 @@ PLANNERS: dict[str, PlannerSpec] = {
         PlannerSpec("icem", CEMPlanner, ICEMOptions, "iCEM: coloured noise, kept elites, a shrinking population"),
         PlannerSpec("mppi", CEMPlanner, MPPIOptions, "MPPI: the mean of the samples weighted by exp(-cost / lambda)"),
         PlannerSpec("gd", GradientPlanner, GDOptions, "gradient descent (Adam) on the actions through the rollout, samples = restarts"),
+        PlannerSpec("lm", LMPlanner, LMOptions, "Levenberg-Marquardt: Gauss-Newton steps on eq. 4's residuals, finite-difference Jacobians, samples = restarts"),
     )
 }
 
@@ -54,16 +56,21 @@ def planner_spec(name: str) -> PlannerSpec:
         raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {name!r}") from None
 
 
-def widest_step(samples: int, options: Any) -> int:
-    """The most trajectories one step of a plan rolls out: its ``samples``, or the candidates of a
-    ``gd`` plan's seeding step (``seed_samples``) when there are more (what admission counts)."""
+def widest_step(samples: int, options: Any, parameters: int = 1) -> int:
+    """The most trajectories one step of a plan rolls out (what admission counts): its ``samples``,
+    or the candidates of a ``gd`` or ``lm`` plan's seeding step (``seed_samples``) when there are
+    more, or an ``lm`` plan's first iteration (each restart with its ``parameters`` = T * A
+    perturbed rollouts)."""
+    if isinstance(options, LMOptions):
+        return int(LMPlanner.widest_step(samples, options, parameters))
     return max(int(samples), int(getattr(options, "seed_samples", 0) or 0))
 
 
-def plan_rows(name: str, samples: int, topk: int, iterations: int, options: Any) -> int:
+def plan_rows(name: str, samples: int, topk: int, iterations: int, options: Any, parameters: int = 1) -> int:
     """Rollouts of one trajectory that a plan costs in all, a back-propagated trajectory counted as
-    1 + :data:`wmvae.planning.cem.BACKWARD_COST` of them (the server's time model counts these)."""
-    return int(planner_spec(name).planner_class.plan_rows(samples, topk, iterations, options))
+    1 + :data:`wmvae.planning.cem.BACKWARD_COST` of them (the server's time model counts these);
+    ``parameters`` = T * A, the numbers of one action sequence (an ``lm`` plan's Jacobians cost them)."""
+    return int(planner_spec(name).planner_class.plan_rows(samples, topk, iterations, options, parameters))
 
 
 def option_fields(name: str) -> dict[str, Any]:
