@@ -3,7 +3,7 @@
     python benchmarks/bench_reliability.py fuzz [--requests 50000] [--grpc-messages 2000]
     python benchmarks/bench_reliability.py overload [--seconds 60] [--clients 16,64] [--deadline 2]
     python benchmarks/bench_reliability.py refusal-cost [--requests 1000]
-    python benchmarks/bench_reliability.py memory [--images 64] [--image-side 4096]
+    python benchmarks/bench_reliability.py memory [--images 64] [--image-side 4096] [--plans 4096x64,1024x64] [--plan-timeout 3600]
     python benchmarks/bench_reliability.py connections [--idle 1000] [--slow 200] [--seconds 30] [--nofile 1024]
     python benchmarks/bench_reliability.py soak [--minutes 30] [--clients 16]
     options before the command: [--checkpoint DIR] [--preset cpu|tiny] [--threads 2] [--precision auto]
@@ -336,15 +336,18 @@ def run_memory(args: argparse.Namespace) -> None:
         budget = next(float(line.split()[-1]) for line in metrics.splitlines() if line.startswith("wmvae_memory_budget_bytes"))
         print(f"memory: baseline RSS {mib(baseline):.0f} MiB, budget {mib(budget):.0f} MiB on top of it")
         nrng = np.random.default_rng(0)
-        for samples, horizon in ((4096, 64), (1024, 64)):
+        for samples, horizon in args.plans:
             first = len(sampler.samples)
             t0 = time.perf_counter()
-            r = httpx.post(f"{base}/v1/plan", json=latent_body(info, nrng, samples=samples, horizon=horizon, iterations=2, topk=30),
-                           timeout=3600)
+            try:
+                r = httpx.post(f"{base}/v1/plan", json=latent_body(info, nrng, samples=samples, horizon=horizon, iterations=2, topk=30),
+                               timeout=args.plan_timeout)
+                outcome = f"HTTP {r.status_code}" + ("" if r.status_code == 200 else ": " + r.text[:200])
+            except httpx.TimeoutException:
+                outcome = f"no answer within the client's {args.plan_timeout:g} s (the peak is of that time)"
             peak = max((rss for _, rss in sampler.samples[first:]), default=sampler.rss())
-            print(f"  plan {samples} samples x {horizon} steps x 2 iterations: HTTP {r.status_code} in "
-                  f"{time.perf_counter() - t0:.1f} s, peak RSS {mib(peak):.0f} MiB "
-                  f"({mib(peak - baseline):.0f} MiB over the baseline){'' if r.status_code == 200 else ': ' + r.text[:200]}")
+            print(f"  plan {samples} samples x {horizon} steps x 2 iterations: {time.perf_counter() - t0:.1f} s, peak RSS "
+                  f"{mib(peak):.0f} MiB ({mib(peak - baseline):.0f} MiB over the baseline); {outcome}", flush=True)
         import io
 
         buffer = io.BytesIO()
@@ -368,10 +371,22 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",")]
 
 
+def _plan_sizes(text: str) -> list[tuple[int, int]]:
+    """'4096x64,1024x64' -> [(samples, horizon), ...]; '' -> none."""
+    sizes = []
+    for item in filter(None, (v.strip() for v in text.split(","))):
+        samples, sep, horizon = item.partition("x")
+        if not (sep and samples.isdigit() and horizon.isdigit()):
+            raise argparse.ArgumentTypeError(f"plan sizes are SAMPLESxHORIZON separated by commas, got {item!r}")
+        sizes.append((int(samples), int(horizon)))
+    return sizes
+
+
 COMMANDS = {
     "fuzz": (run_fuzz, {"requests": (int, 50_000), "grpc-messages": (int, 2_000), "workers": (int, 8)}),
     "overload": (run_overload, {"seconds": (float, 60.0), "clients": (_ints, [16, 64]), "deadline": (float, 2.0)}),
-    "memory": (run_memory, {"images": (int, 64), "image-side": (int, 4096)}),
+    "memory": (run_memory, {"images": (int, 64), "image-side": (int, 4096), "plans": (_plan_sizes, [(4096, 64), (1024, 64)]),
+                            "plan-timeout": (float, 3600.0)}),
     "refusal-cost": (run_refusal_cost, {"requests": (int, 1000)}),
 }
 """Subcommand -> (runner, {option: (type, default)})."""
