@@ -100,10 +100,35 @@ def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best
     assert state.iteration == 1 and planner.stats.rows == 64 + 4 * (1 + 6 + 3)
 
 
+def test_a_seeding_cem_hands_its_best_and_its_mean_to_the_restarts():
+    from wmvae.planning import CEMPlanner
+
+    options = {"seed_samples": 32, "seed_iterations": 3, "seed_topk": 4}
+    problem = _problem(samples=3, iterations=2, options=options, z_goal=GOAL * 3)  # beyond the bounds: no exact solution
+    cem = CEMPlanner(_slot_toy()).plan([_problem(samples=32, topk=4, iterations=3, planner="cem", z_goal=GOAL * 3)])[0]
+    planner = LMPlanner(_slot_toy())
+    state = planner.start(problem)
+    rows = []
+    for _ in range(3):  # the CEM's three iterations
+        assert state.seeder is not None and not state.seeded
+        rows.append(state.next_step_rows)
+        planner.step([state])
+    assert state.seeded and state.seeder is None and state.iteration == 0 and rows == [32, 32, 32]
+    np.testing.assert_allclose(state.actions[0].numpy(), cem.actions_normalized, atol=1e-6)
+    np.testing.assert_allclose(state.actions[1].numpy(), cem.final_mean, atol=1e-6)
+    assert state.best_cost == pytest.approx(cem.total_cost)
+    while not state.done:
+        planner.step([state])
+    assert state.result().total_cost <= cem.total_cost
+    assert planner.stats.rows == plan_rows("lm", 3, 2, 2, problem.options, parameters=6) == 3 * 32 + 3 * (1 + 2 * 9)
+    with pytest.raises(ValueError, match="seed_topk must be at most seed_samples = 4"):
+        _problem(options={"seed_samples": 4, "seed_iterations": 2, "seed_topk": 8})
+
+
 @pytest.mark.parametrize("chunk", [None, 5])
-@pytest.mark.parametrize("seed_samples", [0, 16])
-def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples):
-    options = {"seed_samples": seed_samples}
+@pytest.mark.parametrize("seed_samples, seed_iterations", [(0, 1), (16, 1), (16, 2)])
+def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples, seed_iterations):
+    options = {"seed_samples": seed_samples, "seed_iterations": seed_iterations, "seed_topk": 4}
     problems = [_problem(seed=s, samples=n, iterations=3, options=options, z_goal=GOAL * (1 + s)) for s, n in ((0, 4), (1, 6), (2, 3))]
     solo = [LMPlanner(_slot_toy()).plan([p])[0] for p in problems]
     model = _slot_toy()

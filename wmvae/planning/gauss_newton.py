@@ -24,6 +24,9 @@ the plan is the lowest-cost one evaluated, as for CEM.
 ``seed_samples`` first scores that many candidates once (as ``gd``'s option: the warm start,
 the warm elites, then Gaussian draws of ``init_std``) and starts the ``samples`` restarts from
 the lowest-cost of them: Gauss-Newton converges within a basin, the seeds choose the basin.
+With ``seed_iterations`` > 1 the seeds are a CEM search instead (:class:`CEMPlanner` itself,
+``seed_samples`` per iteration, ``seed_topk`` elites): restart 0 starts at the best sequence it
+evaluated, restart 1 at its final mean, the others at draws from its final distribution.
 
 Shapes: ``R`` restarts (the problem's ``samples``), ``T`` horizon, ``A`` numbers in one
 model-step action, ``P = T * A``, ``M`` residual entries (``N * D``, plus ``T`` with w > 0),
@@ -32,6 +35,7 @@ model-step action, ``P = T * A``, ``M`` residual entries (``N * D``, plus ``T`` 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -41,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wmvae.planning.cem import PlannerStats
+from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
 from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
 from wmvae.planning.protocol import PlanningModel
@@ -66,16 +70,26 @@ class LMOptions:
     trials: int = 3
     """Damping values tried per iteration, in one batch: ``lambda`` times 10^k for k centred on 0."""
     seed_samples: int = 0
-    """Candidates scored once before the first iteration; the restarts start from the ``samples``
-    lowest-cost of them. 0: the restarts are drawn directly."""
+    """Candidates scored before the first iteration (per seeding iteration); the restarts start
+    from the ``samples`` lowest-cost of them. 0: the restarts are drawn directly."""
+    seed_iterations: int = 1
+    """Iterations of the seeding: 1 scores the candidates once; more runs CEM over them
+    (``seed_samples`` a CEM iteration, refitted to the ``seed_topk`` best)."""
+    seed_topk: int = 8
+    """Elites of each seeding CEM iteration (with ``seed_iterations`` > 1)."""
 
     def __post_init__(self) -> None:
         checks = (("fd_step", 1e-6 <= self.fd_step <= 1.0, "in [1e-6, 1]"), ("damping", 1e-8 <= self.damping <= 1e6, "in [1e-8, 1e6]"),
                   ("trials", 1 <= self.trials <= 9, "in [1, 9]"),
-                  ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"))
+                  ("seed_samples", 0 <= self.seed_samples <= 100_000, "in [0, 100000]"),
+                  ("seed_iterations", 1 <= self.seed_iterations <= 1000, "in [1, 1000]"),
+                  ("seed_topk", 1 <= self.seed_topk <= 100_000, "in [1, 100000]"))
         for name, ok, wanted in checks:
             if not (math.isfinite(getattr(self, name)) and ok):
                 raise OptionError(name, f"must be {wanted}, got {getattr(self, name)!r}")
+        if self.seed_iterations > 1 and not 0 < self.seed_topk <= self.seed_samples:
+            raise OptionError("seed_topk", f"must be at most seed_samples = {self.seed_samples} for a seeding CEM "
+                                           f"(seed_iterations = {self.seed_iterations}), got {self.seed_topk}")
 
     def check_samples(self, samples: int) -> None:
         """The options' rule that involves the problem's ``samples`` (the restarts)."""
@@ -96,6 +110,8 @@ class LMState(PlanProgress):
     """(R, T, A) the current sequences, normalised; before seeding, the (seed_samples, T, A) candidates."""
     seeded: bool = True
     """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
+    seeder: PlanState | None = None
+    """The seeding CEM's state (``seed_iterations`` > 1), until the restarts are picked from it."""
     residual: Tensor | None = None
     """(R, M) float32 residual at ``actions``; None until it has been rolled out."""
     costs: Tensor | None = None
@@ -118,6 +134,8 @@ class LMState(PlanProgress):
     def next_step_rows(self) -> int:
         """Rollouts of one trajectory that the next step costs: the seed candidates, or for every
         restart its Jacobian (with its own rollout the first time) and its damping trials."""
+        if self.seeder is not None:
+            return self.seeder.next_step_rows
         if not self.seeded:
             return int(self.actions.shape[0])
         base = 1 if self.residual is None else 0
@@ -157,7 +175,8 @@ class LMPlanner:
         self.device = torch.device(device) if device is not None else torch.device(model.device)
         self.chunk = chunk
         self.stats = PlannerStats()
-        """Rows rolled out so far (``backward_rows`` stays 0: nothing is back-propagated)."""
+        """Rows rolled out so far, the seeding CEM's included (``backward_rows`` stays 0: nothing is back-propagated)."""
+        self._seeder: CEMPlanner | None = None
 
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
         states = [self.start(p) for p in problems]
@@ -168,9 +187,10 @@ class LMPlanner:
     @staticmethod
     def plan_rows(samples: int, topk: int, iterations: int, options: LMOptions, parameters: int = 1) -> int:
         """Rollouts of one trajectory that a plan of these settings costs in all: its seed
-        candidates, each restart's own rollout, then per iteration and restart ``parameters``
-        (P = T * A) perturbed rollouts and ``trials`` damped steps."""
-        return options.seed_samples + samples * (1 + iterations * (int(parameters) + options.trials))
+        candidates (in each seeding iteration), each restart's own rollout, then per iteration
+        and restart ``parameters`` (P = T * A) perturbed rollouts and ``trials`` damped steps."""
+        seeds = options.seed_samples * options.seed_iterations
+        return seeds + samples * (1 + iterations * (int(parameters) + options.trials))
 
     @staticmethod
     def widest_step(samples: int, options: LMOptions, parameters: int = 1) -> int:
@@ -200,12 +220,22 @@ class LMPlanner:
         if elites is not None:  # restarts (or candidates) 1..E start at the warm elites
             actions[1 : 1 + elites.shape[0]] = elites
         actions = torch.minimum(torch.maximum(actions, norm_low), norm_high)
+        seeder = None
+        if seeds and problem.options.seed_iterations > 1:
+            seeding = dataclasses.replace(problem, samples=seeds, topk=problem.options.seed_topk, iterations=problem.options.seed_iterations,
+                                          planner="cem", options=None, patience=None, std_tol=0.0)
+            seeder = self._seeding_planner().start(seeding)
         return LMState(
-            problem=problem, actions=actions, seeded=seeds == 0, _planner=self, _low=norm_low, _high=norm_high,
+            problem=problem, actions=actions, seeded=seeds == 0, seeder=seeder, _planner=self, _low=norm_low, _high=norm_high,
             _scene_low=low, _scene_high=high, _weight=problem.novelty_weight / problem.novelty_divisor(self.model),
             damping=torch.full((problem.samples,), problem.options.damping, dtype=torch.float64),
             _t_start=time.perf_counter(),
         )
+
+    def _seeding_planner(self) -> CEMPlanner:
+        if self._seeder is None:
+            self._seeder = CEMPlanner(self.model, device=self.device, chunk=self.chunk)
+        return self._seeder
 
     # --- one iteration of every state ----------------------------------------------------------
     def step(self, states: Sequence[LMState]) -> None:
@@ -218,8 +248,11 @@ class LMPlanner:
             if s._planner is not self:
                 raise ValueError("step() got a state that this planner did not start")
         t0 = time.perf_counter()
-        seeding = [s for s in active if not s.seeded]
+        searching = [s for s in active if s.seeder is not None]
+        seeding = [s for s in active if not s.seeded and s.seeder is None]
         descending = [s for s in active if s.seeded]
+        if searching:
+            self._search(searching)
         if seeding:
             costs = self._evaluate([(s, s.actions) for s in seeding], keep_residuals=False)
             for s, (c, _) in zip(seeding, costs):
@@ -232,6 +265,28 @@ class LMPlanner:
             self.stats.steps += 1
             self.stats.state_iterations += len(descending)
             self.stats.step_time_s += time.perf_counter() - t0
+
+    def _search(self, states: list[LMState]) -> None:
+        """One iteration of every seeding CEM; those that finished hand over their restarts."""
+        seeder = self._seeding_planner()
+        rows_before = seeder.stats.rows
+        seeder.step([s.seeder for s in states])
+        self.stats.rows += seeder.stats.rows - rows_before
+        for s in states:
+            cem = s.seeder
+            if cem.best_actions is not None and (cem.best_cost < s.best_cost or s.best_actions is None):
+                s.best_cost, s.best_goal_cost, s.best_novelty_cost = cem.best_cost, cem.best_goal_cost, cem.best_novelty_cost
+                s.best_actions, s.best_latents, s.best_novelty = cem.best_actions.clone(), cem.best_latents, cem.best_novelty
+            if not cem.done:
+                continue
+            r = s.problem.samples
+            generator = torch.Generator(device="cpu").manual_seed(s.problem.seed + 1)
+            draws = torch.randn(r, *cem.mean.shape, generator=generator).to(cem.mean.device) * cem.std + cem.mean
+            draws[0] = cem.best_actions
+            if r > 1:
+                draws[1] = cem.mean
+            s.actions = torch.minimum(torch.maximum(draws.float(), s._low), s._high)
+            s.seeder, s.seeded = None, True
 
     def _iterate(self, states: list[LMState]) -> None:
         """Jacobians of every restart (one batch), the damped steps (one more batch), and the verdicts."""
