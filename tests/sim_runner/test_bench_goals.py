@@ -296,3 +296,11 @@ def test_verdict_says_plainly_whether_mpc_beats_doing_nothing():
     first, second = verdict_lines(report)
     assert "w=0:" in first and "beats doing nothing and the random policy" in first
     assert "w=0.25:" in second and "does NOT beat doing nothing" in second
+
+
+def test_every_planner_says_whether_its_plans_answer_elites_for_the_next_mpc_step():
+    from wmvae.planning import PLANNERS
+
+    kept = {name: PlannerSettings(samples=8, topk=4, planner=name).keeps_elites for name in PLANNERS}
+    assert kept == {"cem": False, "icem": True, "mppi": False, "gd": False, "lm": False}
+    assert PlannerSettings(samples=8, topk=4, planner="gd", planner_options=(("keep_elites", 0.5),)).keeps_elites

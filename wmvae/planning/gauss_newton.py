@@ -96,6 +96,11 @@ class LMOptions:
         if 0 < self.seed_samples < samples:
             raise OptionError("seed_samples", f"must be 0 or at least samples = {samples} (the restarts are picked from them), got {self.seed_samples}")
 
+    def kept_elites(self, topk: int) -> int:
+        """How many sequences the plan answers as ``elites`` for the next MPC step: none (its
+        restarts start from the warm start and the seeds)."""
+        return 0
+
     def damping_factors(self) -> Tensor:
         """(trials,) multipliers of ``lambda``: 10^k for k = -(trials - 1) / 2 .. (trials - 1) / 2."""
         k = torch.arange(self.trials, dtype=torch.float64) - (self.trials - 1) / 2
