@@ -47,7 +47,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_sequences
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -214,17 +214,9 @@ class LMPlanner:
                 "(plan with cem, icem or mppi, or set novelty_weight 0)"
             )
         seeds = problem.options.seed_samples
-        dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
+        dev, a = self.device, int(self.model.step_action_dim)
         low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
-        mean = initial_mean(problem, a, dev)
-        generator = torch.Generator(device="cpu").manual_seed(problem.seed)
-        noise = torch.randn(seeds or problem.samples, t, a, generator=generator).to(dev) * problem.init_std
-        noise[0] = 0.0  # restart (or candidate) 0 is the warm start itself
-        actions = mean + noise
-        elites = initial_elites(problem, a, dev)
-        if elites is not None:  # restarts (or candidates) 1..E start at the warm elites
-            actions[1 : 1 + elites.shape[0]] = elites
-        actions = torch.minimum(torch.maximum(actions, norm_low), norm_high)
+        actions = initial_sequences(problem, seeds or problem.samples, a, norm_low, norm_high, dev)
         seeder = None
         if seeds and problem.options.seed_iterations > 1:
             seeding = dataclasses.replace(problem, samples=seeds, topk=problem.options.seed_topk, iterations=problem.options.seed_iterations,
@@ -402,7 +394,7 @@ class LMPlanner:
         for (s, _), part in zip(group, torch.arange(x.shape[0]).split(counts)):
             i0, i1 = int(part[0]), int(part[-1]) + 1
             nov = novelty[i0:i1] if novelty is not None and s._weight > 0 else None
-            self._track_best(s, total[i0:i1], goal[i0:i1], x[i0:i1], z[i0:i1].float(), nov)
+            s.offer(total[i0:i1], goal[i0:i1], x[i0:i1], z[i0:i1].float(), nov)
             residual = None
             if keep_residuals:
                 residual = goal_residual[i0:i1]
@@ -410,11 +402,3 @@ class LMPlanner:
                     residual = torch.cat([residual, (s._weight * novelty[i0:i1].float().clamp(min=0.0)).sqrt()], dim=1)
             out.append((total[i0:i1], residual))
         return out
-
-    def _track_best(self, s: LMState, total: Tensor, goal: Tensor, x: Tensor, z: Tensor, novelty: Tensor | None) -> None:
-        i = int(torch.argmin(total))
-        if float(total[i]) < s.best_cost or s.best_actions is None:
-            s.best_cost, s.best_goal_cost = float(total[i]), float(goal[i])
-            s.best_novelty_cost = s.best_cost - s.best_goal_cost
-            s.best_actions, s.best_latents = x[i].clone(), z[i].clone()
-            s.best_novelty = novelty[i].clone() if novelty is not None else None

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import BACKWARD_COST, PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_elites, initial_mean, scene_units
+from wmvae.planning.progress import PlanProgress, action_bounds, initial_sequences, scene_units
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -191,15 +191,7 @@ class GradientPlanner:
         seeds = problem.options.seed_samples
         dev, a, t = self.device, int(self.model.step_action_dim), problem.horizon
         low, high, norm_low, norm_high = action_bounds(self.model, problem, dev)
-        mean = initial_mean(problem, a, dev)
-        generator = torch.Generator(device="cpu").manual_seed(problem.seed)
-        noise = torch.randn(seeds or problem.samples, t, a, generator=generator).to(dev) * problem.init_std
-        noise[0] = 0.0  # restart (or candidate) 0 is the warm start itself
-        actions = mean + noise
-        elites = initial_elites(problem, a, dev)
-        if elites is not None:  # restarts (or candidates) 1..E start at the warm elites
-            actions[1 : 1 + elites.shape[0]] = elites
-        actions = torch.minimum(torch.maximum(actions, norm_low), norm_high)
+        actions = initial_sequences(problem, seeds or problem.samples, a, norm_low, norm_high, dev)
         divisor = problem.novelty_divisor(self.model)
         moments = torch.zeros(problem.samples, t, a, device=dev)
         return GDState(
@@ -289,16 +281,7 @@ class GradientPlanner:
                 if grad is not None:
                     grads[id(s)].append(grad[i0:i1].detach())
                 nov = novelty[i0:i1].detach() if novelty is not None and s.problem.novelty_weight > 0 else None
-                self._track_best(s, total[i0:i1].detach().double(), goal[i0:i1].detach().double(), x[i0:i1].detach(),
-                                 z[i0:i1].detach().float(), nov)
-
-    def _track_best(self, s: GDState, total: Tensor, goal: Tensor, x: Tensor, z: Tensor, novelty: Tensor | None) -> None:
-        i = int(torch.argmin(total))
-        if float(total[i]) < s.best_cost or s.best_actions is None:
-            s.best_cost, s.best_goal_cost = float(total[i]), float(goal[i])
-            s.best_novelty_cost = s.best_cost - s.best_goal_cost
-            s.best_actions, s.best_latents = x[i].clone(), z[i].clone()
-            s.best_novelty = novelty[i].clone() if novelty is not None else None
+                s.offer(total[i0:i1].detach().double(), goal[i0:i1].detach().double(), x[i0:i1].detach(), z[i0:i1].detach().float(), nov)
 
     def _update(self, s: GDState, costs: Tensor, grad: Tensor) -> None:
         """One projected Adam step of ``s``'s sequences and its stopping rules."""

@@ -69,6 +69,22 @@ def initial_elites(problem: PlanProblem, width: int, device: torch.device) -> Te
     return elites
 
 
+def initial_sequences(problem: PlanProblem, count: int, width: int, low: Tensor, high: Tensor, device: torch.device) -> Tensor:
+    """(count, T, A) start sequences of a restarting planner (gd, lm), normalised, within the
+    normalised bounds ``low`` / ``high`` (A,): sequence 0 is the warm start (or the prior mean 0),
+    the next ones the problem's ``warm_elites`` if it has any, the others the warm start plus
+    ``init_std`` Gaussian noise from the problem's own seed."""
+    mean = initial_mean(problem, width, device)
+    generator = torch.Generator(device="cpu").manual_seed(problem.seed)
+    noise = torch.randn(count, problem.horizon, width, generator=generator).to(device) * problem.init_std
+    noise[0] = 0.0
+    sequences = mean + noise
+    elites = initial_elites(problem, width, device)
+    if elites is not None:
+        sequences[1 : 1 + elites.shape[0]] = elites
+    return torch.minimum(torch.maximum(sequences, low), high)
+
+
 @dataclass(eq=False)
 class PlanProgress:
     """The common part of a planner state; actions are normalised, tensors on the planner's device."""
@@ -113,6 +129,17 @@ class PlanProgress:
             if self.best_novelty is None:
                 self.best_novelty = step_novelty(model, self.problem.z_start, self.best_actions, self.best_latents)
             return scene_units(model, self.best_actions, low, high)
+
+    def offer(self, total: Tensor, goal: Tensor, x: Tensor, z: Tensor, novelty: Tensor | None) -> None:
+        """Keep the lowest-cost of ``k`` evaluated sequences if it beats the best so far: eq. 4
+        costs ``total`` and goal costs ``goal`` (k,), normalised actions ``x`` (k, T, A), their
+        predicted latents ``z`` (k, T, N, D) and per-step novelty (k, T) or None (w = 0)."""
+        i = int(torch.argmin(total))
+        if float(total[i]) < self.best_cost or self.best_actions is None:
+            self.best_cost, self.best_goal_cost = float(total[i]), float(goal[i])
+            self.best_novelty_cost = self.best_cost - self.best_goal_cost
+            self.best_actions, self.best_latents = x[i].clone(), z[i].clone()
+            self.best_novelty = novelty[i].clone() if novelty is not None else None
 
     def _finish(self, reason: str) -> None:
         self.done = True
