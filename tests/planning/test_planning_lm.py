@@ -159,6 +159,13 @@ def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
     planner.step([state])
     state.cancel()
     assert state.done and state.result().stop_reason == "cancelled" and state.result().iterations == 1
+    for options in ({"seed_samples": 16}, {"seed_samples": 16, "seed_iterations": 3, "seed_topk": 4}):
+        seeding = planner.start(_problem(options=options))
+        planner.step([seeding])  # the seeds alone (or the seeding CEM's first iteration)
+        seeding.cancel()
+        plan = seeding.result()  # the best seed, no elites yet
+        assert plan.stop_reason == "cancelled" and plan.iterations == 0 and np.isfinite(plan.total_cost)
+        assert plan.elite_costs.shape == (0,)
 
 
 def test_misuse_and_bad_options_raise_value_errors():

@@ -151,7 +151,8 @@ class LMState(PlanProgress):
             raise RuntimeError("no iteration has run for this problem yet: call LMPlanner.step first")
         model = self._planner.model
         actions = self._scene_actions(model, self._scene_low, self._scene_high)
-        costs = self.costs.double()
+        # Cancelled while seeding, no restart has a cost yet: the plan is the best seed, no elites.
+        costs = self.costs.double() if self.costs is not None else torch.zeros(0, dtype=torch.float64)
         order = torch.sort(costs, stable=True).indices[: self.problem.topk]
         end = self._t_end if self._t_end is not None else time.perf_counter()
         return Plan(
