@@ -68,6 +68,8 @@ CONFIGS = [
     ("lm 64 seeds -> 2 x 6", "lm", 2, 1, 6, {"seed_samples": 64}),
     ("lm cem 64x5 -> 1 x 6", "lm", 1, 1, 6, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
     ("lm cem 44x5 -> 1 x 6", "lm", 1, 1, 6, {"seed_samples": 44, "seed_iterations": 5, "seed_topk": 8}),
+    ("lm cem 64x5 -> 2 x 12", "lm", 2, 1, 12, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
+    ("lm cem 128x5 -> 1 x 12", "lm", 1, 1, 12, {"seed_samples": 128, "seed_iterations": 5, "seed_topk": 16}),
     ("lm cem 100x5 -> 2 x 8", "lm", 2, 1, 8, {"seed_samples": 100, "seed_iterations": 5, "seed_topk": 10}),
     ("lm cem 64x5 -> 4 x 6", "lm", 4, 1, 6, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
 ]
