@@ -114,3 +114,12 @@ def upper_arc(count: int = 200) -> Tensor:
     """(count, 2) points on the upper half circle from (0, 0) over (1, 1) to (2, 0)."""
     theta = torch.linspace(0.0, math.pi, count)
     return torch.stack([1.0 + torch.cos(theta), torch.sin(theta)], dim=1)
+
+
+def slot_toy(**kwargs) -> LinearToyModel:
+    """Three steps, each action moves its own pair of latent numbers (slot t, bounds +-1.5): the
+    optimal sequence is unique, the goal's slots themselves. ``kwargs`` go to :class:`LinearToyModel`."""
+    b = torch.zeros(3, 6, 2)
+    for t in range(3):
+        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
+    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5, **kwargs)

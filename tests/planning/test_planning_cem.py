@@ -10,7 +10,7 @@ import torch
 
 from wmvae.planning import CEMPlanner, PlanProblem
 
-from planning_toys import FusedToyModel, LinearToyModel, nearest_neighbour_novelty, upper_arc
+from planning_toys import FusedToyModel, LinearToyModel, nearest_neighbour_novelty, slot_toy, upper_arc
 
 GOAL = torch.tensor([[2.0, 0.0]])
 START = torch.zeros(1, 2)
@@ -23,14 +23,6 @@ def _matrix_toy(**kwargs) -> tuple[LinearToyModel, torch.Tensor, torch.Tensor, t
     z0, goal = torch.tensor([[0.2, -0.1]]), torch.tensor([[1.0, 0.7]])
     a_star = torch.linalg.solve(b, (goal - z0).reshape(2))
     return model, z0, goal, a_star
-
-
-def _slot_toy() -> LinearToyModel:
-    """Three steps, each action moves its own token: the optimal sequence is unique."""
-    b = torch.zeros(3, 6, 2)
-    for t in range(3):
-        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
-    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5)
 
 
 def _arc_toy(points: torch.Tensor | None = None) -> LinearToyModel:
@@ -81,7 +73,7 @@ def test_reaches_the_unique_optimum_of_a_one_step_linear_model():
 
 
 def test_reaches_the_optimal_sequence_over_several_steps():
-    model = _slot_toy()
+    model = slot_toy()
     z0 = torch.zeros(1, 3, 2)
     a_star = torch.tensor([[0.5, -1.0], [1.2, 0.3], [-0.7, 0.9]])
     goal = z0[0] + a_star  # token t is moved by action t alone
@@ -177,7 +169,7 @@ def test_calibrated_novelty_weighs_by_the_start_goal_cost_per_step_of_typical_no
 # --- batching ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("group_by_horizon", [False, True])
 def test_a_problem_gives_identical_actions_alone_and_in_a_mixed_batch(group_by_horizon):
-    model = _slot_toy()
+    model = slot_toy()
     model.novelty_fn = nearest_neighbour_novelty(torch.randn(20, 6, generator=torch.Generator().manual_seed(0)))
     planner = CEMPlanner(model, group_by_horizon=group_by_horizon)
     problems = _mixed_problems(model)
@@ -188,7 +180,7 @@ def test_a_problem_gives_identical_actions_alone_and_in_a_mixed_batch(group_by_h
 
 
 def test_states_started_at_different_times_match_their_solo_runs():
-    model = _slot_toy()
+    model = slot_toy()
     model.novelty_fn = nearest_neighbour_novelty(torch.randn(20, 6, generator=torch.Generator().manual_seed(0)))
     planner = CEMPlanner(model)
     p0, p1, p2 = _mixed_problems(model)[:3]
@@ -208,7 +200,7 @@ def test_states_started_at_different_times_match_their_solo_runs():
 
 
 def test_one_rollout_and_one_novelty_call_per_iteration_for_all_problems():
-    model = _slot_toy()
+    model = slot_toy()
     model.novelty_fn = nearest_neighbour_novelty(torch.zeros(1, 6))
     problems = [
         PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=h, samples=s, topk=2, iterations=4, novelty_weight=w, seed=i)
@@ -225,7 +217,7 @@ def test_one_rollout_and_one_novelty_call_per_iteration_for_all_problems():
 def test_chunked_steps_give_the_same_plans_with_calls_of_at_most_chunk_rows(chunk):
     """Rows are rolled out and costed a chunk at a time (chunks cross problem boundaries):
     the plans, best latents included, are those of one call over every row."""
-    model = _slot_toy()
+    model = slot_toy()
     model.novelty_fn = nearest_neighbour_novelty(torch.randn(20, 6, generator=torch.Generator().manual_seed(0)))
     problems = _mixed_problems(model)
     whole = CEMPlanner(model).plan(problems)
@@ -238,7 +230,7 @@ def test_chunked_steps_give_the_same_plans_with_calls_of_at_most_chunk_rows(chun
 
 
 def test_the_chunk_defaults_to_the_models_inference_chunk():
-    model = _slot_toy()
+    model = slot_toy()
     model.inference_chunk = 5
     CEMPlanner(model).plan([PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=12, topk=2, iterations=2)])
     assert model.rollout_rows == [5, 5, 2] * 2
@@ -247,12 +239,12 @@ def test_the_chunk_defaults_to_the_models_inference_chunk():
 
 
 def test_unweighted_problems_skip_the_novelty_call_and_fused_models_are_used():
-    model = _slot_toy()
+    model = slot_toy()
     planner = CEMPlanner(model)
     planner.plan([PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=8, topk=2, iterations=3)])
     assert (model.rollout_calls, model.novelty_calls) == (3, 1)
 
-    fused = FusedToyModel(_slot_toy().b, latent_shape=(3, 2), novelty_fn=nearest_neighbour_novelty(torch.zeros(1, 6)))
+    fused = FusedToyModel(slot_toy().b, latent_shape=(3, 2), novelty_fn=nearest_neighbour_novelty(torch.zeros(1, 6)))
     plan = CEMPlanner(fused).plan(
         [PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=8, topk=2, iterations=3, novelty_weight=1.0)]
     )[0]
@@ -260,7 +252,7 @@ def test_unweighted_problems_skip_the_novelty_call_and_fused_models_are_used():
 
 
 def test_planner_stats_split_model_time_from_the_rest():
-    model = _slot_toy()
+    model = slot_toy()
     planner = CEMPlanner(model)
     planner.plan([PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=8, topk=2, iterations=3)] * 2)
     stats = planner.stats
@@ -290,7 +282,7 @@ def test_tiny_world_model_gives_the_same_actions_alone_and_batched(tiny_model):
 
 # --- warm start and convergence -------------------------------------------------------------
 def test_warm_start_lowers_the_iterations_needed_with_patience_on():
-    model = _slot_toy()
+    model = slot_toy()
     z0 = torch.zeros(1, 3, 2)
     goal = torch.tensor([[0.5, -1.0], [1.2, 0.3], [-0.7, 0.9]])
     base = dict(horizon=3, samples=64, topk=8, iterations=60, patience=3, min_improvement=1e-4)
@@ -305,7 +297,7 @@ def test_warm_start_lowers_the_iterations_needed_with_patience_on():
 
 
 def test_short_warm_start_is_padded_with_the_prior_mean_and_long_one_truncated():
-    model = _slot_toy()
+    model = slot_toy()
     planner = CEMPlanner(model)
     base = dict(z_start=torch.zeros(1, 3, 2), z_goal=torch.ones(3, 2), horizon=3, samples=4, topk=2, iterations=1)
     state = planner.start(PlanProblem(warm_start=torch.tensor([[0.3, -0.2]]), **base))

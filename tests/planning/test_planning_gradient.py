@@ -10,18 +10,11 @@ import torch
 from wmvae.planning import PlanProblem
 from wmvae.planning.gradient import GDOptions, GradientPlanner, annealed_lr
 
-from planning_toys import LinearToyModel, nearest_neighbour_novelty, upper_arc
+from planning_toys import LinearToyModel, nearest_neighbour_novelty, slot_toy, upper_arc
 
 pytestmark = pytest.mark.unit
 
 GOAL = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
-
-
-def _slot_toy(**kwargs) -> LinearToyModel:
-    b = torch.zeros(3, 6, 2)
-    for t in range(3):
-        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
-    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5, **kwargs)
 
 
 def _problem(**kwargs) -> PlanProblem:
@@ -31,7 +24,7 @@ def _problem(**kwargs) -> PlanProblem:
 
 
 def test_reaches_the_unique_optimum_and_reports_it_as_eq4_costs():
-    plan = GradientPlanner(_slot_toy()).plan([_problem(iterations=150)])[0]
+    plan = GradientPlanner(slot_toy()).plan([_problem(iterations=150)])[0]
     np.testing.assert_allclose(plan.actions, GOAL.numpy(), atol=0.01)
     assert plan.total_cost == pytest.approx(plan.goal_cost) and plan.total_cost < 1e-4
     assert plan.iterations == 150 and plan.stop_reason == "iterations" and len(plan.cost_history) == 150
@@ -40,7 +33,7 @@ def test_reaches_the_unique_optimum_and_reports_it_as_eq4_costs():
 
 def test_actions_stay_within_the_bounds():
     far = GOAL * 10  # beyond the bounds of 1.5
-    plan = GradientPlanner(_slot_toy()).plan([_problem(z_goal=far)])[0]
+    plan = GradientPlanner(slot_toy()).plan([_problem(z_goal=far)])[0]
     assert np.all(np.abs(plan.actions) <= 1.5 + 1e-6)
     np.testing.assert_allclose(np.abs(plan.actions), 1.5, atol=1e-3)
 
@@ -85,14 +78,14 @@ def test_the_cosine_schedule_runs_from_lr_to_lr_final_and_settles_nearer_the_opt
     assert annealed_lr(options, 40, 40) == pytest.approx(0.01)
     assert annealed_lr(options, 10, 40) > annealed_lr(options, 20, 40) > annealed_lr(options, 30, 40)
     assert annealed_lr(GDOptions(lr=0.2), 30, 40) == 0.2
-    planner = GradientPlanner(_slot_toy())
+    planner = GradientPlanner(slot_toy())
     # A step size too large for the bowl: at a constant lr Adam circles the optimum.
     constant, annealed = (planner.plan([_problem(iterations=60, options={"lr": 1.0, "lr_final": f})])[0] for f in (1.0, 0.01))
     assert annealed.total_cost < constant.total_cost / 1.5
 
 
 def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best():
-    planner = GradientPlanner(_slot_toy())
+    planner = GradientPlanner(slot_toy())
     state = planner.start(_problem(samples=4, options={"lr": 0.1, "seed_samples": 64}))
     assert state.actions.shape[0] == 64 and not state.seeded
     candidates = state.actions.clone()
@@ -117,8 +110,8 @@ def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best
 def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples):
     options = {"lr": 0.1, "seed_samples": seed_samples, "lr_final": 0.2 if seed_samples else 1.0}
     problems = [_problem(seed=s, samples=n, iterations=20, options=options) for s, n in ((0, 4), (1, 6), (2, 3))]
-    solo = [GradientPlanner(_slot_toy()).plan([p])[0] for p in problems]
-    model = _slot_toy()
+    solo = [GradientPlanner(slot_toy()).plan([p])[0] for p in problems]
+    model = slot_toy()
     batched = GradientPlanner(model, chunk=chunk).plan(problems)
     for a, b in zip(solo, batched):
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
@@ -128,9 +121,9 @@ def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples):
 
 
 def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
-    plan = GradientPlanner(_slot_toy()).plan([_problem(iterations=500, patience=3, min_improvement=1e-3)])[0]
+    plan = GradientPlanner(slot_toy()).plan([_problem(iterations=500, patience=3, min_improvement=1e-3)])[0]
     assert plan.stop_reason == "patience" and plan.iterations < 500
-    planner = GradientPlanner(_slot_toy())
+    planner = GradientPlanner(slot_toy())
     state = planner.start(_problem())
     planner.step([state])
     state.cancel()
@@ -138,7 +131,7 @@ def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
 
 
 def test_misuse_and_bad_options_raise_value_errors():
-    planner = GradientPlanner(_slot_toy())
+    planner = GradientPlanner(slot_toy())
     with pytest.raises(ValueError, match="not planned by gradient descent"):
         planner.start(_problem(planner="cem", options=None))
     with pytest.raises(ValueError, match=r"options.lr must be in \(0, 10\]"):
@@ -167,12 +160,12 @@ def test_tiny_world_model_plans_with_gradients(tiny_model):
 
 
 def test_keep_elites_answers_the_last_evaluated_sequences_lowest_cost_first():
-    plan = GradientPlanner(_slot_toy()).plan([_problem(samples=4, topk=4, iterations=5, options={"keep_elites": 0.5})])[0]
+    plan = GradientPlanner(slot_toy()).plan([_problem(samples=4, topk=4, iterations=5, options={"keep_elites": 0.5})])[0]
     assert plan.elites.shape == plan.elites_normalized.shape == (2, 3, 2)
     assert plan.total_cost <= plan.elite_costs[0] <= plan.elite_costs[1]  # the best of any iteration, then the last's
-    model = _slot_toy()
+    model = slot_toy()
     z = model.rollout(torch.zeros(2, 1, 3, 2), torch.as_tensor(plan.elites_normalized))[:, -1]
     np.testing.assert_allclose((z - GOAL).square().mean(dim=(1, 2)).numpy(), plan.elite_costs[:2], rtol=1e-5)  # as evaluated
-    assert GradientPlanner(_slot_toy()).plan([_problem(samples=4, topk=4, iterations=5)])[0].elites is None  # off by default
+    assert GradientPlanner(slot_toy()).plan([_problem(samples=4, topk=4, iterations=5)])[0].elites is None  # off by default
     with pytest.raises(ValueError, match="keep_elites"):
         _problem(options={"keep_elites": 1.5})

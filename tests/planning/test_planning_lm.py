@@ -10,19 +10,11 @@ import torch
 from wmvae.planning import PlanProblem, plan_rows, widest_step
 from wmvae.planning.gauss_newton import LMOptions, LMPlanner
 
-from planning_toys import LinearToyModel, nearest_neighbour_novelty, upper_arc
+from planning_toys import LinearToyModel, nearest_neighbour_novelty, slot_toy, upper_arc
 
 pytestmark = pytest.mark.unit
 
 GOAL = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
-
-
-def _slot_toy(**kwargs) -> LinearToyModel:
-    """Step t writes its action into latent slot t: the goal is reached by actions = GOAL."""
-    b = torch.zeros(3, 6, 2)
-    for t in range(3):
-        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
-    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5, **kwargs)
 
 
 def _problem(**kwargs) -> PlanProblem:
@@ -31,7 +23,7 @@ def _problem(**kwargs) -> PlanProblem:
 
 
 def test_a_linear_model_is_solved_by_one_gauss_newton_step():
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     plan = planner.plan([_problem(iterations=1, options={"damping": 1e-6})])[0]
     np.testing.assert_allclose(plan.actions, GOAL.numpy(), atol=1e-4)
     assert plan.total_cost == pytest.approx(plan.goal_cost) and plan.total_cost < 1e-8
@@ -42,7 +34,7 @@ def test_a_linear_model_is_solved_by_one_gauss_newton_step():
 
 
 def test_later_iterations_cost_the_jacobian_and_the_trials_alone():
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     state = planner.start(_problem(samples=3, iterations=4))
     assert state.next_step_rows == 3 * (1 + 6 + 3)
     planner.step([state])
@@ -55,13 +47,13 @@ def test_later_iterations_cost_the_jacobian_and_the_trials_alone():
 
 
 def test_actions_stay_within_the_bounds_and_the_bound_is_reached():
-    plan = LMPlanner(_slot_toy()).plan([_problem(z_goal=GOAL * 10, iterations=6)])[0]  # beyond the bounds of 1.5
+    plan = LMPlanner(slot_toy()).plan([_problem(z_goal=GOAL * 10, iterations=6)])[0]  # beyond the bounds of 1.5
     assert np.all(np.abs(plan.actions) <= 1.5 + 1e-6)
     np.testing.assert_allclose(np.abs(plan.actions), 1.5, atol=1e-4)
 
 
 def test_a_restart_on_the_upper_bound_differences_backwards():
-    model = _slot_toy()
+    model = slot_toy()
     planner = LMPlanner(model)
     warm = torch.full((3, 2), 1.5)  # every number at the upper bound: forward steps would leave it
     plan = planner.plan([_problem(samples=1, topk=1, iterations=1, warm_start=warm, options={"damping": 1e-6})])[0]
@@ -86,7 +78,7 @@ def test_the_novelty_residuals_bend_the_route():
 
 
 def test_seed_samples_score_candidates_once_and_start_the_restarts_from_the_best():
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     state = planner.start(_problem(samples=4, options={"seed_samples": 64}))
     assert state.actions.shape[0] == 64 and not state.seeded and state.next_step_rows == 64
     candidates = state.actions.clone()
@@ -105,8 +97,8 @@ def test_a_seeding_cem_hands_its_best_and_its_mean_to_the_restarts():
 
     options = {"seed_samples": 32, "seed_iterations": 3, "seed_topk": 4}
     problem = _problem(samples=3, iterations=2, options=options, z_goal=GOAL * 3)  # beyond the bounds: no exact solution
-    cem = CEMPlanner(_slot_toy()).plan([_problem(samples=32, topk=4, iterations=3, planner="cem", z_goal=GOAL * 3)])[0]
-    planner = LMPlanner(_slot_toy())
+    cem = CEMPlanner(slot_toy()).plan([_problem(samples=32, topk=4, iterations=3, planner="cem", z_goal=GOAL * 3)])[0]
+    planner = LMPlanner(slot_toy())
     state = planner.start(problem)
     rows = []
     for _ in range(3):  # the CEM's three iterations
@@ -130,8 +122,8 @@ def test_a_seeding_cem_hands_its_best_and_its_mean_to_the_restarts():
 def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples, seed_iterations):
     options = {"seed_samples": seed_samples, "seed_iterations": seed_iterations, "seed_topk": 4}
     problems = [_problem(seed=s, samples=n, iterations=3, options=options, z_goal=GOAL * (1 + s)) for s, n in ((0, 4), (1, 6), (2, 3))]
-    solo = [LMPlanner(_slot_toy()).plan([p])[0] for p in problems]
-    model = _slot_toy()
+    solo = [LMPlanner(slot_toy()).plan([p])[0] for p in problems]
+    model = slot_toy()
     batched = LMPlanner(model, chunk=chunk).plan(problems)
     for a, b in zip(solo, batched):
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
@@ -141,7 +133,7 @@ def test_batched_and_chunked_plans_match_solo_plans(chunk, seed_samples, seed_it
 
 
 def test_a_lost_step_keeps_the_sequence_and_raises_its_damping():
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     # Started on the optimum (cost 0): no trial can be lower, so each step is lost.
     state = planner.start(_problem(samples=1, topk=1, iterations=5, warm_start=GOAL, options={"damping": 1e-3}))
     planner.step([state])
@@ -152,9 +144,9 @@ def test_a_lost_step_keeps_the_sequence_and_raises_its_damping():
 
 
 def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
-    plan = LMPlanner(_slot_toy()).plan([_problem(iterations=50, patience=2, min_improvement=1e-6)])[0]
+    plan = LMPlanner(slot_toy()).plan([_problem(iterations=50, patience=2, min_improvement=1e-6)])[0]
     assert plan.stop_reason == "patience" and plan.iterations < 50
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     state = planner.start(_problem())
     planner.step([state])
     state.cancel()
@@ -169,7 +161,7 @@ def test_patience_stops_once_the_cost_stops_falling_and_cancel_stops_at_once():
 
 
 def test_misuse_and_bad_options_raise_value_errors():
-    planner = LMPlanner(_slot_toy())
+    planner = LMPlanner(slot_toy())
     with pytest.raises(ValueError, match="not planned by Levenberg-Marquardt"):
         planner.start(_problem(planner="cem", options=None))
     with pytest.raises(ValueError, match=r"options.fd_step must be in \[1e-6, 1\]"):
@@ -184,7 +176,7 @@ def test_misuse_and_bad_options_raise_value_errors():
         _problem(options={"seed_samples": 1})
     with pytest.raises(RuntimeError, match="no iteration has run"):
         planner.start(_problem()).result()
-    state = LMPlanner(_slot_toy()).start(_problem())
+    state = LMPlanner(slot_toy()).start(_problem())
     with pytest.raises(ValueError, match="did not start"):
         planner.step([state])
 

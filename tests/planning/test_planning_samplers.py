@@ -11,17 +11,9 @@ from wmvae.planning import PLANNERS, CEMPlanner, ICEMOptions, MPPIOptions, PlanP
 from wmvae.planning.protocol import Planner
 from wmvae.planning.sampling import OptionError, colored_noise
 
-from planning_toys import LinearToyModel
+from planning_toys import slot_toy
 
 pytestmark = pytest.mark.unit
-
-
-def _slot_toy() -> LinearToyModel:
-    """Three steps, each action moves its own token: the optimal sequence is unique."""
-    b = torch.zeros(3, 6, 2)
-    for t in range(3):
-        b[t, 2 * t : 2 * t + 2] = torch.eye(2)
-    return LinearToyModel(b, latent_shape=(3, 2), action_low=-1.5, action_high=1.5)
 
 
 def _lag1_correlation(x: torch.Tensor) -> float:
@@ -54,7 +46,7 @@ def test_icem_rolls_out_fewer_rows_and_still_reaches_the_optimum():
     rows = {}
     plans = {}
     for name, options in (("cem", None), ("icem", {"population_decay": 1.5})):
-        model = _slot_toy()
+        model = slot_toy()
         planner = CEMPlanner(model)
         problem = PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=20, iterations=12, seed=3,
                               planner=name, options=options)
@@ -66,7 +58,7 @@ def test_icem_rolls_out_fewer_rows_and_still_reaches_the_optimum():
 
 
 def test_kept_elites_join_the_next_iteration():
-    model = _slot_toy()
+    model = slot_toy()
     planner = CEMPlanner(model)
     problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=32, topk=8, iterations=3,
                           planner="icem", options={"keep_elites": 0.5, "population_decay": 1.0})
@@ -92,7 +84,7 @@ def test_mppi_weights_favour_low_costs_and_ignore_diverged_samples():
 
 def test_mppi_reaches_the_optimum_and_keeps_its_std_unless_asked():
     goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
-    planner = CEMPlanner(_slot_toy())
+    planner = CEMPlanner(slot_toy())
     fixed = planner.start(PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=200, iterations=15,
                                       seed=4, planner="mppi", init_std=0.5))
     adaptive = planner.start(PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=200, topk=50, iterations=15,
@@ -114,8 +106,8 @@ def test_cem_icem_and_mppi_problems_in_one_batch_match_their_solo_runs():
                     options={"noise_beta": 1.0, "keep_elites": 1.0}),
         PlanProblem(torch.zeros(1, 3, 2), goal, horizon=3, samples=30, topk=30, iterations=5, seed=4, planner="mppi"),
     ]
-    solo = [CEMPlanner(_slot_toy()).plan([p])[0] for p in problems]
-    model = _slot_toy()
+    solo = [CEMPlanner(slot_toy()).plan([p])[0] for p in problems]
+    model = slot_toy()
     batched = CEMPlanner(model).plan(problems)
     for a, b in zip(solo, batched):
         np.testing.assert_array_equal(a.actions, b.actions)
@@ -151,7 +143,7 @@ def test_option_errors_carry_the_option_name():
 
 def test_every_registered_planner_satisfies_the_protocol_and_plans():
     for name, spec in PLANNERS.items():
-        planner = spec.planner_class(_slot_toy())
+        planner = spec.planner_class(slot_toy())
         assert isinstance(planner, Planner)
         problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=16, topk=4, iterations=2,
                               planner=name)
@@ -161,7 +153,7 @@ def test_every_registered_planner_satisfies_the_protocol_and_plans():
 
 def test_warm_elites_join_the_first_iteration_and_icem_returns_its_kept_elites():
     goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
-    model = _slot_toy()
+    model = slot_toy()
     optimum = model.normalize_actions(goal)  # the slot toy's optimal sequence, normalised
     problem = dict(z_start=torch.zeros(1, 3, 2), z_goal=goal, horizon=3, samples=32, topk=8, iterations=1, seed=5)
     for planner_name in ("cem", "icem", "gd"):
@@ -178,7 +170,7 @@ def test_warm_elites_join_the_first_iteration_and_icem_returns_its_kept_elites()
 
 
 def test_warm_elites_are_padded_truncated_and_bounded_by_the_samples():
-    model = _slot_toy()
+    model = slot_toy()
     state = CEMPlanner(model).start(PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=4, topk=2,
                                                 warm_elites=torch.ones(2, 1, 2)))
     torch.testing.assert_close(state.kept_elites, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]]).expand(2, 3, 2))
@@ -195,7 +187,7 @@ def test_warm_elites_are_padded_truncated_and_bounded_by_the_samples():
 
 
 def test_icem_with_warm_elites_batched_equals_solo():
-    model = _slot_toy()
+    model = slot_toy()
     elites = torch.linspace(-1, 1, 18).reshape(3, 3, 2)
     problems = [
         PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2) * (i + 1) / 3, horizon=3, samples=24, topk=6, iterations=3,
@@ -225,7 +217,7 @@ def test_plan_rows_are_what_the_planner_counts_step_by_step(planner, samples, to
     from wmvae.planning import plan_rows
     from wmvae.planning.cem import BACKWARD_COST
 
-    model = _slot_toy()
+    model = slot_toy()
     problem = PlanProblem(torch.zeros(1, 3, 2), torch.ones(3, 2), horizon=3, samples=samples, topk=topk, iterations=iterations,
                           planner=planner, options=options)
     assert plan_rows(planner, samples, topk, iterations, problem.options, parameters=3 * 2) == expected
