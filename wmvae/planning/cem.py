@@ -239,6 +239,11 @@ class CEMPlanner:
         """Trajectories a plan of these settings rolls out in all (iCEM's shrink included; ``parameters``, T * A, does not matter)."""
         return sum(options.population(samples, topk, i) for i in range(iterations))
 
+    @staticmethod
+    def widest_step(samples: int, options: CEMOptions, parameters: int = 1) -> int:
+        """The most trajectories one step rolls out: the first iteration's ``samples``."""
+        return int(samples)
+
     def plan(self, problems: Sequence[PlanProblem]) -> list[Plan]:
         """Plan every problem to completion, all of them batched in each iteration."""
         states = []

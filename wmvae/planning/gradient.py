@@ -178,6 +178,11 @@ class GradientPlanner:
         candidates, then every restart forward and back in each iteration (``parameters`` does not matter)."""
         return options.seed_samples + iterations * samples * (1 + BACKWARD_COST)
 
+    @staticmethod
+    def widest_step(samples: int, options: GDOptions, parameters: int = 1) -> int:
+        """The most trajectories one step rolls out: the seed candidates or the restarts."""
+        return max(int(samples), options.seed_samples)
+
     def start(self, problem: PlanProblem) -> GDState:
         if not isinstance(problem.options, GDOptions):
             raise ValueError(f"PlanProblem.planner {problem.planner!r} is not planned by gradient descent")

@@ -105,6 +105,11 @@ class Planner(Protocol):
         ``parameters`` is T * A, the numbers of one action sequence (a finite-difference Jacobian costs that many)."""
         ...
 
+    @staticmethod
+    def widest_step(samples: int, options: Any, parameters: int = 1) -> int:
+        """The most trajectories one step of such a plan rolls out (what admission and the memory estimate count)."""
+        ...
+
     def start(self, problem: "PlanProblem") -> PlannerState:
         """Validate ``problem`` against the model and set up its state (no model call); ValueError names the field."""
         ...

@@ -61,9 +61,10 @@ def widest_step(samples: int, options: Any, parameters: int = 1) -> int:
     or the candidates of a ``gd`` or ``lm`` plan's seeding step (``seed_samples``) when there are
     more, or an ``lm`` plan's first iteration (each restart with its ``parameters`` = T * A
     perturbed rollouts)."""
-    if isinstance(options, LMOptions):
-        return int(LMPlanner.widest_step(samples, options, parameters))
-    return max(int(samples), int(getattr(options, "seed_samples", 0) or 0))
+    planner_class = next((spec.planner_class for spec in PLANNERS.values() if type(options) is spec.options), None)
+    if planner_class is None:
+        raise TypeError(f"widest_step needs a planner's parsed options (parse_options), got {type(options).__name__}")
+    return int(planner_class.widest_step(samples, options, parameters))
 
 
 def plan_rows(name: str, samples: int, topk: int, iterations: int, options: Any, parameters: int = 1) -> int:
