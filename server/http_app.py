@@ -12,14 +12,17 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import json
 import logging
 import time
 from concurrent.futures import Executor
 from typing import Any, Awaitable, Callable
 
+import pydantic_core
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -71,6 +74,7 @@ def create_app(
         responses=error_responses(400, 500),
     )
     install_request_examples(app, request_examples(engine.model_infos()[0]))
+    app.router.route_class = _RustJSONRoute
     _add_work_routes(app, engine, settings, executor)
     _add_info_routes(app, engine, settings, metrics_text or metrics.render)
     _install_error_handlers(app)
@@ -159,6 +163,38 @@ def _add_info_routes(app: FastAPI, engine: Engine, settings: ServerSettings, met
 def models_response(engine: Engine, settings: ServerSettings) -> schemas.ModelsResponse:
     limits = schemas.ServerLimits(**public_limits(engine.settings, settings))
     return schemas.ModelsResponse(models=[schemas.ModelInfo.of(i) for i in engine.model_infos()], limits=limits)
+
+
+# --- request bodies --------------------------------------------------------------------------------
+class _RustJSONRequest(Request):
+    """A request whose JSON body is parsed by pydantic's Rust parser (``pydantic_core.from_json``)
+    instead of ``json.loads``: 28 us against 214-551 us for a plan of two base64 latents
+    (262 kB), time the event loop spends on every request, those it refuses included."""
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            body = await self.body()
+            try:
+                self._json = pydantic_core.from_json(body)
+            except ValueError as exc:
+                if str(exc).startswith("recursion limit"):
+                    # As json.loads's RecursionError: FastAPI answers 400, a body the parser gives up on.
+                    raise RecursionError(str(exc)) from exc
+                # FastAPI turns a JSONDecodeError into its json_invalid validation error (422).
+                raise json.JSONDecodeError(str(exc), "", 0) from exc
+        return self._json
+
+
+class _RustJSONRoute(APIRoute):
+    """Routes whose handlers see :class:`_RustJSONRequest`."""
+
+    def get_route_handler(self) -> Callable[[Request], Awaitable[Response]]:
+        handler = super().get_route_handler()
+
+        async def handle(request: Request) -> Response:
+            return await handler(_RustJSONRequest(request.scope, request.receive))
+
+        return handle
 
 
 # --- who may call, before any body is read -------------------------------------------------------

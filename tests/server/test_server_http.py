@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -14,7 +15,9 @@ with warnings.catch_warnings():  # this Starlette's TestClient warns about its h
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-from server.http_app import create_app
+from fastapi.routing import APIRoute
+
+from server.http_app import _RustJSONRoute, create_app
 from server.settings import ServerSettings
 from server_testkit import (
     SMALL_PLAN,
@@ -171,8 +174,30 @@ def test_nan_in_json_numbers_and_broken_json(client):
     raw = b'{"start_image": "%s", "goal_image": "%s", "novelty_weight": NaN}' % (b64(png_bytes(0)).encode(), b64(png_bytes(1)).encode())
     headers = {**AUTH, "content-type": "application/json"}
     _assert_error(client.post("/v1/plan", content=raw, headers=headers), 422, "INVALID_ARGUMENT", "novelty_weight")
-    _assert_error(client.post("/v1/plan", content=b'{"start_image": ', headers=headers), 422, "INVALID_ARGUMENT", "body")
-    assert client.post("/v1/plan", content=b"[" * 100_000, headers=headers).status_code in (400, 422)
+    broken = _assert_error(client.post("/v1/plan", content=b'{"start_image": ', headers=headers), 422, "INVALID_ARGUMENT", "body")
+    assert "not valid JSON" in broken["message"]
+    _assert_error(client.post("/v1/rollout", content=b"", headers=headers), 422, "INVALID_ARGUMENT", "body")
+    # Nested too deep for the parser: 400, a body it gives up on.
+    assert client.post("/v1/plan", content=b"[" * 100_000, headers=headers).status_code == 400
+    assert client.post("/v1/novelty", content=b'{"latents": ' + b"[" * 1_000, headers=headers).status_code == 400
+
+
+def test_json_bodies_are_parsed_by_the_rust_parser_on_every_route(client):
+    """Every route parses its body with pydantic's parser, not json.loads (the event loop's
+    cost per request, refusals included); they agree on what JSON means."""
+    routes = [r for r in client.app.routes if isinstance(r, APIRoute)]
+    assert {"/v1/plan", "/v1/rollout", "/v1/novelty", "/v1/encode"} <= {r.path for r in routes}
+    assert all(isinstance(r, _RustJSONRoute) for r in routes)
+    body = {**_plan_body(), "samples": 8, "novelty_weight": 0.0, "seed": 3}
+    spaced = json.dumps(body, indent=3).encode()  # whitespace, and the last of a duplicated key wins
+    duplicated = spaced[:-1] + b', "seed": 4}'
+    headers = {**AUTH, "content-type": "application/json"}
+    first = client.post("/v1/plan", content=spaced, headers=headers)
+    again = client.post("/v1/plan", json=body, headers=AUTH)
+    other = client.post("/v1/plan", content=duplicated, headers=headers)
+    assert first.status_code == again.status_code == other.status_code == 200
+    assert first.json()["actions"] == again.json()["actions"]
+    assert other.json()["actions"] == client.post("/v1/plan", json={**body, "seed": 4}, headers=AUTH).json()["actions"]
 
 
 def test_huge_body_gets_413_and_the_server_keeps_serving(client):
