@@ -3,7 +3,7 @@
     python benchmarks/bench_reliability.py fuzz [--requests 50000] [--grpc-messages 2000]
     python benchmarks/bench_reliability.py overload [--seconds 60] [--clients 16,64] [--deadline 2]
     python benchmarks/bench_reliability.py refusal-cost [--requests 1000]
-    python benchmarks/bench_reliability.py memory [--images 64] [--image-side 4096] [--plans 4096x64,1024x64] [--plan-timeout 3600]
+    python benchmarks/bench_reliability.py memory [--images 64 (0: the plans alone)] [--image-side 4096] [--plans 4096x64,1024x64] [--plan-timeout 3600]
     python benchmarks/bench_reliability.py connections [--idle 1000] [--slow 200] [--seconds 30] [--nofile 1024]
     python benchmarks/bench_reliability.py soak [--minutes 30] [--clients 16]
     options before the command: [--checkpoint DIR] [--preset cpu|tiny] [--threads 2] [--precision auto]
@@ -348,6 +348,9 @@ def run_memory(args: argparse.Namespace) -> None:
             peak = max((rss for _, rss in sampler.samples[first:]), default=sampler.rss())
             print(f"  plan {samples} samples x {horizon} steps x 2 iterations: {time.perf_counter() - t0:.1f} s, peak RSS "
                   f"{mib(peak):.0f} MiB ({mib(peak - baseline):.0f} MiB over the baseline); {outcome}", flush=True)
+        if args.images == 0:  # the plans alone (``--images 0``)
+            sampler.stop()
+            return
         import io
 
         buffer = io.BytesIO()
