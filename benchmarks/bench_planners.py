@@ -1,13 +1,13 @@
 """Plan quality against compute: CEM, iCEM, MPPI, gradient descent and Levenberg-Marquardt on reachable goals, in the model.
 
     python benchmarks/bench_planners.py RUN_DIR --data HELDOUT.h5 [--steps 3] [--starts 0,5,10]
-        [--episodes 24] [--weight 0] [--novelty-scale raw] [--json OUT.json] [--plot OUT.png]
+        [--episodes 24] [--weight 0] [--novelty-scale raw] [--batch 0] [--json OUT.json] [--plot OUT.png]
 
 Problems: for each held-out episode e and start frame s (``--starts``), the start latent is
 frame s and the goal frame s + K (``--steps``), which the recorded actions reach; horizon K.
-Every planner configuration plans every problem (all problems batched in one planner, seed
-1000 + problem index) and is scored by the eq. 4 cost of its plan in the model. Compute is
-counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
+Every planner configuration plans every problem (all problems batched in one planner, or
+``--batch`` at a time, seed 1000 + problem index) and is scored by the eq. 4 cost of its plan
+in the model. Compute is counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
 FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
 gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3,
 and its ``seed_samples`` candidates, scored forward only, 1 each; an ``lm`` iteration rolls out
@@ -130,8 +130,10 @@ def recorded_costs(model, problems, steps: int, weight: float, novelty_scale: st
     return out
 
 
-def run_config(model, problems, steps: int, weight: float, config, novelty_scale: str = "raw") -> dict:
-    """Plan every problem with one configuration, all batched in one planner."""
+def run_config(model, problems, steps: int, weight: float, config, novelty_scale: str = "raw", batch_size: int = 0) -> dict:
+    """Plan every problem with one configuration in one planner, ``batch_size`` problems a call
+    (0: all in one). A problem's plan does not depend on what it is batched with, so the size
+    bounds the memory and leaves the costs and rows as they are."""
     label, name, samples, topk, iterations, options = config
     planner = PLANNERS[name].planner_class(model)
     batch = [
@@ -139,8 +141,9 @@ def run_config(model, problems, steps: int, weight: float, config, novelty_scale
                     novelty_weight=weight, seed=1000 + i, planner=name, options=options, novelty_scale=novelty_scale)
         for i, (z0, zg, _) in enumerate(problems)
     ]
+    size = batch_size or len(batch)
     t0 = time.perf_counter()
-    plans = planner.plan(batch)
+    plans = [plan for first in range(0, len(batch), size) for plan in planner.plan(batch[first : first + size])]
     return {
         "planner": name, "samples": samples, "topk": topk, "iterations": iterations, "options": options or {},
         "costs": [plan.total_cost for plan in plans], "rows_per_plan": rows_per_plan(planner, plans),
@@ -219,11 +222,15 @@ def main() -> int:
     p.add_argument("--configs", default="", help="comma-separated labels of CONFIGS to run (default: all)")
     p.add_argument("--precision", default="auto")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); the seconds it prints depend on it, the costs and FLOPs do not")
+    p.add_argument("--batch", type=int, default=0,
+                   help="problems planned together (0: all; fewer bound the memory, the costs and rows stay the same)")
     p.add_argument("--json", default="", help="results file; configurations already in it are not rerun (resumable)")
     p.add_argument("--plot", default="", help="PNG of median cost against predictor FLOPs per plan")
     args = p.parse_args()
     if args.threads < 0:
         p.error(f"--threads must be >= 0, got {args.threads}")
+    if args.batch < 0:
+        p.error(f"--batch must be >= 0, got {args.batch}")
     if args.threads:
         torch.set_num_threads(args.threads)
     model = load_checkpoint(args.run_dir, parts=("transition", "vae"))
@@ -246,7 +253,7 @@ def main() -> int:
     for config in [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]:
         if config[0] in results:
             continue
-        results[config[0]] = r = run_config(model, problems, args.steps, args.weight, config, args.novelty_scale)
+        results[config[0]] = r = run_config(model, problems, args.steps, args.weight, config, args.novelty_scale, args.batch)
         print(f"{config[0]}: median cost {np.median(r['costs']):.5f}, {r['rows_per_plan']:.0f} rows per plan, "
               f"{r['seconds']:.1f} s", flush=True)
         if args.json:

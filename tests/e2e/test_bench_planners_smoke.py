@@ -59,17 +59,22 @@ def test_bench_planners_smoke(tmp_path: Path):
     assert json.loads(out_json.read_text())["results"] == results
 
 
-def test_flops_per_row_do_not_depend_on_the_inference_precision(tmp_path: Path):
-    """The bf16 copy runs through fused kernels the FLOP counter cannot see; the count must not read 0."""
+def _bench_module():
     import importlib.util
-
-    import torch
-
-    from wmvae.checkpoint import load_checkpoint
 
     spec = importlib.util.spec_from_file_location("bench_planners", ROOT / "benchmarks" / "bench_planners.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+def test_flops_per_row_do_not_depend_on_the_inference_precision(tmp_path: Path):
+    """The bf16 copy runs through fused kernels the FLOP counter cannot see; the count must not read 0."""
+    import torch
+
+    from wmvae.checkpoint import load_checkpoint
+
+    bench = _bench_module()
     model = load_checkpoint(make_tiny_checkpoint(tmp_path / "tiny"), parts=("transition", "vae"))
     n, d = model.transition.num_patches, model.transition.latent_dim
     problem = (torch.randn(1, n, d), torch.randn(n, d), torch.zeros(2, model.config.action_dim))
@@ -77,3 +82,22 @@ def test_flops_per_row_do_not_depend_on_the_inference_precision(tmp_path: Path):
     reference = bench.predictor_flops_per_row(model, problem)
     model.set_inference_dtype("bfloat16")
     assert reference > 0 and bench.predictor_flops_per_row(model, problem) == reference
+
+
+def test_smaller_batches_give_the_same_costs_and_rows(tmp_path: Path):
+    """``--batch`` bounds the memory of a configuration; its plans, costs and rows stay the same."""
+    import torch
+
+    from wmvae.checkpoint import load_checkpoint
+
+    bench = _bench_module()
+    model = load_checkpoint(make_tiny_checkpoint(tmp_path / "tiny"), parts=("transition", "vae"))
+    model.set_inference_dtype("float32")
+    n, d = model.transition.num_patches, model.transition.latent_dim
+    gen = torch.Generator().manual_seed(0)
+    problems = [(torch.randn(1, n, d, generator=gen), torch.randn(n, d, generator=gen), None) for _ in range(5)]  # H = 1
+    configs = {c[0]: c for c in bench.CONFIGS}
+    for label in ("cem 32x4", "lm cem 44x5 -> 1 x 6"):
+        whole = bench.run_config(model, problems, 2, 0.0, configs[label])
+        in_twos = bench.run_config(model, problems, 2, 0.0, configs[label], batch_size=2)
+        assert in_twos["costs"] == whole["costs"] and in_twos["rows_per_plan"] == whole["rows_per_plan"], label
