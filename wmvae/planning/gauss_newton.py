@@ -47,7 +47,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import CEMPlanner, PlannerStats, PlanState
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_sequences
+from wmvae.planning.progress import RestartProgress, action_bounds, initial_sequences
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -108,13 +108,9 @@ class LMOptions:
 
 
 @dataclass(eq=False)
-class LMState(PlanProgress):
+class LMState(RestartProgress):
     """One problem between iterations (create with :meth:`LMPlanner.start`)."""
 
-    actions: Tensor = field(kw_only=True)
-    """(R, T, A) the current sequences, normalised; before seeding, the (seed_samples, T, A) candidates."""
-    seeded: bool = True
-    """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
     seeder: PlanState | None = None
     """The seeding CEM's state (``seed_iterations`` > 1), until the restarts are picked from it."""
     residual: Tensor | None = None

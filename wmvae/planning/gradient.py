@@ -38,7 +38,7 @@ from torch import Tensor
 
 from wmvae.planning.cem import BACKWARD_COST, PlannerStats
 from wmvae.planning.problem import STOP_ITERATIONS, STOP_PATIENCE, Plan, PlanProblem
-from wmvae.planning.progress import PlanProgress, action_bounds, initial_sequences, scene_units
+from wmvae.planning.progress import RestartProgress, action_bounds, initial_sequences, scene_units
 from wmvae.planning.protocol import PlanningModel
 from wmvae.planning.sampling import OptionError
 
@@ -99,13 +99,9 @@ def annealed_lr(options: GDOptions, step: int, iterations: int) -> float:
 
 
 @dataclass(eq=False)
-class GDState(PlanProgress):
+class GDState(RestartProgress):
     """One problem between gradient steps (create with :meth:`GradientPlanner.start`)."""
 
-    actions: Tensor = field(kw_only=True)
-    """(R, T, A) the current sequences, normalised; before seeding, the (seed_samples, T, A) candidates."""
-    seeded: bool = True
-    """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
     last_costs: Tensor | None = None
     """(R,) eq. 4 cost of each sequence in the last iteration."""
     last_actions: Tensor | None = None

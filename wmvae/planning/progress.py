@@ -147,6 +147,17 @@ class PlanProgress:
         self._t_end = time.perf_counter()
 
 
+@dataclass(eq=False)
+class RestartProgress(PlanProgress):
+    """The state of a planner that refines a few sequences (restarts), picked from seed candidates
+    when it starts (gd, lm)."""
+
+    actions: Tensor = field(kw_only=True)
+    """(R, T, A) the current sequences, normalised; before seeding, the (seed_samples, T, A) candidates."""
+    seeded: bool = True
+    """False until the candidates of ``seed_samples`` have been scored and the restarts picked."""
+
+
 def step_novelty(model: "PlanningModel", z_start: Tensor, actions: Tensor, latents: Tensor) -> Tensor:
     """(T,) the model's per-step novelty of one trajectory: the VAE's score of its predicted
     latents (T, N, D), or, for a model whose ``novelty_source`` needs the actions (dropout
