@@ -148,17 +148,6 @@ def test_misuse_and_bad_options_raise_value_errors():
         planner.start(_problem()).result()
 
 
-def test_tiny_world_model_plans_with_gradients(tiny_model):
-    n, d = tiny_model.latent_shape
-    g = torch.Generator().manual_seed(1)
-    z0, zg = torch.randn(1, n, d, generator=g), torch.randn(n, d, generator=g)
-    problem = PlanProblem(z0, zg, horizon=2, samples=3, topk=2, iterations=5, novelty_weight=0.5, seed=0, planner="gd")
-    plan = GradientPlanner(tiny_model).plan([problem])[0]
-    assert plan.actions.shape == (2, 4) and np.isfinite(plan.total_cost)
-    assert plan.cost_history[-1] <= plan.cost_history[0]
-    assert plan.novelty.shape == (2,) and plan.novelty_cost > 0
-
-
 def test_keep_elites_answers_the_last_evaluated_sequences_lowest_cost_first():
     plan = GradientPlanner(slot_toy()).plan([_problem(samples=4, topk=4, iterations=5, options={"keep_elites": 0.5})])[0]
     assert plan.elites.shape == plan.elites_normalized.shape == (2, 3, 2)

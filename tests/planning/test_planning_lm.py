@@ -179,14 +179,3 @@ def test_misuse_and_bad_options_raise_value_errors():
     state = LMPlanner(slot_toy()).start(_problem())
     with pytest.raises(ValueError, match="did not start"):
         planner.step([state])
-
-
-def test_tiny_world_model_plans_with_finite_differences(tiny_model):
-    n, d = tiny_model.latent_shape
-    g = torch.Generator().manual_seed(1)
-    z0, zg = torch.randn(1, n, d, generator=g), torch.randn(n, d, generator=g)
-    problem = PlanProblem(z0, zg, horizon=2, samples=2, topk=2, iterations=3, novelty_weight=0.5, seed=0, planner="lm")
-    plan = LMPlanner(tiny_model).plan([problem])[0]
-    assert plan.actions.shape == (2, 4) and np.isfinite(plan.total_cost)
-    assert plan.cost_history[-1] <= plan.cost_history[0]
-    assert plan.novelty.shape == (2,) and plan.novelty_cost > 0

@@ -151,6 +151,20 @@ def test_every_registered_planner_satisfies_the_protocol_and_plans():
         assert plan.actions.shape == (3, 2) and plan.iterations == 2
 
 
+@pytest.mark.parametrize("planner, samples, iterations", [("gd", 3, 5), ("lm", 2, 3)])
+def test_restart_planners_plan_a_tiny_world_model_with_its_novelty(tiny_model, planner, samples, iterations):
+    """gd (through autograd) and lm (through finite differences) on a real, if tiny, world model."""
+    n, d = tiny_model.latent_shape
+    g = torch.Generator().manual_seed(1)
+    z0, zg = torch.randn(1, n, d, generator=g), torch.randn(n, d, generator=g)
+    problem = PlanProblem(z0, zg, horizon=2, samples=samples, topk=2, iterations=iterations, novelty_weight=0.5, seed=0,
+                          planner=planner)
+    plan = PLANNERS[planner].planner_class(tiny_model).plan([problem])[0]
+    assert plan.actions.shape == (2, 4) and np.isfinite(plan.total_cost)
+    assert plan.cost_history[-1] <= plan.cost_history[0]
+    assert plan.novelty.shape == (2,) and plan.novelty_cost > 0
+
+
 def test_warm_elites_join_the_first_iteration_and_icem_returns_its_kept_elites():
     goal = torch.tensor([[0.5, -0.4], [1.0, 0.3], [-0.8, 1.2]])
     model = slot_toy()
