@@ -7,8 +7,8 @@ Problems: for each held-out episode e and start frame s (``--starts``), the star
 frame s and the goal frame s + K (``--steps``), which the recorded actions reach; horizon K.
 Every planner configuration plans every problem (all problems batched in one planner, or
 ``--batch`` at a time, seed 1000 + problem index) and is scored by the eq. 4 cost of its plan
-in the model. Compute is counted in predictor rows: trajectories rolled out, summed over iterations (the predictor's
-FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
+in the model. Compute is counted in predictor rows: trajectories rolled out, summed over
+iterations (the predictor's FLOPs are rows x horizon x the per-step cost, the same for every configuration here; a
 gradient step's backward pass costs about twice its forward pass, so a ``gd`` row counts 3,
 and its ``seed_samples`` candidates, scored forward only, 1 each; an ``lm`` iteration rolls out
 T * A perturbed sequences and its damping trials per restart, forward only, 1 each).
