@@ -72,6 +72,9 @@ CONFIGS = [
     ("lm cem 128x5 -> 1 x 12", "lm", 1, 1, 12, {"seed_samples": 128, "seed_iterations": 5, "seed_topk": 16}),
     ("lm cem 100x5 -> 2 x 8", "lm", 2, 1, 8, {"seed_samples": 100, "seed_iterations": 5, "seed_topk": 10}),
     ("lm cem 64x5 -> 4 x 6", "lm", 4, 1, 6, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
+    ("lm cem 64x5 -> 3 x 12", "lm", 3, 1, 12, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
+    ("lm cem 64x5 -> 2 x 18", "lm", 2, 1, 18, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
+    ("lm cem 64x5 -> 1 x 36", "lm", 1, 1, 36, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
 ]
 # Labels hold no comma: --configs is a comma-separated list of them.
 
