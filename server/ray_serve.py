@@ -167,18 +167,21 @@ def serve_on_ray(args: argparse.Namespace) -> int:
     serve = connect_ray(args.ray, "ray.serve")
     import ray
 
+    # Before deploying: a signal while the replicas still load (serve.run waits for them) must
+    # take the application down as one after it, not end the process with the default action.
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
     # Owned by this process: it lives as long as the application does.
     board = ray.remote(MetricsBoard).options(
         name=BOARD_NAME, namespace=BOARD_NAMESPACE, num_cpus=0, get_if_exists=True
     ).remote()
+    replicas = options.get("num_replicas") or f"{args.ray_replicas}-{args.ray_max_replicas} (autoscaling)"
+    log.info("deploying on Ray Serve: %s replicas, each loading its checkpoints", replicas)
     serve.start(http_options={"host": args.host, "port": args.http_port})
     deployment = serve.deployment(serve.ingress(_app_builder(args))(), name="engine", **options)
     serve.run(deployment.bind(), name=APP_NAME, route_prefix="/", blocking=False)
-    replicas = options.get("num_replicas") or f"{args.ray_replicas}-{args.ray_max_replicas} (autoscaling)"
     log.info("ready: HTTP http://%s:%d on Ray Serve, %s replicas; no gRPC with --ray", args.host, args.http_port, replicas)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     while not stop.wait(0.5):
         pass
     log.info("stopping: deleting the Ray Serve application")

@@ -201,3 +201,30 @@ def test_serve_on_ray_replicas_answer_plans_and_a_killed_replica_loses_no_reques
         finally:
             if proc.poll() is None:
                 proc.kill()
+
+
+def test_serve_on_ray_stopped_while_its_replicas_load_takes_the_application_down(cluster, live_server, tmp_path: Path):
+    """SIGTERM while serve.run still waits for the replicas: the application is deleted and the
+    process exits 0, as after a signal once it is up (the default action would end it at once)."""
+    import signal
+    import time
+
+    port = _free_port()
+    log_path = tmp_path / "serve.log"
+    cmd = [sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", live_server["checkpoint"], "--ray", cluster,
+           "--ray-replicas", "1", "--ray-replica-cpus", "0.5", "--http-port", str(port), "--threads", "1"]
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, "WMVAE_LOG": "INFO"})
+    try:
+        deadline = time.monotonic() + 300
+        while "deploying on Ray Serve" not in log_path.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()[-3000:]
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)  # the replica is still loading: its warm-up takes seconds
+        assert proc.wait(timeout=180) == 0, log_path.read_text()[-3000:]
+        log = log_path.read_text()
+        assert log.index("deploying on Ray Serve") < log.index("stopping: deleting the Ray Serve application")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
