@@ -118,6 +118,16 @@ def test_collect_and_bench_fan_out_over_both_nodes_with_the_local_results(cluste
     assert len((tmp_path / "bench-ray" / "results.jsonl").read_text().splitlines()) == 4
 
 
+def _serve_on_ray(checkpoint: str, cluster: str, port: int, log_path: Path, replicas: int,
+                  env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``wmvae serve --ray`` on ``cluster`` in its own session, its output in ``log_path``."""
+    cmd = [sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", checkpoint, "--ray", cluster,
+           "--ray-replicas", str(replicas), "--ray-replica-cpus", "0.5", "--http-port", str(port), "--threads", "1"]
+    with open(log_path, "w") as log_file:
+        return subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, **(env or {})})
+
+
 def test_ray_errors_name_the_address(tmp_path: Path, capsys):
     from wmvae.cli import main
 
@@ -140,10 +150,7 @@ def test_serve_on_ray_replicas_answer_plans_and_a_killed_replica_loses_no_reques
 
     port = _free_port()
     log_path = tmp_path / "serve.log"
-    cmd = [sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", live_server["checkpoint"], "--ray", cluster,
-           "--ray-replicas", "2", "--ray-replica-cpus", "0.5", "--http-port", str(port), "--threads", "1"]
-    with open(log_path, "w") as log_file:
-        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = _serve_on_ray(live_server["checkpoint"], cluster, port, log_path, replicas=2)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 300
@@ -209,13 +216,8 @@ def test_serve_on_ray_stopped_while_its_replicas_load_takes_the_application_down
     import signal
     import time
 
-    port = _free_port()
     log_path = tmp_path / "serve.log"
-    cmd = [sys.executable, "-m", "wmvae.cli", "serve", "--checkpoint", live_server["checkpoint"], "--ray", cluster,
-           "--ray-replicas", "1", "--ray-replica-cpus", "0.5", "--http-port", str(port), "--threads", "1"]
-    with open(log_path, "w") as log_file:
-        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
-                                env={**os.environ, "WMVAE_LOG": "INFO"})
+    proc = _serve_on_ray(live_server["checkpoint"], cluster, _free_port(), log_path, replicas=1, env={"WMVAE_LOG": "INFO"})
     try:
         deadline = time.monotonic() + 300
         while "deploying on Ray Serve" not in log_path.read_text():
