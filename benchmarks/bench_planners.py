@@ -75,6 +75,9 @@ CONFIGS = [
     ("lm cem 64x5 -> 3 x 12", "lm", 3, 1, 12, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
     ("lm cem 64x5 -> 2 x 18", "lm", 2, 1, 18, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
     ("lm cem 64x5 -> 1 x 36", "lm", 1, 1, 36, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8}),
+    # The finite-difference step: bfloat16 rounding of the predicted latents swamps steps below ~0.05.
+    ("lm cem 64x5 -> 2 x 12 fd 0.05", "lm", 2, 1, 12, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8, "fd_step": 0.05}),
+    ("lm cem 64x5 -> 2 x 12 fd 0.1", "lm", 2, 1, 12, {"seed_samples": 64, "seed_iterations": 5, "seed_topk": 8, "fd_step": 0.1}),
 ]
 # Labels hold no comma: --configs is a comma-separated list of them.
 
